@@ -1,0 +1,46 @@
+"""`mjx-shm` command line: one subcommand per pipeline stage.
+
+Each stage's `commands.py` registers its own subcommands, so this file stays a list.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+_COMMAND_MODULES = (
+    "mjx_shm.model.commands",      # params, view, render
+    "mjx_shm.simulate.commands",   # simulate
+    "mjx_shm.response.commands",   # gains
+    "mjx_shm.sweep.commands",      # sweep, reference
+    "mjx_shm.plot.commands",       # plot
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="mjx-shm", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    for name in _COMMAND_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as err:
+            if err.name != name:
+                raise
+            continue
+        module.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (ValueError, FileNotFoundError, KeyError) as err:
+        # User errors (bad YAML key, missing file, ...) end with one clear line, no traceback.
+        print(f"mjx-shm {args.command}: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
