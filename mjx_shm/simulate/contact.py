@@ -1,0 +1,185 @@
+"""Madymo-style penalty contact between a segment's superellipsoid and a platform plane.
+
+Madymo (thesis Sec 2.3.5) applies a force that is a function of penetration, normal to the
+contact surface, pointing into each body. We do the same for each pair of `names.CONTACT_PAIRS`:
+
+- penetration delta: depth of the segment's deepest surface point below the platform plane.
+  A superellipsoid |x/a|^n + |y/b|^n + |z/c|^n = 1 (Table 2-2 degree n) has a closed-form
+  support point: for a unit direction d, u = (a dx, b dy, c dz), q = n/(n-1),
+  p_i = a_i sign(u_i) |u_i|^(q-1) / ||u||_q^(q-1)  (Hoelder's inequality; n=2 gives the ellipsoid).
+- normal force F_n = k delta + c d(delta)/dt, k in N/m and c in N s/m exactly as the thesis's
+  Sp, Ds, Sto, Dsb, Sth, Dss and Table 2-5 values, zero when separated, never pulling.
+- Coulomb friction mu F_n against the slip velocity v_t of the contact point relative to the
+  platform, regularised as F_t = -mu F_n v_t / sqrt(|v_t|^2 + v_eps^2): viscous below v_eps
+  (keeps the explicit 1 ms step stable), Coulomb above. v_eps is `friction_velocity`.
+- The force acts at the deepest point; it is returned as MuJoCo `xfrc_applied` rows
+  (force, torque about the body's centre of mass), so MJX and MuJoCo C apply it identically.
+
+All functions take an array module `xp` (jax.numpy or numpy): the same code serves the MJX
+rollout (traced, vmapped, differentiable) and the MuJoCo C reference (plain NumPy).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import mujoco
+import numpy as np
+
+from mjx_shm.model import names
+
+# Smoothing of |u| inside the support map: |u|^(q-1) has an infinite slope at u=0 for n>2
+# (the flat face of a high-degree superellipsoid), which would give NaN gradients. sqrt(u^2+eps^2)
+# moves the support point by ~1e-12 m for unit-scale directions.
+_SUPPORT_EPS = 1e-9
+
+# Default regularisation velocity of Coulomb friction (m/s). Platform velocities in the thesis's
+# excitation are ~0.04 m/s rms; see docs/simulation.md for the stability argument.
+FRICTION_VELOCITY = 0.02
+
+
+@dataclasses.dataclass(frozen=True)
+class ContactGeometry:
+    """Static description of the contact pairs (NumPy fields: compile-time constants).
+
+    Attributes (P = number of pairs):
+      names: pair names, `names.CONTACT_PAIRS` order.
+      body_id: (P,) MuJoCo body id of the segment.
+      semi_axes: (P, 3) superellipsoid semi-axes (m).
+      degree: (P,) superellipsoid degree (Table 2-2).
+      geom_pos: (P, 3) geom centre in the body frame (m).
+      geom_mat: (P, 3, 3) geom orientation in the body frame.
+      plane_point: (P, 3) a point of the platform surface, world frame at zero displacement (m).
+      plane_normal: (P, 3) unit outward normal of the surface (towards the body).
+      friction: (P,) Coulomb coefficient.
+      nbody: number of bodies of the model (rows of xfrc_applied).
+    """
+
+    names: tuple[str, ...]
+    body_id: np.ndarray
+    semi_axes: np.ndarray
+    degree: np.ndarray
+    geom_pos: np.ndarray
+    geom_mat: np.ndarray
+    plane_point: np.ndarray
+    plane_normal: np.ndarray
+    friction: np.ndarray
+    nbody: int
+
+    @classmethod
+    def from_model(cls, m: mujoco.MjModel) -> "ContactGeometry":
+        """Reads the pairs from a compiled scene (see mjx_shm.model.builder)."""
+        d = mujoco.MjData(m)
+        mujoco.mj_kinematics(m, d)  # platform geoms' world pose at zero displacement
+        rows = {k: [] for k in ("body_id", "semi_axes", "degree", "geom_pos", "geom_mat",
+                                "plane_point", "plane_normal", "friction")}
+        pair_names = []
+        for pair, segment, surface, _, _ in names.CONTACT_PAIRS:
+            bid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, segment)
+            if bid < 0:
+                raise ValueError(f"contact pair {pair}: model has no body {segment!r}")
+            gids = [g for g in range(m.ngeom) if m.geom_bodyid[g] == bid]
+            if len(gids) != 1:
+                raise ValueError(f"contact pair {pair}: body {segment!r} needs exactly one geom")
+            g = gids[0]
+            sid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, surface)
+            if sid < 0:
+                raise ValueError(f"contact pair {pair}: model has no surface geom {surface!r}")
+            gmat = np.zeros(9)
+            mujoco.mju_quat2Mat(gmat, m.geom_quat[g])
+            smat = d.geom_xmat[sid].reshape(3, 3)
+            n_local = np.asarray(m.geom_user[sid, 1:4], dtype=float)
+            if not np.isclose(np.linalg.norm(n_local), 1.0):
+                raise ValueError(f"surface {surface!r}: geom user data must hold a unit normal")
+            normal = smat @ n_local
+            # The contact face is the box face whose outward normal is n_local.
+            half = float(np.abs(n_local) @ m.geom_size[sid])
+            rows["body_id"].append(bid)
+            rows["semi_axes"].append(m.geom_size[g].copy())
+            rows["degree"].append(float(m.geom_user[g, 0]))
+            rows["geom_pos"].append(m.geom_pos[g].copy())
+            rows["geom_mat"].append(gmat.reshape(3, 3))
+            rows["plane_point"].append(d.geom_xpos[sid] + half * normal)
+            rows["plane_normal"].append(normal)
+            rows["friction"].append(float(m.geom_friction[sid, 0]))
+            pair_names.append(pair)
+        arrays = {k: np.asarray(v, dtype=float) for k, v in rows.items()}
+        arrays["body_id"] = arrays["body_id"].astype(np.int32)
+        return cls(names=tuple(pair_names), nbody=int(m.nbody), **arrays)
+
+
+def superellipsoid_support(semi_axes, degree, direction, xp=np):
+    """Surface point of a superellipsoid farthest along `direction` (body-local frame).
+
+    Args:
+      semi_axes: (..., 3) semi-axes a, b, c.
+      degree: (...,) degree n > 1.
+      direction: (..., 3) unit direction.
+      xp: array module (numpy or jax.numpy).
+
+    Returns:
+      (point (..., 3), support distance h (...,) = max over the surface of direction . p).
+    """
+    q = degree / (degree - 1.0)
+    u = semi_axes * direction
+    abs_u = xp.sqrt(u * u + _SUPPORT_EPS**2)
+    h = xp.sum(abs_u ** q[..., None], axis=-1) ** (1.0 / q)
+    scale = (abs_u / h[..., None]) ** (q[..., None] - 1.0)
+    point = semi_axes * xp.sign(u) * scale
+    return point, h
+
+
+def contact_forces(geom: ContactGeometry, xpos, xmat, cvel, subtree_com_root,
+                   platform_pos, platform_vel, stiffness, damping,
+                   friction_velocity: float = FRICTION_VELOCITY, xp=np):
+    """Penalty contact forces of all pairs.
+
+    Args:
+      geom: static pair description.
+      xpos: (nbody, 3) body frame origins (world).
+      xmat: (nbody, 3, 3) body orientations.
+      cvel: (nbody, 6) MuJoCo com-based velocities [angular, linear], linear part at
+        `subtree_com_root` of each body's kinematic root, world orientation.
+      subtree_com_root: (nbody, 3) subtree_com of each body's root (d.subtree_com[m.body_rootid]).
+      platform_pos: (3,) platform displacement (m).
+      platform_vel: (3,) platform velocity (m/s).
+      stiffness: (P,) contact stiffness k (N/m), `names.CONTACT_PAIRS` order.
+      damping: (P,) contact damping c (N s/m).
+      friction_velocity: regularisation velocity v_eps (m/s).
+      xp: array module.
+
+    Returns:
+      dict with `xfrc` (nbody, 6) force/torque at each body's com for MuJoCo `xfrc_applied`
+      (needs `xipos`: pass through `apply_at_com`), plus per-pair `force` (P, 3), `point` (P, 3),
+      `penetration` (P,), `normal_force` (P,).
+    """
+    bid = geom.body_id
+    n = xp.asarray(geom.plane_normal)
+    rot = xmat[bid] @ xp.asarray(geom.geom_mat)               # (P,3,3) geom -> world
+    centre = xpos[bid] + xp.einsum("pij,pj->pi", xmat[bid], xp.asarray(geom.geom_pos))
+    d_local = xp.einsum("pji,pj->pi", rot, -n)                 # deepest point: along -normal
+    p_local, _ = superellipsoid_support(xp.asarray(geom.semi_axes), xp.asarray(geom.degree),
+                                        d_local, xp=xp)
+    point = centre + xp.einsum("pij,pj->pi", rot, p_local)
+    surface = xp.asarray(geom.plane_point) + platform_pos[None, :]
+    delta = xp.sum(n * (surface - point), axis=-1)             # > 0: penetrating
+
+    omega, v_lin = cvel[bid, :3], cvel[bid, 3:]
+    v_point = v_lin + xp.cross(omega, point - subtree_com_root[bid])
+    v_rel = v_point - platform_vel[None, :]
+    v_n = xp.sum(v_rel * n, axis=-1)
+    f_n = xp.where(delta > 0, xp.maximum(stiffness * delta - damping * v_n, 0.0), 0.0)
+    v_t = v_rel - v_n[:, None] * n
+    slip = xp.sqrt(xp.sum(v_t * v_t, axis=-1) + friction_velocity**2)
+    f_t = -(xp.asarray(geom.friction) * f_n / slip)[:, None] * v_t
+    force = f_n[:, None] * n + f_t
+    return {"force": force, "point": point, "penetration": delta, "normal_force": f_n}
+
+
+def to_xfrc(geom: ContactGeometry, force, point, xipos, xp=np):
+    """Sums per-pair forces into MuJoCo `xfrc_applied` rows (force, torque about xipos)."""
+    bid = geom.body_id
+    torque = xp.cross(point - xipos[bid], force)
+    rows = xp.concatenate([force, torque], axis=-1)             # (P, 6)
+    onehot = (np.arange(geom.nbody)[:, None] == bid[None, :]).astype(float)  # (nbody, P)
+    return xp.asarray(onehot) @ rows

@@ -1,0 +1,255 @@
+"""Batched seat-vibration simulation in MJX: settle under gravity, then shake the platform.
+
+One physics step is MuJoCo's `mj_step1` / contact forces / `mj_step2` split, written with MJX's
+stage functions (`fwd_position`, `fwd_velocity`, ..., `euler`), so the penalty contact sees the
+kinematics of the state it acts on (no one-step lag) exactly as the MuJoCo C reference does.
+Integrator: MuJoCo's semi-implicit Euler, which integrates joint damping implicitly.
+
+Static sizes (steps, sample decimation, batch chunk) are Python ints; the 32 parameters are
+traced, so a new parameter grid never recompiles. The excited axis is a traced one-hot
+vector: the three motions share one compiled program.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from mjx_shm.model import names, params as params_lib
+from mjx_shm.simulate import contact
+
+
+@dataclasses.dataclass(frozen=True)
+class SimConfig:
+    """Simulation settings (all static: changing one recompiles).
+
+    Attributes:
+      timestep: physics step (s); the thesis's 1 ms (Sec 3.2).
+      sample_rate: rate of the recorded responses (Hz); 100 Hz as the thesis's analysis.
+      settle_time: cap on the settling phase (s).
+      settle_tol: settled when every |qvel| is below this (m/s or rad/s).
+      settle_tau: time constant (s) of the extra damping used only while settling
+        (c_i = M_ii / tau); the static equilibrium does not depend on damping.
+      settle_chunk: steps between rest checks while settling.
+      friction_velocity: Coulomb friction regularisation velocity (m/s).
+      max_excursion: a run whose pelvis leaves its settled position by more than this (m),
+        or whose state turns non-finite, is flagged diverged.
+      chunk_size: batch chunk (parameter sets per compiled call; padded).
+    """
+
+    timestep: float = 1e-3
+    sample_rate: float = 100.0
+    settle_time: float = 3.0
+    settle_tol: float = 1e-3
+    settle_tau: float = 0.02
+    settle_chunk: int = 50
+    friction_velocity: float = contact.FRICTION_VELOCITY
+    max_excursion: float = 0.5
+    chunk_size: int = 64
+
+    def __post_init__(self):
+        if self.timestep <= 0 or self.sample_rate <= 0:
+            raise ValueError("timestep and sample_rate must be positive")
+        if abs(self.substeps * self.timestep * self.sample_rate - 1.0) > 1e-9:
+            raise ValueError(
+                f"sample_rate {self.sample_rate} Hz must divide 1/timestep = {1 / self.timestep} Hz")
+        if self.chunk_size < 1:
+            raise ValueError("chunk_size must be >= 1")
+
+    @property
+    def substeps(self) -> int:
+        return int(round(1.0 / (self.timestep * self.sample_rate)))
+
+
+@dataclasses.dataclass(frozen=True)
+class Responses:
+    """Recorded responses (see docs/DESIGN.md).
+
+    Attributes:
+      time: (T,) s.
+      platform: (T,) platform displacement along the excited axis (m).
+      segments: (B, T, 3, 6) head/trunk/pelvis x (x, y, z, roll, pitch, yaw): m and rad,
+        relative to the settled state (rotations: Cardan x-y-z angles of R_settled^T R(t)).
+      diverged: (B,) bool.
+      settle_time: (B,) s taken to settle (= cap if it never came to rest).
+    """
+
+    time: np.ndarray
+    platform: np.ndarray
+    segments: np.ndarray
+    diverged: np.ndarray
+    settle_time: np.ndarray
+
+
+def cardan_xyz(rot, xp=jnp):
+    """Roll, pitch, yaw (rad) of R = Rz(yaw) Ry(pitch) Rx(roll); rot (..., 3, 3)."""
+    roll = xp.arctan2(rot[..., 2, 1], rot[..., 2, 2])
+    pitch = -xp.arcsin(xp.clip(rot[..., 2, 0], -1.0, 1.0))
+    yaw = xp.arctan2(rot[..., 1, 0], rot[..., 0, 0])
+    return xp.stack([roll, pitch, yaw], axis=-1)
+
+
+class Simulator:
+    """Holds the compiled model and the jitted, vmapped settle/excite programs."""
+
+    def __init__(self, config: SimConfig = SimConfig(), model: mujoco.MjModel | None = None,
+                 fixed: params_lib.FixedParams | None = None):
+        from mjx_shm.model import builder
+
+        self.config = config
+        self.fixed = fixed or params_lib.FixedParams()
+        m = model if model is not None else builder.load_model()
+        m.opt.timestep = config.timestep
+        self.mj_model = m
+        self.mx = mjx.put_model(m)
+        self.geom = contact.ContactGeometry.from_model(m)
+        self.param_map = params_lib.ParamMap.from_model(m)
+        self._root = np.asarray(m.body_rootid)
+        self._resp_bodies = np.array(
+            [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, names.RESPONSE_BODY[s])
+             for s in names.RESPONSE_SEGMENTS])
+        self._pelvis = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "pelvis")
+        # Extra damping while settling: c_i = M_ii(qpos0) / tau (critically damps each dof
+        # on its own inertia, whatever the parameter values).
+        d = mujoco.MjData(m)
+        mujoco.mj_forward(m, d)
+        full = np.zeros((m.nv, m.nv))
+        mujoco.mj_fullM(m, full, d.qM)
+        self._settle_damping = np.diag(full) / config.settle_tau
+        self._settle_jit = jax.jit(jax.vmap(self._settle_one))
+        self._excite_jit = jax.jit(jax.vmap(self._excite_one, in_axes=(0, 0, None, None, None)))
+
+    # ---- one trajectory --------------------------------------------------------------
+    def _model_for(self, theta):
+        return params_lib.apply_params_mjx(self.mx, theta, self.param_map)
+
+    def _step(self, mx, d, k, c, px, pv):
+        d = mjx.fwd_position(mx, d)
+        d = mjx.fwd_velocity(mx, d)
+        out = contact.contact_forces(
+            self.geom, d.xpos, d.xmat, d.cvel, d.subtree_com[self._root], px, pv, k, c,
+            self.config.friction_velocity, xp=jnp)
+        xfrc = contact.to_xfrc(self.geom, out["force"], out["point"], d.xipos, xp=jnp)
+        d = d.replace(xfrc_applied=xfrc)
+        d = mjx.fwd_actuation(mx, d)
+        d = mjx.fwd_acceleration(mx, d)
+        d = d.replace(qacc=d.qacc_smooth)
+        return mjx.euler(mx, d)
+
+    def _contact_coeffs(self, theta):
+        return params_lib.contact_coefficients(theta, self.fixed)
+
+    def _settle_one(self, theta):
+        cfg = self.config
+        mx = self._model_for(theta)
+        mx_settle = mx.replace(dof_damping=mx.dof_damping + jnp.asarray(self._settle_damping))
+        k, c = self._contact_coeffs(theta)
+        zero = jnp.zeros(3)
+        d0 = mjx.make_data(mx)
+        n_chunks = max(1, int(round(cfg.settle_time / (cfg.settle_chunk * cfg.timestep))))
+
+        def chunk(carry, _):
+            d, done, t = carry
+            d_new = jax.lax.fori_loop(
+                0, cfg.settle_chunk, lambda _, dd: self._step(mx_settle, dd, k, c, zero, zero), d)
+            d = jax.tree_util.tree_map(lambda new, old: jnp.where(done, old, new), d_new, d)
+            t = jnp.where(done, t, t + cfg.settle_chunk * cfg.timestep)
+            done = done | (jnp.max(jnp.abs(d.qvel)) < cfg.settle_tol)
+            return (d, done, t), None
+
+        (d, done, t), _ = jax.lax.scan(chunk, (d0, jnp.array(False), jnp.array(0.0)), None,
+                                       length=n_chunks)
+        # Kinematics of the settled state: the reference for relative responses.
+        d = mjx.fwd_position(mx, d.replace(qvel=jnp.zeros_like(d.qvel)))
+        return d, t
+
+    def _excite_one(self, theta, settled, disp, vel, axis):
+        cfg = self.config
+        mx = self._model_for(theta)
+        k, c = self._contact_coeffs(theta)
+        n_samples = disp.shape[0] // cfg.substeps
+        bodies, pelvis = self._resp_bodies, self._pelvis
+        pos0 = settled.xpos[bodies]
+        rot0 = settled.xmat[bodies]
+        pelvis0 = settled.xpos[pelvis]
+
+        def sample(carry, i):
+            d, diverged = carry
+
+            def body(j, dd):
+                s = i * cfg.substeps + j
+                return self._step(mx, dd, k, c, disp[s] * axis, vel[s] * axis)
+
+            d_new = jax.lax.fori_loop(0, cfg.substeps, body, d)
+            bad = (~jnp.all(jnp.isfinite(d_new.qpos)) | ~jnp.all(jnp.isfinite(d_new.qvel))
+                   | (jnp.linalg.norm(d_new.xpos[pelvis] - pelvis0) > cfg.max_excursion))
+            diverged = diverged | bad
+            # A diverged run is frozen at its settled state: outputs stay finite, flag is set.
+            d = jax.tree_util.tree_map(lambda s_, n_: jnp.where(diverged, s_, n_), settled, d_new)
+            rel_rot = jnp.einsum("bji,bjk->bik", rot0, d.xmat[bodies])
+            seg = jnp.concatenate([d.xpos[bodies] - pos0, cardan_xyz(rel_rot)], axis=-1)
+            t_idx = i * cfg.substeps + cfg.substeps - 1
+            return (d, diverged), (seg, disp[t_idx])
+
+        (_, diverged), (segs, plat) = jax.lax.scan(
+            sample, (settled, jnp.array(False)), jnp.arange(n_samples))
+        segs = jnp.where(diverged, jnp.zeros_like(segs), segs)
+        return segs, plat, diverged
+
+    # ---- batched API -----------------------------------------------------------------
+    def _chunks(self, thetas: np.ndarray):
+        thetas = np.atleast_2d(np.asarray(thetas, dtype=float))
+        n, size = thetas.shape[0], self.config.chunk_size
+        for start in range(0, n, size):
+            block = thetas[start:start + size]
+            pad = size - block.shape[0]
+            if pad:  # fixed chunk shape: one compilation for any batch size
+                block = np.concatenate([block, np.repeat(block[-1:], pad, axis=0)])
+            yield start, block, size - pad
+
+    def settle(self, thetas):
+        """Settles every parameter set. Returns (states, settle_time) with a batch axis."""
+        states, times = [], []
+        for _, block, keep in self._chunks(thetas):
+            d, t = self._settle_jit(jnp.asarray(block))
+            states.append(jax.tree_util.tree_map(lambda x: x[:keep], d))
+            times.append(np.asarray(t[:keep]))
+        return (jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *states),
+                np.concatenate(times))
+
+    def excite(self, thetas, settled, settle_time, signal) -> Responses:
+        """Shakes settled bodies with `signal` (a `simulate.signal.PlatformSignal`)."""
+        axis = np.zeros(3)
+        axis["xyz".index(signal.axis)] = 1.0
+        disp, vel = jnp.asarray(signal.displacement), jnp.asarray(signal.velocity)
+        segs, plat, div = [], None, []
+        for start, block, keep in self._chunks(thetas):
+            sub = jax.tree_util.tree_map(
+                lambda x: _pad_rows(x[start:start + keep], block.shape[0]), settled)
+            s, p, dv = self._excite_jit(jnp.asarray(block), sub, disp, vel, jnp.asarray(axis))
+            segs.append(np.asarray(s[:keep]))
+            div.append(np.asarray(dv[:keep]))
+            plat = np.asarray(p[0])
+        n_samples = plat.shape[0]
+        step = self.config.substeps
+        time = np.asarray(signal.time)[step - 1:n_samples * step:step]
+        return Responses(time=time, platform=plat, segments=np.concatenate(segs),
+                         diverged=np.concatenate(div), settle_time=np.asarray(settle_time))
+
+    def simulate(self, thetas, signals: dict) -> dict[str, Responses]:
+        """Settles once per parameter set, then runs each motion's signal from that state."""
+        settled, t = self.settle(thetas)
+        return {motion: self.excite(thetas, settled, t, sig) for motion, sig in signals.items()}
+
+
+def _pad_rows(x, rows):
+    pad = rows - x.shape[0]
+    if pad == 0:
+        return x
+    return jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)])
