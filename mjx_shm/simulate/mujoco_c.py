@@ -36,7 +36,7 @@ class CSimulator:
         d = mujoco.MjData(base)
         mujoco.mj_forward(base, d)
         full = np.zeros((base.nv, base.nv))
-        mujoco.mj_fullM(base, full, d.qM)
+        mujoco.mj_fullM(base, d, full)
         self._settle_damping = np.diag(full) / config.settle_tau
 
     def _model_for(self, theta) -> mujoco.MjModel:

@@ -120,7 +120,7 @@ class Simulator:
         d = mujoco.MjData(m)
         mujoco.mj_forward(m, d)
         full = np.zeros((m.nv, m.nv))
-        mujoco.mj_fullM(m, full, d.qM)
+        mujoco.mj_fullM(m, d, full)
         self._settle_damping = np.diag(full) / config.settle_tau
         self._settle_jit = jax.jit(jax.vmap(self._settle_one))
         self._excite_jit = jax.jit(jax.vmap(self._excite_one, in_axes=(0, 0, None, None, None)))

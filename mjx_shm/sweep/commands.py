@@ -1,0 +1,83 @@
+"""CLI: ``mjx-shm sweep FILE.yaml`` and ``mjx-shm reference synth``."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+
+def register(subparsers) -> None:
+    """Add the `sweep` and `reference` subcommands."""
+    p = subparsers.add_parser("sweep", help="run or resume a grid-search sweep (YAML file)",
+                              description="Run or resume the sweep defined in FILE.yaml "
+                                          "(docs/sweeps.md).")
+    p.add_argument("file", help="sweep definition, e.g. sweeps/demo.yaml")
+    p.add_argument("--out", help="output folder (default: the file's `output`)")
+    p.add_argument("--restart", action="store_true",
+                   help="move existing results in the output folder aside and start afresh")
+    p.add_argument("--max-passes", type=int, help="override loop.max_passes")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--no-report", action="store_true", help="skip the plot report")
+    p.set_defaults(func=_sweep)
+
+    r = subparsers.add_parser("reference", help="reference gains tables")
+    rsub = r.add_subparsers(dest="reference_command", required=True)
+    s = rsub.add_parser("synth", help="synthesise a reference from a bundled parameter set",
+                        description="Simulate a bundled parameter set and write its gains, "
+                                    "with multiplicative noise, as a SYNTHETIC reference table.")
+    s.add_argument("--params", default="thesis_grid", help="bundled parameter set")
+    s.add_argument("--seed", type=int, default=0, help="noise seed")
+    s.add_argument("--noise", type=float, default=0.05, help="relative noise level")
+    s.add_argument("--out", required=True, help="output table (.parquet or .csv)")
+    s.add_argument("--sweep", help="take the simulation settings from this sweep YAML")
+    for flag, kind in (("--timestep", float), ("--duration", float), ("--sample-rate", float),
+                       ("--settle-time", float), ("--signal-seed", int), ("--backend", str)):
+        s.add_argument(flag, type=kind, help="simulation setting (overrides --sweep)")
+    s.set_defaults(func=_synth)
+
+
+def _logging() -> None:
+    if not logging.getLogger().handlers:
+        logging.basicConfig(level=logging.INFO, format="%(message)s")
+
+
+def _sweep(args: argparse.Namespace) -> int:
+    from tqdm.contrib.logging import logging_redirect_tqdm
+
+    from mjx_shm.sweep.config import load_config, with_overrides
+    from mjx_shm.sweep.runner import run_sweep
+
+    _logging()
+    config = with_overrides(load_config(args.file), output=args.out, max_passes=args.max_passes)
+    with logging_redirect_tqdm():
+        run_sweep(config, restart=args.restart, progress=not args.no_progress)
+    if not args.no_report:
+        try:
+            from mjx_shm.plot.report import make_report
+
+            make_report(config.output)
+        except ImportError as err:
+            logging.getLogger(__name__).info("no report (%s)", err)
+    return 0
+
+
+def _synth(args: argparse.Namespace) -> int:
+    from dataclasses import asdict
+
+    from mjx_shm.sweep.config import load_config, simulation_spec
+
+    _logging()
+    base = asdict(load_config(args.sweep).simulation) if args.sweep else {}
+    for key in ("timestep", "duration", "sample_rate", "settle_time", "signal_seed", "backend"):
+        if getattr(args, key) is not None:
+            base[key] = getattr(args, key)
+    sim = simulation_spec(base, source="command line")
+    try:
+        from mjx_shm.search.evaluate import synthesize_reference
+    except ModuleNotFoundError as err:
+        if err.name != "mjx_shm.search.evaluate":
+            raise
+        raise ValueError("reference synthesis (mjx_shm.search.evaluate) is not available") from err
+    synthesize_reference(args.params, args.seed, args.noise, Path(args.out), sim)
+    return 0

@@ -1,0 +1,83 @@
+"""Run a sweep: build (or take) an evaluator, open the results store, search, finish.
+
+`run_sweep` is what ``mjx-shm sweep FILE.yaml`` calls. Re-running it on the same
+output folder resumes: finished nodes come from nodes.parquet, so an interrupted
+run continues where it stopped and a finished one is replayed without evaluating.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+from mjx_shm.search.loop import Evaluator, SearchResult, search
+from mjx_shm.sweep.config import SweepConfig
+from mjx_shm.sweep.store import ResultStore
+
+log = logging.getLogger(__name__)
+
+
+def build_default_evaluator(config: SweepConfig) -> Evaluator:
+    """The simulator-backed evaluator (`mjx_shm.search.evaluate.build_evaluator`)."""
+    try:
+        from mjx_shm.search.evaluate import build_evaluator   # lazy: heavy (JAX, MuJoCo)
+    except ModuleNotFoundError as err:
+        if err.name != "mjx_shm.search.evaluate":
+            raise
+        raise ValueError("the simulator-backed evaluator (mjx_shm.search.evaluate) is not "
+                         "available in this installation") from err
+    return build_evaluator(config)
+
+
+def run_sweep(config: SweepConfig, evaluator: Evaluator | None = None,
+              out: str | Path | None = None, restart: bool = False, *,
+              progress: bool = True) -> SearchResult:
+    """Run (or resume) the sweep `config`.
+
+    Args:
+      config: the sweep definition (`config.load_config`).
+      evaluator: None builds the real one; tests pass fakes.
+      out: output folder (default `config.output`).
+      restart: move existing results in `out` aside and start afresh.
+      progress: tqdm bars.
+
+    Returns:
+      The `SearchResult`; the same tables are in `out` (see `store`).
+
+    Raises:
+      store.SweepMismatch: `out` holds results of another definition or evaluator.
+    """
+    out = Path(out) if out is not None else config.output
+    start = config.start_theta()      # fails early on an unknown start set
+    if evaluator is None:
+        evaluator = build_default_evaluator(config)
+    store = ResultStore(out, definition_hash=config.definition_hash(),
+                        fingerprint=evaluator.fingerprint(), criterion_name=config.criterion.name,
+                        name=config.name, restart=restart)
+    if config.source is not None and config.source.is_file():
+        store.save_definition(config.source.read_text())
+    if config.reference.file is not None:
+        log.info("reference: %s (%s)", config.reference.file, config.reference.found_via)
+    else:
+        s = config.reference.synthetic
+        log.info("reference: SYNTHETIC, from parameter set %r (seed %d, noise %g)",
+                 s.params, s.seed, s.noise)
+    cache = store.cache()
+    log.info("sweep %r: %d pairs, %d nodes per pass, up to %d passes -> %s%s", config.name,
+             len(config.pairs), config.n_nodes, config.loop.max_passes, out,
+             f" (resuming: {len(cache)} evaluations stored)" if len(cache) else "")
+    try:
+        result = search(evaluator, start, config.pairs, config.loop, cache=cache,
+                        on_grid_done=store.add_step, on_pass_done=store.add_pass,
+                        progress=progress)
+    except KeyboardInterrupt:
+        store.mark_interrupted()
+        log.warning("interrupted: finished grids are saved in %s; run the same command "
+                    "again to resume", out)
+        raise
+    store.finish(result)
+    last = result.passes[-1]
+    log.info("done after pass %d (%s): total criterion %.6g; %d nodes evaluated, %d skipped "
+             "(already stored or repeated) -> %s", last.pass_index, result.stop_reason,
+             last.total, result.n_evaluated, result.n_skipped, out)
+    return result

@@ -1,0 +1,249 @@
+"""Results of a sweep in its output folder, written atomically after every grid.
+
+Files:
+  sweep.json      manifest: definition hash, evaluator fingerprint, status, counts.
+  sweep.yaml      copy of the definition that produced the results.
+  nodes.parquet   one row per evaluation (`NODE_COLUMNS`); rows with step -1 are the
+                  end-of-pass checks (pass 0: the start vector).
+  passes.parquet  one row per pass: criterion per motion, total, change, the 32 parameters.
+  params.yaml     the final parameter set, loadable as ``start: {file: .../params.yaml}``.
+
+Resume: every row carries its node key (`loop.node_key`); reopening a folder loads
+the rows into a `NodeCache` so finished nodes are not evaluated again. A folder
+whose manifest has another definition hash or fingerprint is refused (use a new
+folder, or ``restart=True`` which moves the old one aside).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+from pathlib import Path
+from typing import Callable, Iterable
+
+import numpy as np
+import pandas as pd
+
+from mjx_shm.model import names
+from mjx_shm.search.loop import NodeCache, NodeRecords, PassSummary, SearchResult, StepResult
+
+log = logging.getLogger(__name__)
+
+MANIFEST, DEFINITION = "sweep.json", "sweep.yaml"
+NODES, PASSES, PARAMS = "nodes.parquet", "passes.parquet", "params.yaml"
+NODE_COLUMNS = ("pass", "step", "pair", "motion", "node", *names.PARAM_NAMES,
+                "criterion_name", "criterion", "diverged", "chosen", "is_incumbent", "key")
+_NODE_ID = ["pass", "step", "node", "motion"]   # a row's place in the (deterministic) run
+
+
+class SweepMismatch(ValueError):
+    """The output folder holds results of a different sweep definition or evaluator."""
+
+
+# --- Tables. -------------------------------------------------------------------------
+
+def records_frame(records: Iterable[NodeRecords], criterion_name: str) -> pd.DataFrame:
+    """Rows of `NodeRecords` as a DataFrame with `NODE_COLUMNS`."""
+    frames = []
+    for r in records:
+        m = len(r.keys)
+        cols = {"pass": np.full(m, r.pass_index, np.int64), "step": np.full(m, r.step, np.int64),
+                "pair": [r.pair] * m, "motion": [r.motion] * m,
+                "node": np.asarray(r.node, np.int64)}
+        cols.update({n: r.thetas[:, i] for i, n in enumerate(names.PARAM_NAMES)})
+        cols.update({"criterion_name": [criterion_name] * m, "criterion": r.criterion,
+                     "diverged": r.diverged, "chosen": r.chosen, "is_incumbent": r.is_incumbent,
+                     "key": list(r.keys)})
+        frames.append(pd.DataFrame(cols, columns=list(NODE_COLUMNS)))
+    if not frames:
+        return pd.DataFrame(columns=list(NODE_COLUMNS))
+    return pd.concat(frames, ignore_index=True)
+
+
+def passes_frame(passes: Iterable[PassSummary]) -> pd.DataFrame:
+    """One row per pass: pass, criterion_<motion>..., total, change, the 32 parameters."""
+    rows = []
+    for p in passes:
+        row = {"pass": p.pass_index}
+        row.update({f"criterion_{m}": c for m, c in p.criteria.items()})
+        row.update({"total": p.total, "change": np.nan if p.change is None else p.change})
+        row.update({n: float(v) for n, v in zip(names.PARAM_NAMES, p.theta)})
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def cache_from_frame(nodes: pd.DataFrame) -> NodeCache:
+    """A `NodeCache` of the rows of a nodes table."""
+    return NodeCache({k: (float(c), bool(d)) for k, c, d in
+                      zip(nodes["key"], nodes["criterion"], nodes["diverged"])})
+
+
+def params_yaml(theta: np.ndarray, header: Iterable[str] = ()) -> str:
+    """``name: value  # unit`` lines (`Params.to_yaml`), loadable as a start set."""
+    from mjx_shm.model.params import Params   # lazy, like the rest of the model package
+
+    return Params.from_array(np.asarray(theta, dtype=float)).to_yaml(header="\n".join(header))
+
+
+# --- Atomic writes. ------------------------------------------------------------------
+
+def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
+    """`write(tmp)` then `os.replace(tmp, path)`: readers see the old or the new file."""
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def _write_text(path: Path, text: str) -> None:
+    atomic_write(path, lambda tmp: tmp.write_text(text))
+
+
+def _write_parquet(path: Path, frame: pd.DataFrame) -> None:
+    atomic_write(path, lambda tmp: frame.to_parquet(tmp, index=False))
+
+
+def _now() -> str:
+    return time.strftime("%Y-%m-%dT%H:%M:%S")
+
+
+def move_aside(out: Path) -> Path:
+    """Rename `out` to ``<out>.old-<timestamp>[-n]``; returns the new path."""
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    target, n = out.with_name(f"{out.name}.old-{stamp}"), 1
+    while target.exists():
+        n += 1
+        target = out.with_name(f"{out.name}.old-{stamp}-{n}")
+    out.rename(target)
+    return target
+
+
+# --- The store. ----------------------------------------------------------------------
+
+class ResultStore:
+    """One sweep's output folder.
+
+    Args:
+      out: output folder (created).
+      definition_hash: `SweepConfig.definition_hash()`.
+      fingerprint: the evaluator's fingerprint.
+      criterion_name: written in every row.
+      name: the sweep's name (manifest).
+      restart: move existing results aside instead of resuming.
+
+    Raises:
+      SweepMismatch: the folder holds results of another definition or evaluator.
+    """
+
+    def __init__(self, out: str | Path, *, definition_hash: str, fingerprint: str,
+                 criterion_name: str, name: str = "", restart: bool = False):
+        self.out = Path(out)
+        self.criterion_name = criterion_name
+        self.moved_to: Path | None = None
+        if restart and self.out.exists() and any(self.out.iterdir()):
+            self.moved_to = move_aside(self.out)
+            log.info("moved previous results to %s", self.moved_to)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.manifest = self._check(definition_hash, fingerprint, name)
+        nodes = self.out / NODES
+        self._old = pd.read_parquet(nodes) if nodes.exists() else records_frame([], "")
+        passes = self.out / PASSES
+        self._old_passes = pd.read_parquet(passes) if passes.exists() else pd.DataFrame()
+        self._frames: list[pd.DataFrame] = []
+        self._passes: list[PassSummary] = []
+        self._n_steps = 0
+        self.n_evaluated = self.n_skipped = 0     # this run
+        self._evaluated_before = int(self.manifest.get("n_evaluated_total", 0))
+        self._write_manifest(status="running", runs=int(self.manifest.get("runs", 0)) + 1,
+                             stop_reason=None)
+
+    def _check(self, definition_hash: str, fingerprint: str, name: str) -> dict:
+        path = self.out / MANIFEST
+        advice = "use a new output folder (--out) or --restart to move the old results aside"
+        if not path.exists():
+            if (self.out / NODES).exists():
+                raise SweepMismatch(f"{self.out} has {NODES} but no {MANIFEST}; {advice}")
+            return {"format": 1, "name": name, "definition_hash": definition_hash,
+                    "fingerprint": fingerprint, "created": _now()}
+        manifest = json.loads(path.read_text())
+        for key, value, what in (("definition_hash", definition_hash, "sweep definition"),
+                                 ("fingerprint", fingerprint, "evaluator (model, simulation, "
+                                                              "reference or criterion)")):
+            if manifest.get(key) != value:
+                raise SweepMismatch(f"{self.out} holds results of a different {what} "
+                                    f"({key} {manifest.get(key)} != {value}); {advice}")
+        return manifest
+
+    @property
+    def n_stored(self) -> int:
+        """Rows found in the folder when it was opened."""
+        return len(self._old)
+
+    def cache(self) -> NodeCache:
+        """Finished evaluations found in the folder."""
+        return cache_from_frame(self._old)
+
+    def save_definition(self, text: str) -> None:
+        _write_text(self.out / DEFINITION, text)
+
+    # Hooks of `search` (also called for steps served from the cache: rows are replaced
+    # by identity, so a replayed prefix never duplicates or drops stored rows).
+    def add_step(self, step: StepResult) -> None:
+        self._frames.append(records_frame([step.records], self.criterion_name))
+        self.n_evaluated += step.n_evaluated
+        self.n_skipped += step.n_skipped
+        self._n_steps += 1
+        self._write_nodes(keep_old=True)
+        self._write_manifest(grids_done=self._n_steps)
+
+    def add_pass(self, summary: PassSummary) -> None:
+        self._frames.append(records_frame(summary.records, self.criterion_name))
+        self._passes.append(summary)
+        self.n_evaluated += summary.n_evaluated
+        self.n_skipped += len(summary.records) - summary.n_evaluated
+        self._write_nodes(keep_old=True)
+        frame = passes_frame(self._passes)
+        if not self._old_passes.empty:
+            rest = self._old_passes[~self._old_passes["pass"].isin(frame["pass"])]
+            frame = pd.concat([frame, rest], ignore_index=True)
+        _write_parquet(self.out / PASSES, frame)
+        self._write_manifest(passes_done=summary.pass_index)
+
+    def finish(self, result: SearchResult) -> None:
+        """Final tables (this run's rows only), params.yaml and manifest status."""
+        dropped = self._write_nodes(keep_old=False)
+        if dropped:
+            log.info("dropped %d stored rows beyond this run's last pass", dropped)
+        _write_parquet(self.out / PASSES, passes_frame(result.passes))
+        last = result.passes[-1]
+        header = (f"Parameter set from sweep {self.manifest.get('name', '')!r}: pass "
+                  f"{last.pass_index}, stop {result.stop_reason}, total criterion "
+                  f"({self.criterion_name}) {last.total:.6g}.",
+                  f"Load as a start set with   start: {{file: {self.out / PARAMS}}}")
+        _write_text(self.out / PARAMS, params_yaml(result.theta, header))
+        self._write_manifest(status="finished", stop_reason=result.stop_reason,
+                             passes_done=last.pass_index)
+
+    def mark_interrupted(self) -> None:
+        self._write_manifest(status="interrupted")
+
+    def _write_nodes(self, keep_old: bool) -> int:
+        new = pd.concat(self._frames, ignore_index=True) if self._frames else self._old.iloc[:0]
+        rest = self._old.iloc[:0]
+        if len(self._old):
+            known = pd.MultiIndex.from_frame(new[_NODE_ID])
+            rest = self._old[~pd.MultiIndex.from_frame(self._old[_NODE_ID]).isin(known)]
+        frame = pd.concat([new, rest], ignore_index=True) if keep_old and len(rest) else new
+        _write_parquet(self.out / NODES, frame)
+        return 0 if keep_old else len(rest)
+
+    def _write_manifest(self, **changes) -> None:
+        self.manifest.update(changes, updated=_now(),
+                             n_evaluated_total=self._evaluated_before + self.n_evaluated,
+                             run_evaluated=self.n_evaluated, run_skipped=self.n_skipped)
+        _write_text(self.out / MANIFEST, json.dumps(self.manifest, indent=2, sort_keys=True) + "\n")

@@ -1,0 +1,43 @@
+# A small, fast sweep (minutes on 2 CPU cores): three 3x3 grids, one per seat motion,
+# short simulations, two passes. For the full procedure see sweeps/thesis.yaml.
+name: demo
+
+# SYNTHETIC reference: gains simulated from the thesis's outcome set (Table 4-1) plus 5 %
+# noise, so the search has a known answer near thesis_grid. Not measured data.
+reference:
+  synthetic: {params: thesis_grid, seed: 0, noise: 0.05}
+
+start: thesis_initial
+
+simulation:
+  timestep: 0.001
+  duration: 12.0               # short: coarse spectra, but enough to rank 9 nodes
+  sample_rate: 50.0
+  settle_time: 1.5
+  signal_seed: 0
+  backend: auto
+
+criterion: new                 # Eqs 6.1-6.4 (Sec 6.1)
+
+pairs:
+  - motion: vertical
+    params: [Sp, Ds]
+    grid:
+      Sp: {lower: 80000, upper: 100000, resolution: 10000}
+      Ds: {lower: 0, upper: 1500, resolution: 750}
+  - motion: fore_aft
+    params: [Sto, Dsb]
+    grid:
+      Sto: {lower: 20000, upper: 60000, resolution: 20000}
+      Dsb: {lower: 0, upper: 1600, resolution: 800}
+  - motion: lateral
+    params: [Swx, Dwx]
+    grid:
+      Swx: {values: [500, 2000, 10000]}
+      Dwx: {lower: 0, upper: 20, resolution: 10}
+
+# Both tolerances off, so both passes always run (the second shows the loop's effect).
+loop: {max_passes: 2, abs_tol: null, rel_tol: null, refine: false}
+
+batch: {chunk_size: 10}        # one 3x3 grid plus its incumbent per chunk
+output: results/demo
