@@ -91,7 +91,8 @@ def test_penetration_tilted_superellipsoid_by_hand(degree):
                                  np.array([1e5]), np.array([0.0]))
     assert out["penetration"][0] == pytest.approx(0.004, abs=1e-7)
     assert out["normal_force"][0] == pytest.approx(400.0, rel=1e-4)
-    assert out["point"][0, 2] == pytest.approx(-0.004, abs=1e-7)
+    # The point's location is smoothed by POINT_EPS near flat faces (depth is exact): 1e-6 m.
+    assert out["point"][0, 2] == pytest.approx(-0.004, abs=1e-6)
 
 
 def test_force_law_damping_no_pull_and_platform_motion():
@@ -162,3 +163,23 @@ def test_numpy_and_jax_paths_agree_and_xfrc_torque():
     np.testing.assert_allclose(xfrc[1, :3], ref["force"][0])
     np.testing.assert_allclose(xfrc[1, 3:], np.cross(ref["point"][0] - xipos[1], ref["force"][0]))
     assert np.all(xfrc[0] == 0)
+
+
+def test_flat_face_point_moves_finitely_but_reaches_the_edge_side():
+    # Degree 4: unsmoothed, the deepest point moves as tilt^(1/3) (infinite slope at 0).
+    # Smoothed: finite slope at zero tilt, and beyond ~5e-3 rad the exact support point (2%).
+    a = np.array([0.108, 0.172, 0.072])
+    n = np.array(4.0)
+
+    def p_y(t):
+        d = np.array([0.0, np.sin(t), -np.cos(t)])
+        return contact.superellipsoid_support(a, n, d, point_eps=contact.POINT_EPS)[0][1]
+
+    slope0 = (p_y(1e-7) - p_y(-1e-7)) / 2e-7
+    assert np.isfinite(slope0) and 0 < slope0 < 1e3       # m/rad, finite rocking lever
+    q = 4.0 / 3.0
+    for t in (5e-3, 1e-2, 0.1):
+        u = a * np.array([0.0, np.sin(t), -np.cos(t)])
+        h = np.sum(np.abs(u) ** q) ** (1 / q)
+        exact = a[1] * np.abs(u[1]) ** (q - 1) / h ** (q - 1)
+        assert p_y(t) == pytest.approx(exact, rel=2e-2)

@@ -8,7 +8,9 @@ contact surface, pointing into each body. We do the same for each pair of `names
   support point: for a unit direction d, u = (a dx, b dy, c dz), q = n/(n-1),
   p_i = a_i sign(u_i) |u_i|^(q-1) / ||u||_q^(q-1)  (Hoelder's inequality; n=2 gives the ellipsoid).
 - normal force F_n = k delta + c d(delta)/dt, k in N/m and c in N s/m exactly as the thesis's
-  Sp, Ds, Sto, Dsb, Sth, Dss and Table 2-5 values, zero when separated, never pulling.
+  Sp, Ds, Sto, Dsb, Sth, Dss and Table 2-5 values, zero when separated, never pulling. The
+  damping term is phased in over the first 0.5 mm of penetration (`damping_onset`) so that the
+  force is continuous at touch-down.
 - Coulomb friction mu F_n against the slip velocity v_t of the contact point relative to the
   platform, regularised as F_t = -mu F_n v_t / sqrt(|v_t|^2 + v_eps^2): viscous below v_eps
   (keeps the explicit 1 ms step stable), Coulomb above. v_eps is `friction_velocity`.
@@ -28,14 +30,26 @@ import numpy as np
 
 from mjx_shm.model import names
 
-# Smoothing of |u| inside the support map: |u|^(q-1) has an infinite slope at u=0 for n>2
-# (the flat face of a high-degree superellipsoid), which would give NaN gradients. sqrt(u^2+eps^2)
-# moves the support point by ~1e-12 m for unit-scale directions.
+# Smoothing inside the support map: |u|^(q-1) has an infinite slope at u=0 for n>2 (the flat
+# face of a high-degree superellipsoid), which would give NaN gradients. (u^2+eps^2) moves the
+# support point by ~1e-12 m for unit-scale directions.
 _SUPPORT_EPS = 1e-9
 
-# Default regularisation velocity of Coulomb friction (m/s). Platform velocities in the thesis's
-# excitation are ~0.04 m/s rms; see docs/simulation.md for the stability argument.
-FRICTION_VELOCITY = 0.02
+# Smoothing of the contact point's location (m of u = semi-axis x direction component). On a
+# flat face (degree 4) the deepest point moves as tilt^(1/3): an infinitely stiff rocking moment
+# at zero tilt, which explicit 1 ms steps turn into a chatter that amplifies round-off 25-fold
+# per step. With 1e-4 the point's slope is finite for tilts below ~6e-4 rad (0.03 deg) only;
+# the penetration depth stays exact.
+POINT_EPS = 1e-4
+
+# Default regularisation velocity of Coulomb friction (m/s). Below it friction is a viscous
+# coupling c = mu F_n / v_eps, integrated explicitly: at 1 ms it must stay under ~2 m/dt for the
+# lightest segment in contact (a foot, 1.1 kg, 64 N). 0.02 m/s was measured unstable (a growing
+# lateral mode), 0.05 m/s is stable; see docs/simulation.md.
+FRICTION_VELOCITY = 0.05
+
+# Penetration over which contact damping is phased in (m); see `contact_forces`.
+DAMPING_ONSET = 5e-4
 
 
 @dataclasses.dataclass(frozen=True)
@@ -108,7 +122,7 @@ class ContactGeometry:
         return cls(names=tuple(pair_names), nbody=int(m.nbody), **arrays)
 
 
-def superellipsoid_support(semi_axes, degree, direction, xp=np):
+def superellipsoid_support(semi_axes, degree, direction, xp=np, point_eps=_SUPPORT_EPS):
     """Surface point of a superellipsoid farthest along `direction` (body-local frame).
 
     Args:
@@ -116,22 +130,27 @@ def superellipsoid_support(semi_axes, degree, direction, xp=np):
       degree: (...,) degree n > 1.
       direction: (..., 3) unit direction.
       xp: array module (numpy or jax.numpy).
+      point_eps: smoothing of the point's location near a flat face (m); the support
+        distance h always uses the tiny `_SUPPORT_EPS`.
 
     Returns:
       (point (..., 3), support distance h (...,) = max over the surface of direction . p).
     """
     q = degree / (degree - 1.0)
     u = semi_axes * direction
-    abs_u = xp.sqrt(u * u + _SUPPORT_EPS**2)
-    h = xp.sum(abs_u ** q[..., None], axis=-1) ** (1.0 / q)
-    scale = (abs_u / h[..., None]) ** (q[..., None] - 1.0)
-    point = semi_axes * xp.sign(u) * scale
+    u2 = u * u + _SUPPORT_EPS**2
+    h = xp.sum(u2 ** (0.5 * q[..., None]), axis=-1) ** (1.0 / q)
+    # sign(u)|u|^(q-1) written as u (u^2+eps^2)^((q-2)/2): odd, continuous through u = 0, so
+    # round-off in a direction component cannot flip the point across a flat face.
+    u2p = u * u + point_eps**2
+    point = semi_axes * u * u2p ** (0.5 * (q[..., None] - 2.0)) / h[..., None] ** (q[..., None] - 1.0)
     return point, h
 
 
 def contact_forces(geom: ContactGeometry, xpos, xmat, cvel, subtree_com_root,
                    platform_pos, platform_vel, stiffness, damping,
-                   friction_velocity: float = FRICTION_VELOCITY, xp=np):
+                   friction_velocity: float = FRICTION_VELOCITY,
+                   damping_onset: float = DAMPING_ONSET, xp=np):
     """Penalty contact forces of all pairs.
 
     Args:
@@ -146,6 +165,8 @@ def contact_forces(geom: ContactGeometry, xpos, xmat, cvel, subtree_com_root,
       stiffness: (P,) contact stiffness k (N/m), `names.CONTACT_PAIRS` order.
       damping: (P,) contact damping c (N s/m).
       friction_velocity: regularisation velocity v_eps (m/s).
+      damping_onset: penetration (m) over which the damping term ramps from 0 to c; 0 gives
+        the bare law F = k delta + c d(delta)/dt.
       xp: array module.
 
     Returns:
@@ -158,17 +179,22 @@ def contact_forces(geom: ContactGeometry, xpos, xmat, cvel, subtree_com_root,
     rot = xmat[bid] @ xp.asarray(geom.geom_mat)               # (P,3,3) geom -> world
     centre = xpos[bid] + xp.einsum("pij,pj->pi", xmat[bid], xp.asarray(geom.geom_pos))
     d_local = xp.einsum("pji,pj->pi", rot, -n)                 # deepest point: along -normal
-    p_local, _ = superellipsoid_support(xp.asarray(geom.semi_axes), xp.asarray(geom.degree),
-                                        d_local, xp=xp)
+    p_local, h = superellipsoid_support(xp.asarray(geom.semi_axes), xp.asarray(geom.degree),
+                                        d_local, xp=xp, point_eps=POINT_EPS)
     point = centre + xp.einsum("pij,pj->pi", rot, p_local)
     surface = xp.asarray(geom.plane_point) + platform_pos[None, :]
-    delta = xp.sum(n * (surface - point), axis=-1)             # > 0: penetrating
+    # Depth from the exact support distance h, not from the (smoothed) point.
+    delta = xp.sum(n * (surface - centre), axis=-1) + h        # > 0: penetrating
 
     omega, v_lin = cvel[bid, :3], cvel[bid, 3:]
     v_point = v_lin + xp.cross(omega, point - subtree_com_root[bid])
     v_rel = v_point - platform_vel[None, :]
     v_n = xp.sum(v_rel * n, axis=-1)
-    f_n = xp.where(delta > 0, xp.maximum(stiffness * delta - damping * v_n, 0.0), 0.0)
+    # Damping phased in over the first `damping_onset` of penetration: the force is then
+    # continuous at touch-down (a bare c*v jumps by c*v when a barely touching segment, like
+    # the torso on the backrest, crosses delta = 0, and round-off decides the step it happens).
+    onset = xp.clip(delta / damping_onset, 0.0, 1.0) if damping_onset > 0 else 1.0
+    f_n = xp.where(delta > 0, xp.maximum(stiffness * delta - onset * damping * v_n, 0.0), 0.0)
     v_t = v_rel - v_n[:, None] * n
     slip = xp.sqrt(xp.sum(v_t * v_t, axis=-1) + friction_velocity**2)
     f_t = -(xp.asarray(geom.friction) * f_n / slip)[:, None] * v_t

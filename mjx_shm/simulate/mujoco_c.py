@@ -49,7 +49,8 @@ class CSimulator:
         mujoco.mj_step1(m, d)
         out = contact.contact_forces(self.geom, d.xpos, d.xmat.reshape(-1, 3, 3), d.cvel,
                                      d.subtree_com[self._root], px, pv, k, c,
-                                     self.config.friction_velocity)
+                                     self.config.friction_velocity,
+                                     self.config.damping_onset)
         d.xfrc_applied[:] = contact.to_xfrc(self.geom, out["force"], out["point"], d.xipos)
         mujoco.mj_step2(m, d)
         return out

@@ -38,6 +38,7 @@ class SimConfig:
         (c_i = M_ii / tau); the static equilibrium does not depend on damping.
       settle_chunk: steps between rest checks while settling.
       friction_velocity: Coulomb friction regularisation velocity (m/s).
+      damping_onset: penetration over which contact damping is phased in (m).
       max_excursion: a run whose pelvis leaves its settled position by more than this (m),
         or whose state turns non-finite, is flagged diverged.
       chunk_size: batch chunk (parameter sets per compiled call; padded).
@@ -50,6 +51,7 @@ class SimConfig:
     settle_tau: float = 0.02
     settle_chunk: int = 50
     friction_velocity: float = contact.FRICTION_VELOCITY
+    damping_onset: float = contact.DAMPING_ONSET
     max_excursion: float = 0.5
     chunk_size: int = 64
 
@@ -134,7 +136,7 @@ class Simulator:
         d = mjx.fwd_velocity(mx, d)
         out = contact.contact_forces(
             self.geom, d.xpos, d.xmat, d.cvel, d.subtree_com[self._root], px, pv, k, c,
-            self.config.friction_velocity, xp=jnp)
+            self.config.friction_velocity, self.config.damping_onset, xp=jnp)
         xfrc = contact.to_xfrc(self.geom, out["force"], out["point"], d.xipos, xp=jnp)
         d = d.replace(xfrc_applied=xfrc)
         d = mjx.fwd_actuation(mx, d)
