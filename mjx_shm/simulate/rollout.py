@@ -219,7 +219,8 @@ class Simulator:
         """Settles every parameter set. Returns (states, settle_time) with a batch axis."""
         states, times = [], []
         for _, block, keep in self._chunks(thetas):
-            d, t = self._settle_jit(jnp.asarray(block))
+            with _mjx_promotion():
+                d, t = self._settle_jit(jnp.asarray(block))
             states.append(jax.tree_util.tree_map(lambda x: x[:keep], d))
             times.append(np.asarray(t[:keep]))
         return (jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *states),
@@ -234,7 +235,9 @@ class Simulator:
         for start, block, keep in self._chunks(thetas):
             sub = jax.tree_util.tree_map(
                 lambda x: _pad_rows(x[start:start + keep], block.shape[0]), settled)
-            s, p, dv = self._excite_jit(jnp.asarray(block), sub, disp, vel, jnp.asarray(axis))
+            with _mjx_promotion():
+                s, p, dv = self._excite_jit(jnp.asarray(block), sub, disp, vel,
+                                            jnp.asarray(axis))
             segs.append(np.asarray(s[:keep]))
             div.append(np.asarray(dv[:keep]))
             plat = np.asarray(p[0])
@@ -255,3 +258,9 @@ def _pad_rows(x, rows):
     if pad == 0:
         return x
     return jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)])
+
+
+def _mjx_promotion():
+    """MJX's own code relies on implicit rank promotion; allow it while tracing MJX even when
+    the caller (e.g. our tests) makes it raise."""
+    return jax.numpy_rank_promotion("allow")

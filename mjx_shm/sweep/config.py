@@ -22,7 +22,7 @@ from mjx_shm.search.grid import Axis, GridError, PairGrid
 from mjx_shm.search.loop import SearchSettings
 
 CRITERIA = ("new", "original")            # Eqs 6.1-6.4 / Eqs 3.2-3.7
-BACKENDS = ("auto", "mjx", "c")           # c: the MuJoCo C reference backend
+BACKENDS = ("auto", "mjx", "mujoco")      # mujoco: the MuJoCo C backend (same contact code)
 _BAND_HZ = 8.0                            # criterion band (0, 8] Hz: sampling must resolve it
 
 # Stiffness -> its damping, for the same joint (Table 2-4) or contact (Table 2-5).

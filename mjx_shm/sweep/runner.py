@@ -76,8 +76,29 @@ def run_sweep(config: SweepConfig, evaluator: Evaluator | None = None,
                     "again to resume", out)
         raise
     store.finish(result)
+    write_gains(evaluator, result, out)
     last = result.passes[-1]
     log.info("done after pass %d (%s): total criterion %.6g; %d nodes evaluated, %d skipped "
              "(already stored or repeated) -> %s", last.pass_index, result.stop_reason,
              last.total, result.n_evaluated, result.n_skipped, out)
     return result
+
+
+def write_gains(evaluator: Evaluator, result: SearchResult, out: Path) -> Path | None:
+    """gains.parquet: gains and coherence of the model after each pass (node = pass index,
+    0 = start set) in all three motions, and the reference rows (labelled synthetic if so).
+
+    Evaluators without `gains_table` (test fakes) skip it."""
+    table = getattr(evaluator, "gains_table", None)
+    if table is None:
+        return None
+    import numpy as np
+
+    from mjx_shm.response import table as table_lib
+
+    thetas = np.stack([p.theta for p in result.passes])
+    df = table(thetas, [p.pass_index for p in result.passes])
+    synthetic = bool(getattr(getattr(evaluator, "reference", None), "synthetic", False))
+    path = Path(out) / "gains.parquet"
+    table_lib.write_gains(df, path, metadata={"synthetic": str(synthetic).lower()})
+    return path

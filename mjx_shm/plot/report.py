@@ -1,0 +1,281 @@
+"""The report of a sweep's results folder: PNG figures and a Markdown summary.
+
+`make_report(out_dir)` reads what the sweep wrote (`mjx_shm.sweep.store`: nodes.parquet,
+passes.parquet, sweep.json, sweep.yaml) and, when present, gains.parquet (tidy gains of
+the reference and of the best model after each pass) and writes
+
+  out_dir/plots/gains_<motion>.png              gains and coherence (thesis Figs 4.4-4.6)
+  out_dir/plots/surface_p<pass>_s<step>_<pair>.png   criterion over a grid (Appendix B)
+  out_dir/plots/criterion_history.png           criterion per motion against pass
+  out_dir/report.md                             summary linking them
+
+A synthetic reference (sweep.yaml `reference: synthetic`, gains source
+"reference_synthetic", or file metadata ``synthetic=true``) is called **SYNTHETIC**.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import re
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow.parquet as pq
+import yaml
+
+from mjx_shm.model import names
+from mjx_shm.plot import figures
+from mjx_shm.sweep.store import MANIFEST, NODES, PASSES, atomic_write
+
+log = logging.getLogger(__name__)
+
+GAINS = "gains.parquet"
+REFERENCE_FILES = ("reference_synthetic.parquet", "reference.parquet")
+PLOTS, REPORT = "plots", "report.md"
+_OUR_PNGS = ("gains_*.png", "surface_p*_s*_*.png", "criterion_history.png")
+
+
+def surface_name(pass_index: int, step: int, pair: str) -> str:
+    """File name of a criterion surface, e.g. ``surface_p1_s0_Sp_Ds.png``."""
+    return f"surface_p{pass_index}_s{step}_{re.sub(r'[^A-Za-z0-9_.-]', '_', pair)}.png"
+
+
+def _true(value) -> bool:
+    return str(value).strip().lower() in ("true", "1", "yes")
+
+
+def _parquet(path: Path) -> tuple[pd.DataFrame, dict[str, str]]:
+    table = pq.read_table(path)
+    meta = {k.decode(): v.decode() for k, v in (table.schema.metadata or {}).items()
+            if k != b"pandas"}
+    return table.to_pandas(), meta
+
+
+def load_gains(out: Path) -> tuple[pd.DataFrame | None, bool]:
+    """gains.parquet, with a reference file of the folder appended when it has no
+    reference rows; returns (table or None, whether any file says synthetic)."""
+    if not (out / GAINS).exists():
+        return None, False
+    df, meta = _parquet(out / GAINS)
+    synthetic = _true(meta.get("synthetic", "false"))
+    if "source" not in df:
+        df["source"] = "model"
+    if not df["source"].isin(figures.REFERENCE_SOURCES).any():
+        for name in REFERENCE_FILES:
+            if (out / name).exists():
+                ref, rmeta = _parquet(out / name)
+                syn = _true(rmeta.get("synthetic", "false")) or name.startswith("reference_syn")
+                synthetic |= syn
+                ref = ref.assign(source="reference_synthetic" if syn else "reference", node=np.nan)
+                df = pd.concat([df, ref], ignore_index=True)
+                break
+    synthetic |= bool((df["source"] == "reference_synthetic").any())
+    return df, synthetic
+
+
+def reference_info(out: Path, manifest: dict, gains_synthetic: bool = False
+                   ) -> tuple[bool | None, str]:
+    """Whether the reference is synthetic (None: unknown) and a one-line description."""
+    spec = manifest.get("reference")
+    if spec is None and (out / "sweep.yaml").exists():
+        try:
+            spec = (yaml.safe_load((out / "sweep.yaml").read_text()) or {}).get("reference")
+        except yaml.YAMLError:
+            spec = None
+    synthetic, text = None, "unknown (no reference settings or metadata in the folder)"
+    if isinstance(spec, dict) and spec.get("synthetic") not in (None, False):
+        s = spec["synthetic"] if isinstance(spec["synthetic"], dict) else {}
+        synthetic = True
+        text = (f"simulated from parameter set `{s.get('params', 'thesis_grid')}` "
+                f"with seed {s.get('seed', 0)}, noise {s.get('noise', 0.05)}")
+    elif isinstance(spec, dict) and spec.get("file"):
+        synthetic, text = False, f"file `{spec['file']}`"
+    elif isinstance(spec, str):
+        text = spec
+    for name in REFERENCE_FILES:
+        if (out / name).exists():
+            meta = pq.read_schema(out / name).metadata or {}
+            if _true(meta.get(b"synthetic", b"false").decode()):
+                synthetic = True
+                text += f"; table `{name}` (metadata synthetic=true)"
+            elif synthetic is None:
+                synthetic, text = False, f"table `{name}`"
+    if gains_synthetic:
+        synthetic = True
+    if synthetic:
+        return True, f"**SYNTHETIC**: {text}; a known answer, not measured data"
+    if synthetic is False:
+        return False, f"measured ({text})"
+    return None, text
+
+
+def boundary_warnings(nodes: pd.DataFrame) -> list[str]:
+    """Steps whose chosen values lie on or outside their grid's edges, or whose every
+    node diverged (the same notes `search.loop.search_pair` logs)."""
+    from mjx_shm.search.grid import Axis
+
+    out = []
+    grids = nodes[nodes["step"] >= 0]
+    for (p, s), rows in grids.groupby(["pass", "step"], sort=True):
+        where = f"pass {p} step {s} ({rows['motion'].iloc[0]} {rows['pair'].iloc[0]})"
+        if rows["diverged"].astype(bool).all():
+            out.append(f"{where}: every node diverged; incumbent kept")
+        chosen, grid = rows[rows["chosen"].astype(bool)], rows[rows["node"] >= 0]
+        if chosen.empty or grid.empty:
+            continue
+        notes = [Axis.from_values(n, np.unique(grid[n].to_numpy(float)))
+                 .boundary(float(chosen[n].iloc[0])) for n in rows["pair"].iloc[0].split("/")]
+        notes = [n for n in notes if n]
+        if notes:
+            out.append(f"{where}: chosen {'; '.join(notes)}")
+    return out
+
+
+def _fmt(v) -> str:
+    return "" if v is None or (isinstance(v, float) and np.isnan(v)) else f"{v:.6g}"
+
+
+def _table(header: list[str], rows: list[list[str]]) -> list[str]:
+    return (["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+            + ["| " + " | ".join(r) + " |" for r in rows])
+
+
+def _passes(out: Path, nodes: pd.DataFrame) -> pd.DataFrame:
+    """passes.parquet, or the same table rebuilt from the end-of-pass rows."""
+    if (out / PASSES).exists():
+        return pd.read_parquet(out / PASSES).sort_values("pass", ignore_index=True)
+    ends = nodes[nodes["pair"] == "pass_end"]
+    rows = []
+    for p, g in ends.groupby("pass"):
+        row = {"pass": p, **{f"criterion_{m}": c for m, c in zip(g["motion"], g["criterion"])}}
+        row["total"] = float(g["criterion"].sum())
+        row.update(g.iloc[-1][list(names.PARAM_NAMES)].to_dict())
+        rows.append(row)
+    df = pd.DataFrame(rows)
+    if len(df):
+        df["change"] = df["total"].diff()
+    return df
+
+
+def _save(fig, path: Path) -> None:
+    fig.savefig(path, dpi=110)
+
+
+def make_report(out_dir: str | Path, *, surfaces: str = "all", all_dofs: bool = False) -> Path:
+    """Write the plots and report.md of a sweep's results folder.
+
+    Args:
+      out_dir: the sweep's output folder (holds nodes.parquet).
+      surfaces: "all" grids, "last" (the last pass's) or "none".
+      all_dofs: gains figures with all six dofs instead of the required ones.
+
+    Returns:
+      Path of report.md.
+
+    Raises:
+      FileNotFoundError: `out_dir` has no nodes.parquet.
+      ValueError: unknown `surfaces`.
+    """
+    out = Path(out_dir)
+    if not (out / NODES).is_file():
+        raise FileNotFoundError(f"{out}: no {NODES} (not a sweep results folder; "
+                                f"run `mjx-shm sweep FILE.yaml` first)")
+    if surfaces not in ("all", "last", "none"):
+        raise ValueError(f"surfaces must be 'all', 'last' or 'none', got {surfaces!r}")
+    nodes = pd.read_parquet(out / NODES)
+    passes = _passes(out, nodes)
+    manifest = json.loads((out / MANIFEST).read_text()) if (out / MANIFEST).exists() else {}
+    gains, gains_syn = load_gains(out)
+    synthetic, ref_text = reference_info(out, manifest, gains_syn)
+    crit_name = str(nodes["criterion_name"].iloc[0]) if len(nodes) else ""
+    plots = out / PLOTS
+    plots.mkdir(parents=True, exist_ok=True)
+    for pattern in _OUR_PNGS:              # a previous report's figures (e.g. dropped passes)
+        for old in plots.glob(pattern):
+            old.unlink()
+
+    name = manifest.get("name") or out.name
+    md = [f"# Sweep report: {name}", ""]
+    if synthetic:
+        md += ["> **SYNTHETIC reference**: the gains fitted here were simulated by the model "
+               "itself, not measured.", ""]
+    last = int(passes["pass"].max()) if len(passes) else 0
+    grid_rows = nodes[nodes["step"] >= 0]
+    md += [f"- Results folder: `{out}`", f"- Reference: {ref_text}",
+           f"- Criterion: {crit_name or 'unknown'}",
+           f"- Status: {manifest.get('status', 'unknown')}; passes done: {last}; stop reason: "
+           f"{manifest.get('stop_reason') or 'n/a'}",
+           f"- Nodes: {len(nodes)} rows stored ({len(grid_rows)} grid rows, "
+           f"{len(nodes) - len(grid_rows)} end-of-pass checks); evaluated over all runs: "
+           f"{manifest.get('n_evaluated_total', 'unknown')}; last run: "
+           f"{manifest.get('run_evaluated', 'unknown')} evaluated, "
+           f"{manifest.get('run_skipped', 'unknown')} skipped (already stored or repeated)",
+           f"- Diverged: {int(nodes['diverged'].astype(bool).sum())} rows "
+           f"({int(grid_rows['diverged'].astype(bool).sum())} grid rows)", ""]
+
+    tuned = list(dict.fromkeys(n for pair in grid_rows["pair"].unique() for n in pair.split("/")))
+    if len(passes) and tuned:
+        from mjx_shm.model.params import PARAM_UNITS
+
+        first, final = passes.iloc[0], passes.iloc[-1]
+        md += ["## Tuned parameters", "", f"Start (pass 0) and final (pass {last}) values.", ""]
+        md += _table(["parameter", "unit", "start", "final", "changed"],
+                     [[n, PARAM_UNITS[n], _fmt(first[n]), _fmt(final[n]),
+                       "yes" if first[n] != final[n] else ""] for n in tuned]) + [""]
+
+    md += ["## Criterion per pass", ""]
+    if len(passes):
+        cols = [c for c in passes.columns if c.startswith("criterion_")]
+        md += _table(["pass", *[c.removeprefix("criterion_") for c in cols], "total", "change"],
+                     [[str(int(r["pass"])), *[_fmt(r[c]) for c in cols], _fmt(r["total"]),
+                       _fmt(r.get("change"))] for _, r in passes.iterrows()]) + [""]
+        _save(figures.criterion_history(passes, crit_name), plots / "criterion_history.png")
+        md += [f"![criterion history]({PLOTS}/criterion_history.png)", ""]
+    else:
+        md += ["_No finished pass yet._", ""]
+
+    warnings = list(manifest.get("boundary_warnings", [])) + boundary_warnings(nodes)
+    md += ["## Boundary warnings", ""]
+    md += ([f"- {w}" for w in dict.fromkeys(warnings)] + ["", "A chosen value on a grid's "
+           "edge means the optimum may lie outside the grid (thesis Sec 6.1): widen it."]
+           if warnings else ["None: every chosen value lies inside its grid."]) + [""]
+
+    md += ["## Gains and coherence", ""]
+    if gains is None:
+        md += [f"_{GAINS} not found in the folder: gains figures skipped._", ""]
+    else:
+        motions = [m for m in names.MOTIONS if m in set(gains["motion"])]
+        for m in motions:
+            try:
+                fig = figures.gains_figure(gains, m, all_dofs=all_dofs,
+                                           synthetic=True if synthetic else None)
+            except ValueError as err:
+                md += [f"_{m}: {err}_", ""]
+                continue
+            _save(fig, plots / f"gains_{m}.png")
+            md += [f"### {m}", "", f"![gains {m}]({PLOTS}/gains_{m}.png)", ""]
+        if not motions:
+            md += [f"_{GAINS} has no rows of a known motion._", ""]
+
+    md += ["## Criterion surfaces", ""]
+    steps = grid_rows[["pass", "step", "pair", "motion"]].drop_duplicates().sort_values(
+        ["pass", "step"])
+    if surfaces == "last":
+        steps = steps[steps["pass"] == steps["pass"].max()]
+    if surfaces == "none" or steps.empty:
+        md += ["_Skipped._" if surfaces == "none" else "_No grid evaluated yet._", ""]
+    else:
+        for p, group in steps.groupby("pass", sort=True):
+            md += [f"### Pass {p}", ""]
+            for _, r in group.iterrows():
+                fname = surface_name(int(p), int(r["step"]), r["pair"])
+                _save(figures.criterion_surface(nodes, int(p), int(r["step"])), plots / fname)
+                md += [f"- step {r['step']}: {r['pair']} in {r['motion']}", "",
+                       f"  ![surface pass {p} step {r['step']} {r['pair']}]({PLOTS}/{fname})", ""]
+
+    path = out / REPORT
+    atomic_write(path, lambda tmp: tmp.write_text("\n".join(md)))
+    log.info("report: %s", path)
+    return path

@@ -1,0 +1,273 @@
+"""The simulator-backed evaluator: parameter vectors -> responses -> gains -> criterion.
+
+Backends share the model, the contact function, the signal and the gains code:
+- "mjx": one jitted, vmapped MJX program per batch chunk (GPU, or vectorised CPU);
+- "mujoco": the MuJoCo C engine, one worker process per core (fastest on CPU-only machines,
+  see bench/RESULTS.md);
+- "auto": "mjx" when JAX sees a GPU, else "mujoco".
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import dataclasses
+import multiprocessing
+import hashlib
+import json
+import os
+from pathlib import Path
+
+import jax
+import numpy as np
+import pandas as pd
+
+from mjx_shm.criterion import criteria as criteria_lib
+from mjx_shm.criterion import reference as reference_lib
+from mjx_shm.model import builder, names, params as params_lib
+from mjx_shm.response import spectra, table as table_lib
+from mjx_shm.search.loop import EvalResult
+from mjx_shm.simulate import rollout, signal as signal_lib
+
+# Criterion band. The thesis's criteria use (0, 8] Hz but its sums start at 0.3 Hz (Eqs 6.2-6.4)
+# and measured references start there: (0.25, 8] keeps the 0.3 ... 8.0 Hz bins of a 0.1 Hz grid.
+BAND = (0.25, 8.0)
+_MOTION_SEED_OFFSET = {"fore_aft": 0, "lateral": 1, "vertical": 2}
+
+
+@dataclasses.dataclass(frozen=True)
+class SimSettings:
+    """What the evaluator simulates (the sweep YAML's `simulation` block)."""
+
+    timestep: float = 1e-3
+    duration: float = 40.0
+    sample_rate: float = 100.0
+    settle_time: float = 3.0
+    signal_seed: int = 0
+    backend: str = "auto"
+    chunk_size: int = 64
+
+    @classmethod
+    def from_spec(cls, spec, chunk_size: int = 64) -> "SimSettings":
+        return cls(**{f.name: getattr(spec, f.name) for f in dataclasses.fields(spec)},
+                   chunk_size=chunk_size)
+
+    def sim_config(self) -> rollout.SimConfig:
+        return rollout.SimConfig(timestep=self.timestep, sample_rate=self.sample_rate,
+                                 settle_time=self.settle_time, chunk_size=self.chunk_size)
+
+    def signal(self, motion: str) -> signal_lib.PlatformSignal:
+        """Each motion gets its own random vibration (seed + 0/1/2 for x/y/z)."""
+        axis = "xyz"[names.MOTION_AXIS[motion]]
+        return signal_lib.random_vibration(
+            duration=self.duration, dt=self.timestep,
+            seed=self.signal_seed + _MOTION_SEED_OFFSET[motion], axis=axis)
+
+    def welch(self) -> spectra.WelchConfig:
+        return spectra.WelchConfig.default(fs=self.sample_rate,
+                                           segment_s=min(spectra.DEFAULT_SEGMENT_S,
+                                                         self.duration / 2))
+
+
+def resolve_backend(name: str) -> str:
+    if name == "auto":
+        return "mjx" if jax.default_backend() == "gpu" else "mujoco"
+    if name not in ("mjx", "mujoco"):
+        raise ValueError(f"unknown backend {name!r}: use auto, mjx or mujoco")
+    return name
+
+
+# ---- MuJoCo C worker pool ------------------------------------------------------------------
+_WORKER = {}
+
+
+def _worker_init(config: rollout.SimConfig):
+    from mjx_shm.simulate import mujoco_c
+
+    _WORKER["sim"] = mujoco_c.CSimulator(config)
+
+
+def _worker_run(args):
+    theta, sig = args
+    r = _WORKER["sim"].simulate(theta, sig)
+    return r.segments[0], r.platform, bool(r.diverged[0]), float(r.settle_time[0]), r.time
+
+
+class Simulation:
+    """Runs batches of parameter vectors with the chosen backend; returns `Responses`."""
+
+    def __init__(self, settings: SimSettings, workers: int | None = None):
+        self.settings = settings
+        self.backend = resolve_backend(settings.backend)
+        self.config = settings.sim_config()
+        self._signals = {m: settings.signal(m) for m in names.MOTIONS}
+        self._mjx = None
+        self._pool = None
+        self._workers = workers or os.cpu_count() or 1
+
+    def signal(self, motion: str) -> signal_lib.PlatformSignal:
+        return self._signals[motion]
+
+    def run(self, motion: str, thetas: np.ndarray) -> rollout.Responses:
+        thetas = np.atleast_2d(np.asarray(thetas, dtype=float))
+        sig = self._signals[motion]
+        if self.backend == "mjx":
+            if self._mjx is None:
+                self._mjx = rollout.Simulator(self.config)
+            settled, t = self._mjx.settle(thetas)
+            return self._mjx.excite(thetas, settled, t, sig)
+        if self._pool is None:
+            # "spawn": forking a process that runs JAX threads can deadlock.
+            self._pool = cf.ProcessPoolExecutor(
+                self._workers, mp_context=multiprocessing.get_context("spawn"),
+                initializer=_worker_init, initargs=(self.config,))
+        out = list(self._pool.map(_worker_run, [(th, sig) for th in thetas]))
+        return rollout.Responses(
+            time=out[0][4], platform=out[0][1], segments=np.stack([o[0] for o in out]),
+            diverged=np.array([o[2] for o in out]), settle_time=np.array([o[3] for o in out]))
+
+    def close(self):
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
+
+
+def responses_to_gains(resp: rollout.Responses, welch: spectra.WelchConfig) -> spectra.GainsArrays:
+    """Gains of a batch; a diverged run's gains are NaN (its criterion becomes +inf)."""
+    g = spectra.gains_for_responses(np.asarray(resp.platform), np.asarray(resp.segments), welch)
+    bad = np.asarray(resp.diverged)[:, None, None, None]
+    nan = np.where(bad, np.nan, 1.0)
+    return spectra.GainsArrays(np.asarray(g.freqs), np.asarray(g.gain) * nan,
+                               np.asarray(g.phase_deg) * nan, np.asarray(g.coherence) * nan)
+
+
+class SimEvaluator:
+    """`search.loop.Evaluator` backed by the simulation (see module docstring)."""
+
+    def __init__(self, settings: SimSettings, reference: reference_lib.Reference,
+                 criterion: str = "new", g_ref: float | None = None, band=BAND):
+        self.settings = settings
+        self.sim = Simulation(settings)
+        self.welch = settings.welch()
+        self.freqs = self.welch.freqs()
+        self.reference = reference
+        self.criterion_name = criterion
+        self.band = tuple(band)
+        fn = criteria_lib.get_criterion(criterion)
+        kwargs = {"g_ref": g_ref} if (criterion == "original" and g_ref is not None) else {}
+        self._criterion = lambda gain, ref, motion: fn(gain, ref, self.freqs, motion,
+                                                       band=self.band, **kwargs)
+        self._ref = {}
+
+    def reference_gains(self, motion: str) -> np.ndarray:
+        if motion not in self._ref:
+            self._ref[motion] = np.asarray(reference_lib.reference_arrays(
+                self.reference, motion, self.freqs, band=self.band))
+        return self._ref[motion]
+
+    def gains(self, motion: str, thetas) -> tuple[spectra.GainsArrays, np.ndarray]:
+        resp = self.sim.run(motion, thetas)
+        return responses_to_gains(resp, self.welch), np.asarray(resp.diverged)
+
+    def evaluate(self, motion: str, thetas: np.ndarray) -> EvalResult:
+        ref = self.reference_gains(motion)
+        g, diverged = self.gains(motion, thetas)
+        crit = np.asarray(self._criterion(g.gain, ref, motion), dtype=float)
+        crit = np.where(diverged | ~np.isfinite(crit), np.inf, crit)
+        return EvalResult(criterion=crit, diverged=diverged | ~np.isfinite(crit))
+
+    def gains_table(self, thetas: np.ndarray, node_ids) -> pd.DataFrame:
+        """Tidy gains of `thetas` in all three motions plus the reference (for gains.parquet)."""
+        frames = []
+        for motion in names.MOTIONS:
+            g, _ = self.gains(motion, thetas)
+            frames.append(table_lib.gains_to_table(motion, g.freqs, g.gain, g.phase_deg,
+                                                   g.coherence, node_ids=list(node_ids)))
+        ref = self.reference.table.copy()
+        ref["source"] = "reference_synthetic" if self.reference.synthetic else "reference"
+        frames.append(ref)
+        return pd.concat(frames, ignore_index=True)
+
+    def fingerprint(self) -> str:
+        model_xml = builder.SCENE_XML.read_text() + builder.BODY_XML.read_text()
+        ref = self.reference.table.to_csv(index=False)
+        payload = json.dumps({
+            "settings": {k: v for k, v in dataclasses.asdict(self.settings).items()
+                         if k not in ("backend", "chunk_size")},
+            "sim": dataclasses.asdict(self.sim.config) | {"chunk_size": None},
+            "criterion": self.criterion_name, "band": self.band, "welch": str(self.welch),
+        }, sort_keys=True, default=str)
+        h = hashlib.sha256()
+        for part in (model_xml, ref, payload):
+            h.update(part.encode())
+        return h.hexdigest()[:16]
+
+
+# ---- synthetic references ---------------------------------------------------------------------
+def synthesize_table(theta: np.ndarray, settings: SimSettings, seed: int, noise: float,
+                     label: str) -> tuple[pd.DataFrame, dict]:
+    """Gains of the model at `theta` with multiplicative noise: a SYNTHETIC reference."""
+    sim = Simulation(settings)
+    welch = settings.welch()
+    rng = np.random.default_rng(seed)
+    frames = []
+    try:
+        for motion in names.MOTIONS:
+            resp = sim.run(motion, theta[None])
+            if resp.diverged[0]:
+                raise ValueError(f"synthetic reference: parameter set {label!r} diverged "
+                                 f"in {motion} motion")
+            g = responses_to_gains(resp, welch)
+            gain = np.asarray(g.gain) * np.clip(1.0 + noise * rng.standard_normal(g.gain.shape),
+                                                0.05, None)
+            df = table_lib.gains_to_table(motion, g.freqs, gain, g.phase_deg, g.coherence,
+                                          source="reference_synthetic")
+            # Bins outside the excitation band have no input power (H1 undefined): dropped.
+            df = df[np.isfinite(df["gain"].to_numpy())]
+            frames.append(df.drop(columns=[c for c in ("node",) if c in df.columns]))
+    finally:
+        sim.close()
+    meta = {"params": label, "seed": str(seed), "noise": str(noise),
+            "settings": json.dumps(dataclasses.asdict(settings)),
+            "note": "SYNTHETIC reference generated by mjx_shm from its own model; not measured data"}
+    return pd.concat(frames, ignore_index=True), meta
+
+
+def synthesize_reference(params_name: str, seed: int, noise: float, out: Path, sim_spec) -> Path:
+    """CLI `mjx-shm reference synth`: writes a synthetic reference file (parquet or CSV)."""
+    settings = SimSettings.from_spec(sim_spec)
+    theta = params_lib.get_set(params_name).to_array()
+    df, meta = synthesize_table(theta, settings, seed, noise, params_name)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    reference_lib.write_reference(df, out, synthetic=True, meta=meta)
+    return out
+
+
+def build_evaluator(config) -> SimEvaluator:
+    """The evaluator of a sweep definition (`sweep.config.SweepConfig`)."""
+    settings = SimSettings.from_spec(config.simulation, chunk_size=config.batch.chunk_size)
+    if config.reference.file is not None:
+        ref = reference_lib.load_reference(config.reference.file)
+    else:
+        s = config.reference.synthetic
+        cache = Path(config.output) / "reference_synthetic.parquet"
+        ref = _cached_synthetic(s, settings, cache)
+    return SimEvaluator(settings, ref, criterion=config.criterion.name,
+                        g_ref=config.criterion.g_ref)
+
+
+def _cached_synthetic(spec, settings: SimSettings, path: Path) -> reference_lib.Reference:
+    """A synthetic reference is simulated once per output folder and reused on resume."""
+    key = json.dumps({"spec": dataclasses.asdict(spec), "settings": {
+        k: v for k, v in dataclasses.asdict(settings).items() if k not in ("backend", "chunk_size")}},
+        sort_keys=True)
+    if path.is_file():
+        ref = reference_lib.load_reference(path)
+        if ref.meta.get("key") == key:
+            return ref
+    theta = params_lib.get_set(spec.params).to_array()
+    df, meta = synthesize_table(theta, settings, spec.seed, spec.noise, spec.params)
+    meta["key"] = key
+    path.parent.mkdir(parents=True, exist_ok=True)
+    reference_lib.write_reference(df, path, synthetic=True, meta=meta)
+    return reference_lib.load_reference(path)

@@ -1,0 +1,71 @@
+"""CLI: `mjx-shm simulate` writes the responses of one parameter set as a long time series."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "simulate", help="settle and shake one parameter set; write its time series",
+        description="Settle the model on the seat, shake the platform along one axis and write "
+                    "the head/trunk/pelvis responses (m, rad) and the platform displacement as a "
+                    "long-format parquet table (time, segment, dof, value).")
+    p.add_argument("--params", default="thesis_grid",
+                   help="bundled set name (see `mjx-shm params`) or a YAML file of values")
+    p.add_argument("--motion", required=True, choices=("fore_aft", "lateral", "vertical"))
+    p.add_argument("--duration", type=float, default=40.0, help="excitation length (s)")
+    p.add_argument("--timestep", type=float, default=1e-3)
+    p.add_argument("--sample-rate", type=float, default=100.0)
+    p.add_argument("--settle-time", type=float, default=3.0)
+    p.add_argument("--seed", type=int, default=0, help="signal seed (random vibration)")
+    p.add_argument("--signal-csv", type=Path, default=None,
+                   help="measured platform acceleration (columns time, acceleration) instead")
+    p.add_argument("--backend", default="auto", choices=("auto", "mjx", "mujoco"))
+    p.add_argument("--out", type=Path, required=True)
+    p.set_defaults(func=_run)
+
+
+def load_params(spec: str):
+    """A bundled set name, or a YAML file of `name: value` (missing names from thesis_grid)."""
+    from mjx_shm.model import params as params_lib
+
+    path = Path(spec)
+    if path.suffix in (".yaml", ".yml"):
+        if not path.is_file():
+            raise FileNotFoundError(f"parameter file {path} does not exist")
+        return params_lib.Params.from_yaml(path, base=params_lib.get_set("thesis_grid"))
+    return params_lib.get_set(spec)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from mjx_shm.model import names
+    from mjx_shm.search.evaluate import SimSettings, Simulation
+    from mjx_shm.simulate import signal as signal_lib, timeseries
+
+    theta = load_params(args.params).to_array()
+    settings = SimSettings(timestep=args.timestep, duration=args.duration,
+                           sample_rate=args.sample_rate, settle_time=args.settle_time,
+                           signal_seed=args.seed, backend=args.backend, chunk_size=1)
+    sim = Simulation(settings, workers=1)
+    axis = "xyz"[names.MOTION_AXIS[args.motion]]
+    if args.signal_csv is not None:
+        sim._signals[args.motion] = signal_lib.from_csv(args.signal_csv, dt=args.timestep,
+                                                        axis=axis)
+    try:
+        resp = sim.run(args.motion, theta[None])
+    finally:
+        sim.close()
+    if resp.diverged[0]:
+        print(f"warning: the simulation of {args.params!r} diverged; responses are zero")
+    df = timeseries.to_long_table(resp.time, resp.platform, axis, resp.segments)
+    # Model output: labelled synthetic, so gains made from it are never mistaken for data.
+    meta = {"motion": args.motion, "params": str(args.params), "synthetic": "true",
+            "diverged": str(bool(resp.diverged[0])).lower(), "backend": sim.backend,
+            "timestep": str(args.timestep), "settle_time_s": str(float(resp.settle_time[0]))}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    timeseries.write_timeseries(df, args.out, meta)
+    print(f"wrote {args.out} ({len(resp.time)} samples at {args.sample_rate:g} Hz, "
+          f"backend {sim.backend})")
+    return 0

@@ -1,0 +1,117 @@
+"""Seat-vibration simulation: equilibrium, MJX against MuJoCo C, physics sanity, time step.
+
+Most checks run on the MuJoCo C backend (same model, parameters, contact function and signal,
+fast on CPU); `test_mjx_matches_mujoco_c` ties the MJX rollout to it.
+"""
+
+import dataclasses
+
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from mjx_shm.model import builder, names, params
+from mjx_shm.response import spectra
+from mjx_shm.simulate import contact, mujoco_c, rollout, signal
+
+# MJX and MuJoCo C run the same float64 arithmetic in a different order; over 1 s of shaking
+# the responses agree to ~1e-10 m (measured 2026-12-12); 1e-7 m / 1e-6 rad leaves margin.
+_MJX_TOL_M = 1e-7
+_MJX_TOL_RAD = 1e-6
+
+GRID = params.get_set("thesis_grid").to_array()
+
+
+def _welch(fs, seconds=10.0):
+    return spectra.WelchConfig.default(fs=fs, segment_s=seconds)
+
+
+@pytest.fixture(scope="module")
+def csim():
+    return mujoco_c.CSimulator(rollout.SimConfig(settle_time=3.0))
+
+
+def test_settled_state_carries_body_weight_and_is_at_rest(csim):
+    m, d, t = csim.settle(GRID)
+    assert t < csim.config.settle_time              # came to rest before the cap
+    mujoco.mj_forward(m, d)
+    k, c = (np.asarray(x) for x in params.contact_coefficients(GRID))
+    out = contact.contact_forces(csim.geom, d.xpos, d.xmat.reshape(-1, 3, 3), d.cvel,
+                                 d.subtree_com[m.body_rootid], np.zeros(3), np.zeros(3), k, c)
+    weight = mujoco.mj_getTotalmass(m) * -m.opt.gravity[2]
+    assert out["force"][:, 2].sum() == pytest.approx(weight, rel=0.01)
+    # Pelvis, both thighs and both feet carry load; nothing pulls.
+    fn = dict(zip(csim.geom.names, out["normal_force"]))
+    for pair in ("C1", "C3", "C4", "C5_r", "C5_l"):
+        assert fn[pair] > 1.0
+    assert np.all(out["normal_force"] >= 0)
+    # Left/right symmetric.
+    assert fn["C3"] == pytest.approx(fn["C4"], rel=1e-6)
+
+
+def test_mjx_matches_mujoco_c():
+    cfg = rollout.SimConfig(settle_time=0.5, chunk_size=2, sample_rate=100.0)
+    sig = signal.random_vibration(duration=1.0, seed=3, axis="y", fade_in=0.2)
+    thetas = np.stack([GRID, params.get_set("thesis_initial").to_array()])
+    sim = rollout.Simulator(cfg)
+    settled, t = sim.settle(thetas)
+    got = sim.excite(thetas, settled, t, sig)
+    csim = mujoco_c.CSimulator(cfg)
+    for i, theta in enumerate(thetas):
+        ref = csim.simulate(theta, sig)
+        assert got.settle_time[i] == pytest.approx(ref.settle_time[0])
+        np.testing.assert_allclose(got.platform, ref.platform, atol=1e-15)
+        np.testing.assert_allclose(got.segments[i, :, :, :3], ref.segments[0, :, :, :3],
+                                   atol=_MJX_TOL_M)
+        np.testing.assert_allclose(got.segments[i, :, :, 3:], ref.segments[0, :, :, 3:],
+                                   atol=_MJX_TOL_RAD)
+        assert np.abs(ref.segments[0]).max() > 1e-4     # it did move
+    assert not got.diverged.any()
+
+
+@pytest.mark.parametrize("motion", names.MOTIONS)
+def test_pelvis_follows_platform_at_low_frequency(csim, motion):
+    axis = names.MOTION_AXIS[motion]
+    sig = signal.random_vibration(duration=40.0, seed=0, axis="xyz"[axis])
+    r = csim.simulate(GRID, sig)
+    g = spectra.gains_for_responses(r.platform, r.segments, _welch(csim.config.sample_rate))
+    freqs = np.asarray(g.freqs)
+    low = (freqs > 0.15) & (freqs < 0.35)                  # the 0.2 and 0.3 Hz bins
+    pelvis = names.RESPONSE_SEGMENTS.index("pelvis")
+    gain = np.asarray(g.gain)[0, pelvis, axis, low]
+    coh = np.asarray(g.coherence)[0, pelvis, axis, low]
+    np.testing.assert_allclose(gain, 1.0, atol=0.05)
+    assert np.all(coh > 0.95)
+
+
+def _stiffened(theta, factor):
+    out = theta.copy()
+    for i, n in enumerate(names.PARAM_NAMES):
+        if n.startswith("S"):
+            out[i] *= factor
+    return out
+
+
+def test_hundredfold_stiffness_moves_body_almost_rigidly():
+    # 100x stiffer joints and contacts need a shorter step (explicit springs; the waist pitch
+    # mode reaches ~9000 rad/s): 0.1 ms.
+    cfg = rollout.SimConfig(timestep=1e-4, settle_time=1.0)
+    base = params.FixedParams()
+    fixed = dataclasses.replace(base, **{
+        f.name: getattr(base, f.name) * 100
+        for f in dataclasses.fields(base) if f.name.endswith("_stiffness")})
+    # Knee and ankle stiffness live in the MJCF: rebuild the model with them.
+    sim = mujoco_c.CSimulator(cfg, model=builder.load_model(fixed=fixed), fixed=fixed)
+    sig = signal.random_vibration(duration=6.0, dt=1e-4, seed=1, axis="z", f_lo=0.5)
+    soft = mujoco_c.CSimulator(cfg).simulate(GRID, sig)
+    stiff = sim.simulate(_stiffened(GRID, 100.0), sig)
+    w = _welch(cfg.sample_rate, 3.0)
+    f = np.asarray(spectra.gains_for_responses(stiff.platform, stiff.segments, w).freqs)
+    band = (f >= 1.0) & (f <= 8.0)
+    g_stiff = np.asarray(spectra.gains_for_responses(stiff.platform, stiff.segments, w).gain)
+    g_soft = np.asarray(spectra.gains_for_responses(soft.platform, soft.segments, w).gain)
+    z = names.DOFS.index("z")
+    # Every segment's vertical gain is ~1 up to 8 Hz when stiff; the soft model resonates.
+    np.testing.assert_allclose(g_stiff[0, :, z, band], 1.0, atol=0.05)
+    assert np.max(np.abs(g_soft[0, :, z, band] - 1.0)) > 0.3
