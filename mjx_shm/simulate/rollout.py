@@ -42,6 +42,8 @@ class SimConfig:
       max_excursion: a run whose pelvis leaves its settled position by more than this (m),
         or whose state turns non-finite, is flagged diverged.
       chunk_size: batch chunk (parameter sets per compiled call; padded).
+      unroll: physics steps unrolled per loop iteration inside a sample (fewer, larger
+        kernels per step on a GPU; see bench/NOTES.md).
     """
 
     timestep: float = 1e-3
@@ -54,6 +56,7 @@ class SimConfig:
     damping_onset: float = contact.DAMPING_ONSET
     max_excursion: float = 0.5
     chunk_size: int = 64
+    unroll: int = 1
 
     def __post_init__(self):
         if self.timestep <= 0 or self.sample_rate <= 0:
@@ -156,17 +159,21 @@ class Simulator:
         d0 = mjx.make_data(mx)
         n_chunks = max(1, int(round(cfg.settle_time / (cfg.settle_chunk * cfg.timestep))))
 
-        def chunk(carry, _):
+        # One flat scan over steps (a loop nested in a scan ran ~10x slower on XLA:CPU, see
+        # bench/NOTES.md). Rest is checked every `settle_chunk` steps, as the C backend does;
+        # a settled body is frozen (qpos, qvel: the rest of Data is recomputed from them).
+        def step(carry, i):
             d, done, t = carry
-            d_new = jax.lax.fori_loop(
-                0, cfg.settle_chunk, lambda _, dd: self._step(mx_settle, dd, k, c, zero, zero), d)
-            d = jax.tree_util.tree_map(lambda new, old: jnp.where(done, old, new), d_new, d)
-            t = jnp.where(done, t, t + cfg.settle_chunk * cfg.timestep)
-            done = done | (jnp.max(jnp.abs(d.qvel)) < cfg.settle_tol)
+            d_new = self._step(mx_settle, d, k, c, zero, zero)
+            d = d_new.replace(qpos=jnp.where(done, d.qpos, d_new.qpos),
+                              qvel=jnp.where(done, d.qvel, d_new.qvel))
+            t = jnp.where(done, t, t + cfg.timestep)
+            check = (i % cfg.settle_chunk) == cfg.settle_chunk - 1
+            done = done | (check & (jnp.max(jnp.abs(d.qvel)) < cfg.settle_tol))
             return (d, done, t), None
 
-        (d, done, t), _ = jax.lax.scan(chunk, (d0, jnp.array(False), jnp.array(0.0)), None,
-                                       length=n_chunks)
+        (d, done, t), _ = jax.lax.scan(step, (d0, jnp.array(False), jnp.array(0.0)),
+                                       jnp.arange(n_chunks * cfg.settle_chunk))
         # Kinematics of the settled state: the reference for relative responses.
         d = mjx.fwd_position(mx, d.replace(qvel=jnp.zeros_like(d.qvel)))
         return d, t
@@ -175,33 +182,37 @@ class Simulator:
         cfg = self.config
         mx = self._model_for(theta)
         k, c = self._contact_coeffs(theta)
-        n_samples = disp.shape[0] // cfg.substeps
+        sub = cfg.substeps
+        n_samples = disp.shape[0] // sub
         bodies, pelvis = self._resp_bodies, self._pelvis
         pos0 = settled.xpos[bodies]
         rot0 = settled.xmat[bodies]
         pelvis0 = settled.xpos[pelvis]
 
-        def sample(carry, i):
-            d, diverged = carry
-
-            def body(j, dd):
-                s = i * cfg.substeps + j
-                return self._step(mx, dd, k, c, disp[s] * axis, vel[s] * axis)
-
-            d_new = jax.lax.fori_loop(0, cfg.substeps, body, d)
+        # Flat scan over physics steps; the response buffer (n_samples, 3, 6) lives in the
+        # carry and each step overwrites its sample's row in place, so the last step of a
+        # sample interval is what is kept (decimation without storing every step).
+        def step(carry, i):
+            d, diverged, buf = carry
+            d_new = self._step(mx, d, k, c, disp[i] * axis, vel[i] * axis)
+            end_of_sample = (i % sub) == sub - 1
             bad = (~jnp.all(jnp.isfinite(d_new.qpos)) | ~jnp.all(jnp.isfinite(d_new.qvel))
                    | (jnp.linalg.norm(d_new.xpos[pelvis] - pelvis0) > cfg.max_excursion))
-            diverged = diverged | bad
-            # A diverged run is frozen at its settled state: outputs stay finite, flag is set.
-            d = jax.tree_util.tree_map(lambda s_, n_: jnp.where(diverged, s_, n_), settled, d_new)
-            rel_rot = jnp.einsum("bji,bjk->bik", rot0, d.xmat[bodies])
-            seg = jnp.concatenate([d.xpos[bodies] - pos0, cardan_xyz(rel_rot)], axis=-1)
-            t_idx = i * cfg.substeps + cfg.substeps - 1
-            return (d, diverged), (seg, disp[t_idx])
+            diverged = diverged | (end_of_sample & bad)
+            # A diverged run restarts from its settled state each step: finite, flagged.
+            d = d_new.replace(qpos=jnp.where(diverged, settled.qpos, d_new.qpos),
+                              qvel=jnp.where(diverged, settled.qvel, d_new.qvel))
+            rel_rot = jnp.einsum("bji,bjk->bik", rot0, d_new.xmat[bodies])
+            seg = jnp.concatenate([d_new.xpos[bodies] - pos0, cardan_xyz(rel_rot)], axis=-1)
+            buf = jax.lax.dynamic_update_index_in_dim(buf, seg, i // sub, axis=0)
+            return (d, diverged, buf), None
 
-        (_, diverged), (segs, plat) = jax.lax.scan(
-            sample, (settled, jnp.array(False)), jnp.arange(n_samples))
+        buf0 = jnp.zeros((n_samples, len(bodies), 6))
+        (_, diverged, segs), _ = jax.lax.scan(
+            step, (settled, jnp.array(False), buf0), jnp.arange(n_samples * sub),
+            unroll=cfg.unroll)
         segs = jnp.where(diverged, jnp.zeros_like(segs), segs)
+        plat = disp[sub - 1:n_samples * sub:sub]
         return segs, plat, diverged
 
     # ---- batched API -----------------------------------------------------------------
