@@ -66,6 +66,26 @@ def bench_mjx(batch: int, duration: float, unroll: int, dtype: str):
                 peak_bytes=mem)
 
 
+def step_cost(batch: int):
+    """XLA's own count of floating-point operations and bytes for one batched physics step."""
+    from mujoco import mjx
+    sim = rollout.Simulator(rollout.SimConfig(chunk_size=batch))
+    th = jnp.asarray(_thetas(batch))
+    d0 = mjx.make_data(sim.mx)
+
+    def one(theta):
+        mx = sim._model_for(theta)
+        k, c = sim._contact_coeffs(theta)
+        return sim._step(mx, d0, k, c, jnp.zeros(3), jnp.zeros(3)).qpos
+
+    with rollout._mjx_promotion():
+        compiled = jax.jit(jax.vmap(one)).lower(th).compile()
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    return dict(kind="cost", batch=batch, flops_per_env_step=cost.get("flops", np.nan) / batch,
+                bytes_per_env_step=cost.get("bytes accessed", np.nan) / batch)
+
+
 def _c_worker(args):
     from mjx_shm.simulate import mujoco_c
     theta, duration = args
@@ -122,6 +142,13 @@ def main():
     info["mujoco"] = mujoco.__version__
     print(json.dumps(info), flush=True)
     rows = []
+    try:
+        row = step_cost(1024)
+        print(json.dumps(row), flush=True)
+        info["flops_per_env_step"] = row["flops_per_env_step"]
+        info["bytes_per_env_step"] = row["bytes_per_env_step"]
+    except Exception as err:  # noqa: BLE001 - cost analysis is best effort
+        print("cost analysis failed:", err)
     for unroll in [int(u) for u in args.unrolls.split(",")]:
         for batch in [int(b) for b in args.batches.split(",")]:
             row = bench_mjx(batch, args.duration, unroll, dtype)
@@ -138,7 +165,9 @@ def main():
             "peak_bytes", "wall_s"]
     (args.out / "bench.md").write_text(
         f"device: {info['device']} ({info['platform']}), jax {info['jax']}, mujoco "
-        f"{info['mujoco']}, {info['cpu_count']} CPU cores, {info['date']}\n\n"
+        f"{info['mujoco']}, {info['cpu_count']} CPU cores, {info['date']}\n"
+        f"XLA cost analysis per trajectory-step: {info.get('flops_per_env_step', float('nan')):.4g} "
+        f"flop, {info.get('bytes_per_env_step', float('nan')):.4g} bytes\n\n"
         + markdown_table(df[cols]) + "\n")
     print(df[cols].to_string(index=False))
 

@@ -53,5 +53,5 @@ pairs:
 # Sec 6.1: repeat all grids until the total criterion changes by less than 1 %.
 loop: {max_passes: 5, abs_tol: null, rel_tol: 0.01, refine: false}
 
-batch: {chunk_size: 128}
+batch: {chunk_size: 160}         # one chunk holds the largest grid (Snz/Dnz: 140 nodes + incumbent)
 output: results/thesis

@@ -42,6 +42,8 @@ class SimConfig:
       max_excursion: a run whose pelvis leaves its settled position by more than this (m),
         or whose state turns non-finite, is flagged diverged.
       chunk_size: batch chunk (parameter sets per compiled call; padded).
+      devices: local devices the batch axis is sharded over (None: all of them; the chunk
+        is rounded up to a multiple). One device: no sharding.
       unroll: physics steps unrolled per loop iteration inside a sample (fewer, larger
         kernels per step on a GPU; see bench/NOTES.md).
     """
@@ -57,6 +59,7 @@ class SimConfig:
     max_excursion: float = 0.5
     chunk_size: int = 64
     unroll: int = 1
+    devices: int | None = None
 
     def __post_init__(self):
         if self.timestep <= 0 or self.sample_rate <= 0:
@@ -100,6 +103,24 @@ def cardan_xyz(rot, xp=jnp):
     return xp.stack([roll, pitch, yaw], axis=-1)
 
 
+def enable_compilation_cache() -> str | None:
+    """Turns on JAX's persistent compilation cache (on by default: a sweep re-run or a new
+    grid of the same shape skips XLA compilation). MJX_SHM_JAX_CACHE=off disables it; any
+    other value is the cache folder (default ~/.cache/mjx_shm/jax)."""
+    import os
+
+    where = os.environ.get("MJX_SHM_JAX_CACHE", "")
+    if where.lower() == "off":
+        return None
+    if not where:
+        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+        where = os.path.join(base, "mjx_shm", "jax")
+    if jax.config.jax_compilation_cache_dir != where:
+        jax.config.update("jax_compilation_cache_dir", where)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    return where
+
+
 class Simulator:
     """Holds the compiled model and the jitted, vmapped settle/excite programs."""
 
@@ -107,6 +128,7 @@ class Simulator:
                  fixed: params_lib.FixedParams | None = None):
         from mjx_shm.model import builder
 
+        enable_compilation_cache()
         self.config = config
         self.fixed = fixed or params_lib.FixedParams()
         m = model if model is not None else builder.load_model()
@@ -127,6 +149,7 @@ class Simulator:
         full = np.zeros((m.nv, m.nv))
         mujoco.mj_fullM(m, d, full)
         self._settle_damping = np.diag(full) / config.settle_tau
+        self._sharding = _batch_sharding(config.devices)
         self._settle_jit = jax.jit(jax.vmap(self._settle_one))
         self._excite_jit = jax.jit(jax.vmap(self._excite_one, in_axes=(0, 0, None, None, None)))
 
@@ -216,9 +239,18 @@ class Simulator:
         return segs, plat, diverged
 
     # ---- batched API -----------------------------------------------------------------
+    def _put(self, x):
+        """Batch-major array onto the devices: sharded along the batch axis if several."""
+        if self._sharding is None:
+            return jnp.asarray(x)
+        return jax.device_put(x, self._sharding)
+
     def _chunks(self, thetas: np.ndarray):
         thetas = np.atleast_2d(np.asarray(thetas, dtype=float))
         n, size = thetas.shape[0], self.config.chunk_size
+        if self._sharding is not None:           # equal shards on every device
+            n_dev = self._sharding.mesh.size
+            size = -(-size // n_dev) * n_dev
         for start in range(0, n, size):
             block = thetas[start:start + size]
             pad = size - block.shape[0]
@@ -231,7 +263,7 @@ class Simulator:
         states, times = [], []
         for _, block, keep in self._chunks(thetas):
             with _mjx_promotion():
-                d, t = self._settle_jit(jnp.asarray(block))
+                d, t = self._settle_jit(self._put(block))
             states.append(jax.tree_util.tree_map(lambda x: x[:keep], d))
             times.append(np.asarray(t[:keep]))
         return (jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *states),
@@ -247,7 +279,8 @@ class Simulator:
             sub = jax.tree_util.tree_map(
                 lambda x: _pad_rows(x[start:start + keep], block.shape[0]), settled)
             with _mjx_promotion():
-                s, p, dv = self._excite_jit(jnp.asarray(block), sub, disp, vel,
+                sub = jax.tree_util.tree_map(self._put, sub)
+                s, p, dv = self._excite_jit(self._put(block), sub, disp, vel,
                                             jnp.asarray(axis))
             segs.append(np.asarray(s[:keep]))
             div.append(np.asarray(dv[:keep]))
@@ -262,6 +295,20 @@ class Simulator:
         """Settles once per parameter set, then runs each motion's signal from that state."""
         settled, t = self.settle(thetas)
         return {motion: self.excite(thetas, settled, t, sig) for motion, sig in signals.items()}
+
+
+def _batch_sharding(devices: int | None):
+    """NamedSharding of the batch axis over a 1-D mesh of local devices, or None for one."""
+    local = jax.local_devices()
+    n = len(local) if devices is None else int(devices)
+    if n < 1 or n > len(local):
+        raise ValueError(f"devices={devices}: this process has {len(local)} local devices")
+    if n == 1:
+        return None
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    mesh = Mesh(np.array(local[:n]), ("batch",))
+    return NamedSharding(mesh, PartitionSpec("batch"))
 
 
 def _pad_rows(x, rows):
