@@ -47,13 +47,14 @@ def run_one(args):
     axis = "xyz"[names.MOTION_AXIS[motion]]
     sig = signal.random_vibration(duration=DURATION, dt=dt, seed=SEEDS[motion], axis=axis)
     sim = mujoco_c.CSimulator(rollout.SimConfig(timestep=dt, sample_rate=FS, settle_time=SETTLE))
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     resp = sim.simulate(theta, sig)
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     g = spectra.gains_for_responses(np.asarray(resp.platform), np.asarray(resp.segments),
                                     spectra.WelchConfig.default(fs=FS))
-    return dict(motion=motion, dt=dt, wall=wall, steps=int(round((DURATION) / dt)),
-                settle=float(resp.settle_time[0]), diverged=bool(resp.diverged[0]),
+    settle = float(resp.settle_time[0])
+    return dict(motion=motion, dt=dt, wall=wall, cpu=cpu, settle=settle,
+                steps=int(round((DURATION + settle) / dt)), diverged=bool(resp.diverged[0]),
                 freqs=np.asarray(g.freqs), gain=np.asarray(g.gain)[0])
 
 
@@ -74,8 +75,8 @@ def compare(run, ref, motion):
                 n_bins=int(band.sum()))
 
 
-def worst_channel(run, ref, motion):
-    """(segment, dof, freq) of the largest peak-normalised difference."""
+def worst_channel(run, ref, motion, peak=True):
+    """(value, segment, dof, freq) of the largest peak-normalised (or pointwise) difference."""
     from mjx_shm.model import names
 
     f = ref["freqs"]
@@ -85,7 +86,7 @@ def worst_channel(run, ref, motion):
         for dof in names.REQUIRED_DOFS[motion]:
             k = names.DOFS.index(dof)
             r = ref["gain"][s, k, band]
-            e = np.abs(run["gain"][s, k, band] - r) / np.max(r)
+            e = np.abs(run["gain"][s, k, band] - r) / (np.max(r) if peak else r)
             i = int(np.argmax(e))
             if e[i] > best[0]:
                 best = (float(e[i]), seg, dof, float(f[band][i]))
@@ -124,32 +125,44 @@ def main(argv=None) -> str:
         "of the channel",
         f"- produced by `bench/timestep_study.py` (whole study {total:.0f} s wall)",
         "",
-        "| motion | dt (ms) | pointwise max | pointwise rms | peak-norm max | peak-norm rms "
-        "| worst channel (peak-norm) | wall per run (s) | settle (s) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| motion | dt (ms) | pointwise max (where) | pointwise rms | peak-norm max (where) "
+        "| peak-norm rms | wall per run (s) | CPU per run (s) | CPU ms per step | settled at (s) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
+    ratios = []
     for m in MOTIONS:
         ref = runs[(m, REF_DT)]
         for dt in TIMESTEPS:
             r = runs[(m, dt)]
-            wall = f"{r['wall']:.1f}"
-            settle = f"{r['settle']:.2f}"
+            cost = (f"{r['wall']:.1f} | {r['cpu']:.1f} | {1e3 * r['cpu'] / r['steps']:.3f} | "
+                    f"{r['settle']:.2f}")
             if r["diverged"]:
-                lines.append(f"| {m} | {dt * 1e3:g} | diverged | | | | | {wall} | {settle} |")
+                lines.append(f"| {m} | {dt * 1e3:g} | diverged | | | | {cost} |")
                 continue
             if dt == REF_DT:
-                lines.append(f"| {m} | {dt * 1e3:g} | (reference) | | | | | {wall} | {settle} |")
+                lines.append(f"| {m} | {dt * 1e3:g} | (reference) | | | | {cost} |")
                 continue
             c = compare(r, ref, m)
-            w = worst_channel(r, ref, m)
+            wp, wk = worst_channel(r, ref, m, peak=False), worst_channel(r, ref, m)
             lines.append(
-                f"| {m} | {dt * 1e3:g} | {c['point_max']:.2%} | {c['point_rms']:.2%} | "
-                f"{c['peak_max']:.2%} | {c['peak_rms']:.2%} | {w[1]} {w[2]} at {w[3]:.1f} Hz | "
-                f"{wall} | {settle} |")
+                f"| {m} | {dt * 1e3:g} | {c['point_max']:.2%} ({wp[1]} {wp[2]}, {wp[3]:.1f} Hz) "
+                f"| {c['point_rms']:.2%} | {c['peak_max']:.2%} ({wk[1]} {wk[2]}, {wk[3]:.1f} Hz) "
+                f"| {c['peak_rms']:.2%} | {cost} |")
+        if not (runs[(m, 1e-3)]["diverged"] or runs[(m, 5e-4)]["diverged"]
+                or ref["diverged"]):
+            e1, e05 = (compare(runs[(m, dt)], ref, m)["point_rms"] for dt in (1e-3, 5e-4))
+            ratios.append(f"{m} {e05 / e1:.2f}")
     lines += [
         "",
-        "Wall time per run is the `simulate` call (settling + 40 s excitation), one process per "
-        "run, two runs at a time on the 2 cores (other users' jobs may share them).",
+        "Convergence: rms pointwise difference at 0.5 ms over that at 1 ms: "
+        f"{', '.join(ratios)}. A first-order method (semi-implicit Euler) predicts "
+        f"(0.5 - {REF_DT * 1e3:g}) / (1 - {REF_DT * 1e3:g}) = "
+        f"{(0.5 - REF_DT * 1e3) / (1 - REF_DT * 1e3):.3f}.",
+        "",
+        "Costs are of the `simulate` call (settling + 40 s excitation) in one worker process, "
+        f"{args.workers} runs at a time on the 2 cores, which other users' jobs may share: wall "
+        "time is the noisier number, CPU time the steadier. CPU ms per step = CPU / ((settled-at "
+        "+ 40 s) / dt).",
         "",
     ]
     text = "\n".join(lines)

@@ -34,12 +34,22 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    _float64_on_cpu()
     try:
         return int(args.func(args) or 0)
     except (ValueError, FileNotFoundError, KeyError) as err:
         # User errors (bad YAML key, missing file, ...) end with one clear line, no traceback.
         print(f"mjx-shm {args.command}: error: {err}", file=sys.stderr)
         return 2
+
+
+def _float64_on_cpu() -> None:
+    """On CPU-only machines gains and criteria are computed in float64 (the MuJoCo C backend
+    simulates in float64 anyway); on a GPU the MJX rollout keeps JAX's float32 default."""
+    import jax
+
+    if jax.default_backend() == "cpu":
+        jax.config.update("jax_enable_x64", True)
 
 
 if __name__ == "__main__":
