@@ -9,35 +9,17 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from mjx_shm.model import names, params as params_lib
+from mjx_shm.model import params as params_lib
 from mjx_shm.simulate import contact
-from mjx_shm.simulate.rollout import Responses, SimConfig, cardan_xyz
+from mjx_shm.simulate.rollout import ModelSetup, Responses, SimConfig, cardan_xyz
 
 
-class CSimulator:
+class CSimulator(ModelSetup):
     """Single-trajectory MuJoCo C simulator sharing `rollout.Simulator`'s settings."""
 
     def __init__(self, config: SimConfig = SimConfig(), model: mujoco.MjModel | None = None,
                  fixed: params_lib.FixedParams | None = None):
-        from mjx_shm.model import builder
-
-        self.config = config
-        self.fixed = fixed or params_lib.FixedParams()
-        base = model if model is not None else builder.load_model()
-        base.opt.timestep = config.timestep
-        self.base = base
-        self.geom = contact.ContactGeometry.from_model(base)
-        self.param_map = params_lib.ParamMap.from_model(base)
-        self._root = np.asarray(base.body_rootid)
-        self._resp_bodies = np.array(
-            [mujoco.mj_name2id(base, mujoco.mjtObj.mjOBJ_BODY, names.RESPONSE_BODY[s])
-             for s in names.RESPONSE_SEGMENTS])
-        self._pelvis = mujoco.mj_name2id(base, mujoco.mjtObj.mjOBJ_BODY, "pelvis")
-        d = mujoco.MjData(base)
-        mujoco.mj_forward(base, d)
-        full = np.zeros((base.nv, base.nv))
-        mujoco.mj_fullM(base, d, full)
-        self._settle_damping = np.diag(full) / config.settle_tau
+        self.base = self._setup(config, model, fixed)
 
     def _model_for(self, theta) -> mujoco.MjModel:
         m = _copy_model(self.base)

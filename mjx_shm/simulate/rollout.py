@@ -121,20 +121,18 @@ def enable_compilation_cache() -> str | None:
     return where
 
 
-class Simulator:
-    """Holds the compiled model and the jitted, vmapped settle/excite programs."""
+class ModelSetup:
+    """What both backends derive from the compiled scene: contact geometry, parameter map,
+    response bodies and the settling damping."""
 
-    def __init__(self, config: SimConfig = SimConfig(), model: mujoco.MjModel | None = None,
-                 fixed: params_lib.FixedParams | None = None):
+    def _setup(self, config: SimConfig, model: mujoco.MjModel | None,
+               fixed: params_lib.FixedParams | None) -> mujoco.MjModel:
         from mjx_shm.model import builder
 
-        enable_compilation_cache()
         self.config = config
         self.fixed = fixed or params_lib.FixedParams()
         m = model if model is not None else builder.load_model()
         m.opt.timestep = config.timestep
-        self.mj_model = m
-        self.mx = mjx.put_model(m)
         self.geom = contact.ContactGeometry.from_model(m)
         self.param_map = params_lib.ParamMap.from_model(m)
         self._root = np.asarray(m.body_rootid)
@@ -149,6 +147,18 @@ class Simulator:
         full = np.zeros((m.nv, m.nv))
         mujoco.mj_fullM(m, d, full)
         self._settle_damping = np.diag(full) / config.settle_tau
+        return m
+
+
+class Simulator(ModelSetup):
+    """Holds the compiled model and the jitted, vmapped settle/excite programs."""
+
+    def __init__(self, config: SimConfig = SimConfig(), model: mujoco.MjModel | None = None,
+                 fixed: params_lib.FixedParams | None = None):
+        enable_compilation_cache()
+        m = self._setup(config, model, fixed)
+        self.mj_model = m
+        self.mx = mjx.put_model(m)
         self._sharding = _batch_sharding(config.devices)
         self._settle_jit = jax.jit(jax.vmap(self._settle_one))
         self._excite_jit = jax.jit(jax.vmap(self._excite_one, in_axes=(0, 0, None, None, None)))
