@@ -45,15 +45,17 @@ class SimSettings:
     signal_seed: int = 0
     backend: str = "auto"
     chunk_size: int = 64
+    devices: int | None = None
 
     @classmethod
-    def from_spec(cls, spec, chunk_size: int = 64) -> "SimSettings":
+    def from_spec(cls, spec, chunk_size: int = 64, devices: int | None = None) -> "SimSettings":
         return cls(**{f.name: getattr(spec, f.name) for f in dataclasses.fields(spec)},
-                   chunk_size=chunk_size)
+                   chunk_size=chunk_size, devices=devices)
 
     def sim_config(self) -> rollout.SimConfig:
         return rollout.SimConfig(timestep=self.timestep, sample_rate=self.sample_rate,
-                                 settle_time=self.settle_time, chunk_size=self.chunk_size)
+                                 settle_time=self.settle_time, chunk_size=self.chunk_size,
+                                 devices=self.devices)
 
     def signal(self, motion: str) -> signal_lib.PlatformSignal:
         """Each motion gets its own random vibration (seed + 0/1/2 for x/y/z)."""
@@ -192,8 +194,8 @@ class SimEvaluator:
         ref = self.reference.table.to_csv(index=False)
         payload = json.dumps({
             "settings": {k: v for k, v in dataclasses.asdict(self.settings).items()
-                         if k not in ("backend", "chunk_size")},
-            "sim": dataclasses.asdict(self.sim.config) | {"chunk_size": None},
+                         if k not in ("backend", "chunk_size", "devices")},
+            "sim": dataclasses.asdict(self.sim.config) | {"chunk_size": None, "devices": None},
             "criterion": self.criterion_name, "band": self.band, "welch": str(self.welch),
         }, sort_keys=True, default=str)
         h = hashlib.sha256()
@@ -245,7 +247,8 @@ def synthesize_reference(params_name: str, seed: int, noise: float, out: Path, s
 
 def build_evaluator(config) -> SimEvaluator:
     """The evaluator of a sweep definition (`sweep.config.SweepConfig`)."""
-    settings = SimSettings.from_spec(config.simulation, chunk_size=config.batch.chunk_size)
+    settings = SimSettings.from_spec(config.simulation, chunk_size=config.batch.chunk_size,
+                                     devices=config.batch.devices)
     if config.reference.file is not None:
         ref = reference_lib.load_reference(config.reference.file)
     else:
@@ -259,7 +262,8 @@ def build_evaluator(config) -> SimEvaluator:
 def _cached_synthetic(spec, settings: SimSettings, path: Path) -> reference_lib.Reference:
     """A synthetic reference is simulated once per output folder and reused on resume."""
     key = json.dumps({"spec": dataclasses.asdict(spec), "settings": {
-        k: v for k, v in dataclasses.asdict(settings).items() if k not in ("backend", "chunk_size")}},
+        k: v for k, v in dataclasses.asdict(settings).items()
+        if k not in ("backend", "chunk_size", "devices")}},
         sort_keys=True)
     if path.is_file():
         ref = reference_lib.load_reference(path)

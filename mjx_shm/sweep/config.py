@@ -102,6 +102,7 @@ class CriterionSpec:
 @dataclass(frozen=True)
 class BatchSpec:
     chunk_size: int = 128
+    devices: int | None = None       # local devices the batch is sharded over (None: all)
 
 
 @dataclass(frozen=True)
@@ -491,7 +492,8 @@ def parse_config(data: Any, source: str | Path = "<sweep>",
     if not isinstance(d["pairs"], list) or not d["pairs"]:
         raise ctx.error("pairs", "expected a non-empty list of pairs")
     pairs = tuple(_pair(ctx, p, f"pairs[{i}]") for i, p in enumerate(d["pairs"]))
-    batch = ctx.mapping(d.get("batch") or {}, "batch", ("chunk_size",))
+    batch = ctx.mapping(d.get("batch") or {}, "batch", ("chunk_size", "devices"))
+    devices = batch.get("devices")
     return SweepConfig(
         name=name,
         reference=_reference(ctx, d["reference"]),
@@ -501,7 +503,9 @@ def parse_config(data: Any, source: str | Path = "<sweep>",
         criterion=_criterion(ctx, d.get("criterion")),
         loop=_loop(ctx, d.get("loop")),
         batch=BatchSpec(ctx.number(batch.get("chunk_size", 128), "batch.chunk_size", low=1,
-                                   integer=True)),
+                                   integer=True),
+                        None if devices is None else ctx.number(devices, "batch.devices", low=1,
+                                                                integer=True)),
         output=Path(ctx.string(d.get("output", f"results/{name}"), "output")),
         source=Path(source) if base_dir is not None else None)
 
