@@ -1,0 +1,63 @@
+"""Every corner of every Table 3-5 / 4-1 grid (with the thesis's other values, thesis_grid) runs
+stably at the default 1 ms step; and `mjx-shm simulate` -> `mjx-shm gains` works end to end."""
+
+import concurrent.futures as cf
+import itertools
+import multiprocessing
+
+import numpy as np
+import pandas as pd
+
+from mjx_shm import cli
+from mjx_shm.model import names, params
+from mjx_shm.sweep.config import load_config
+
+
+def _run(args):
+    theta, motion = args
+    from mjx_shm.simulate import mujoco_c, rollout, signal
+
+    sim = mujoco_c.CSimulator(rollout.SimConfig(settle_time=0.5))
+    sig = signal.random_vibration(duration=2.0, seed=0, fade_in=0.3,
+                                  axis="xyz"[names.MOTION_AXIS[motion]])
+    r = sim.simulate(theta, sig)
+    return bool(r.diverged[0]), float(np.abs(r.segments).max())
+
+
+def test_grid_corners_are_stable():
+    cfg = load_config("sweeps/thesis.yaml")
+    base = params.get_set("thesis_grid").to_array()
+    jobs, labels = [], []
+    for g in cfg.pairs:
+        for s, d in itertools.product(g.stiffness.values[::len(g.stiffness.values) - 1],
+                                      g.damping.values[::len(g.damping.values) - 1]):
+            theta = base.copy()
+            theta[names.PARAM_INDEX[g.stiffness.name]] = s
+            theta[names.PARAM_INDEX[g.damping.name]] = d
+            jobs.append((theta, g.motion))
+            labels.append(f"{g.motion} {g.stiffness.name}={s} {g.damping.name}={d}")
+    assert len(jobs) == 64
+    with cf.ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
+        results = list(pool.map(_run, jobs))
+    bad = [(lab, r) for lab, r in zip(labels, results) if r[0] or not r[1] < 0.3]
+    assert not bad, bad
+    assert max(r[1] for r in results) > 1e-3          # they moved
+
+
+def test_simulate_then_gains_cli(tmp_path):
+    ts = tmp_path / "ts.parquet"
+    assert cli.main(["simulate", "--params", "thesis_grid", "--motion", "vertical",
+                     "--duration", "6", "--settle-time", "0.5", "--backend", "mujoco",
+                     "--out", str(ts)]) == 0
+    df = pd.read_parquet(ts)
+    assert set(df["segment"].astype(str)) == {"head", "trunk", "pelvis", "platform"}
+    assert set(df.loc[df["segment"] == "platform", "dof"].astype(str)) == {"z"}
+    out = tmp_path / "gains.parquet"
+    assert cli.main(["gains", str(ts), "--out", str(out), "--nperseg-seconds", "3"]) == 0
+    g = pd.read_parquet(out)
+    assert set(g["motion"]) == {"vertical"}
+    pelvis_z = g[(g["segment"] == "pelvis") & (g["dof"] == "z") & (g["freq_hz"] < 1.0)]
+    assert np.all(np.abs(pelvis_z["gain"] - 1.0) < 0.1)   # follows the seat at low frequency
+    # A missing parameter file is a clear error (exit 2), not a traceback.
+    assert cli.main(["simulate", "--params", str(tmp_path / "nope.yaml"), "--motion",
+                     "vertical", "--out", str(tmp_path / "x.parquet")]) == 2
