@@ -87,6 +87,7 @@ def step_cost(batch: int):
 
 
 def _c_worker(args):
+    jax.config.update("jax_platforms", "cpu")   # the C workers must not grab GPU memory
     from mjx_shm.simulate import mujoco_c
     theta, duration = args
     sim = mujoco_c.CSimulator(rollout.SimConfig(settle_time=0.5))

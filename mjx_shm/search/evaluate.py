@@ -83,6 +83,9 @@ _WORKER = {}
 
 
 def _worker_init(config: rollout.SimConfig):
+    # MuJoCo C workers use JAX only for small host-side helpers: keep them off the GPU (each
+    # would otherwise preallocate most of its memory).
+    jax.config.update("jax_platforms", "cpu")
     from mjx_shm.simulate import mujoco_c
 
     _WORKER["sim"] = mujoco_c.CSimulator(config)
