@@ -177,81 +177,90 @@ def timings(out: Path, duration: float, settle_time: float, free) -> list[dict]:
 # --- (a) roughness ----------------------------------------------------------------------------
 
 ROUGH_PARAMS = (("Sp", "vertical"), ("Swy", "fore_aft"), ("Swx", "lateral"))
-REL = np.concatenate([-np.logspace(-1, -4, 13), [0.0], np.logspace(-4, -1, 13)])
-
-
-def _c_gains(job):
-    """Worker: gains of one parameter vector in one motion (MuJoCo C backend)."""
-    theta, motion, settings, settle_tol = job
-    from mjx_shm.search.evaluate import responses_to_gains
-    from mjx_shm.simulate import mujoco_c
-
-    cfg = dataclasses.replace(settings.sim_config(), settle_tol=settle_tol)
-    r = mujoco_c.CSimulator(cfg).simulate(theta, settings.signal(motion))
-    return np.asarray(responses_to_gains(r, settings.welch()).gain)[0], bool(r.diverged[0])
+_STEPS = np.array([1e-4, 3e-4, 1e-3, 3e-3, 1e-2, 3e-2, 1e-1])
+REL = np.concatenate([-_STEPS[::-1], [0.0], _STEPS])
 
 
 def roughness(out: Path, duration: float, settle_time: float, with_tangent: bool = True):
-    import concurrent.futures as cf
-    import multiprocessing
+    """Criteria (original and new) of thesis_initial with one parameter scaled by 1 + rel.
 
+    Two settling variants, both MJX (unbatched jit), same signal and reference:
+      "frozen": the rollout's settle (a body is frozen once every |qvel| < 1e-3, as the grid
+        search runs it);
+      "fixed": the refinement's fixed-length settle.
+    Plus the MJX forward-mode derivative of the fixed variant at rel = 0 (the tangent).
+    """
     from mjx_shm.criterion import criteria, reference as reference_lib
     from mjx_shm.search.evaluate import BAND, synthesize_table
+    from mjx_shm.simulate import rollout
 
-    settings = SimSettings(duration=duration, settle_time=settle_time, backend="mujoco")
-    # Reference: the sweeps' synthetic one (thesis_grid gains + 5 % noise); base point: the
-    # thesis's gradient-search start (thesis_initial, Table 3-4).
-    df, meta = synthesize_table(params.get_set("thesis_grid").to_array(), settings, 0, 0.05,
-                                "thesis_grid")
+    settings = SimSettings(duration=duration, settle_time=settle_time, backend="mjx")
+    # Reference: the sweeps' synthetic one (thesis_grid gains + 5 % noise, MuJoCo C, frozen
+    # settle); base point: the thesis's gradient-search start (thesis_initial, Table 3-4).
+    df, _ = synthesize_table(params.get_set("thesis_grid").to_array(),
+                             dataclasses.replace(settings, backend="mujoco"), 0, 0.05,
+                             "thesis_grid")
     ref = reference_lib.Reference(table=reference_lib.validate_reference(df), synthetic=True)
     base = params.get_set("thesis_initial").to_array()
-    freqs = settings.welch().freqs()
-    jobs, keys = [], []
+    objs = {c: refine.Objective(settings, ref, criterion=c) for c in ("new", "original")}
+    fixed = objs["new"]                       # its compiled stages serve both criteria
+    freqs = fixed.freqs
+    frozen_sim = rollout.Simulator(settings.sim_config())
+    frozen_settle = jax.jit(frozen_sim._settle_one)
+    frozen_excite = jax.jit(frozen_sim._excite_one)
+    welch = settings.welch()
+
+    def gains(theta, motion, mode):
+        th = jnp.asarray(theta)
+        sig = tuple(jnp.asarray(x) for x in fixed._inputs[motion]["signal"])
+        if mode == "fixed":
+            g, div = fixed._jit("gains")(th, fixed._jit("settle")(th), sig)
+        else:
+            with jax.numpy_rank_promotion("allow"):
+                d, _ = frozen_settle(th)
+                segs, plat, div = frozen_excite(th, d, *sig)
+            from mjx_shm.response import spectra
+            g = spectra.gains_for_responses(plat, segs[None], welch).gain[0]
+        return np.asarray(g), bool(div)
+
+    rows = []
+    t0 = time.perf_counter()
     for name, motion in ROUGH_PARAMS:
-        for mode, tol in (("frozen", 1e-3), ("fixed", 0.0)):
+        refg = reference_lib.reference_arrays(ref, motion, freqs, band=BAND)
+        for mode in ("frozen", "fixed"):
             for r in REL:
                 th = base.copy()
                 th[names.PARAM_INDEX[name]] *= 1.0 + r
-                jobs.append((th, motion, settings, tol))
-                keys.append((name, motion, mode, float(r)))
-    t0 = time.perf_counter()
-    with cf.ProcessPoolExecutor(os.cpu_count(), mp_context=multiprocessing.get_context("spawn")) as ex:
-        results = list(ex.map(_c_gains, jobs))
+                g, div = gains(th, motion, mode)
+                row = {"param": name, "motion": motion, "settle": mode, "rel": float(r),
+                       "diverged": div}
+                for crit in ("original", "new"):
+                    row[crit] = float(criteria.get_criterion(crit)(g[None], refg, freqs, motion,
+                                                                  band=BAND)[0])
+                rows.append(row)
+            print(name, mode, "done", f"{time.perf_counter() - t0:.0f} s", flush=True)
     t_sims = time.perf_counter() - t0
-    rows = []
-    for (name, motion, mode, r), (g, div) in zip(keys, results):
-        refg = reference_lib.reference_arrays(ref, motion, freqs, band=BAND)
-        row = {"param": name, "motion": motion, "settle": mode, "rel": r, "diverged": div}
-        for crit in ("original", "new"):
-            row[crit] = float(criteria.get_criterion(crit)(g[None], refg, freqs, motion,
-                                                          band=BAND)[0])
-        rows.append(row)
     tangents = {}
     if with_tangent:
-        tangents = _tangents(settings, ref, base)
+        for name, motion in ROUGH_PARAMS:
+            i = names.PARAM_INDEX[name]
+            t = time.perf_counter()
+            th = jnp.asarray(base)
+            tan = jnp.zeros(32).at[i].set(base[i])             # d theta / d rel
+            settled, d_settled = fixed._jit("settle_jvp")(th, tan)
+            sig = tuple(jnp.asarray(x) for x in fixed._inputs[motion]["signal"])
+            (g, _), (dg, _) = fixed._jit("gains_jvp")(th, settled, sig, tan, d_settled)
+            for crit, obj in objs.items():
+                c, ct = obj._jit(f"criterion/{motion}")(g)
+                tangents[f"{crit}/{name}"] = {"value": float(c),
+                                              "slope": float(jnp.vdot(ct, dg)),
+                                              "wall_s": time.perf_counter() - t}
+                print("tangent", crit, name, tangents[f"{crit}/{name}"], flush=True)
     doc = {"machine": machine(), "duration_s": duration, "settle_s": settle_time,
-           "sim_wall_s": t_sims, "n_sims": len(jobs), "rows": rows, "tangents": tangents}
+           "sim_wall_s": t_sims, "n_sims": len(rows), "rows": rows, "tangents": tangents}
     (out / "roughness.json").write_text(json.dumps(doc, indent=1))
     plot_roughness(doc, out / "roughness.png")
     return doc
-
-
-def _tangents(settings, ref, base) -> dict:
-    """d criterion / d(relative change) at the base point from MJX forward mode (fixed settle),
-    per parameter in its motion, for both criteria."""
-    out = {}
-    for crit in ("original", "new"):
-        for name, motion in ROUGH_PARAMS:
-            obj = refine.Objective(dataclasses.replace(settings, backend="mjx"), ref,
-                                   motions=(motion,), criterion=crit)
-            i = names.PARAM_INDEX[name]
-            f = jax.jit(lambda s: obj.total(jnp.asarray(base).at[i].mul(1.0 + s)))
-            t = time.perf_counter()
-            v, dv = jax.jvp(f, (jnp.array(0.0),), (jnp.array(1.0),))
-            out[f"{crit}/{name}"] = {"value": float(v), "slope": float(dv),
-                                     "wall_s": time.perf_counter() - t}
-            print("tangent", crit, name, out[f"{crit}/{name}"], flush=True)
-    return out
 
 
 def plot_roughness(doc: dict, path: Path) -> None:
