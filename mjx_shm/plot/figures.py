@@ -122,7 +122,10 @@ def gains_figure(gains_df: pd.DataFrame, motion: str, passes: Sequence[int] | No
         for r, seg in enumerate(segs):
             ax_g, ax_c = axes[r, col], axes[r + 3, col]
             for data, _, style in curves:
-                d = data[(data["segment"] == seg) & (data["dof"] == dof)].sort_values("freq_hz")
+                # Only the plotted band: outside the excitation band H1 is meaningless and
+                # would otherwise set the y-limits.
+                d = data[(data["segment"] == seg) & (data["dof"] == dof)
+                         & data["freq_hz"].between(*freq_range)].sort_values("freq_hz")
                 if d.empty:
                     continue
                 ax_g.plot(d["freq_hz"], d["gain"], **style)
