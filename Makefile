@@ -22,8 +22,10 @@ sweep: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
+# MJX against MuJoCo C on this machine (bench/RESULTS.md); on a GPU use larger BATCHES.
+BATCHES ?= 1,8
 bench: $(STAMP)
-	$(BIN)/python bench/run_all.py
+	$(BIN)/python bench/gpu_bench.py --out bench/out/local --batches $(BATCHES) --unrolls 1 --c-batch 8
 
 clean:
 	rm -rf $(VENV) .pytest_cache

@@ -34,8 +34,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    _float64_on_cpu()
     try:
+        if hasattr(args, "before_jax"):       # e.g. jax.distributed.initialize
+            args.before_jax(args)
+        _float64_on_cpu()
         return int(args.func(args) or 0)
     except (ValueError, FileNotFoundError, KeyError) as err:
         # User errors (bad YAML key, missing file, ...) end with one clear line, no traceback.

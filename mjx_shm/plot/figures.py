@@ -305,3 +305,38 @@ def criterion_history(passes_df: pd.DataFrame, criterion_name: str = "") -> Figu
     ax.legend(fontsize=9)
     ax.set_title("criterion per seat motion after each pass")
     return fig
+
+
+def refine_history(history_df: pd.DataFrame, criterion_name: str = "") -> Figure:
+    """Gradient refinement: criterion and gradient norm against iteration, one line per start.
+
+    Args:
+      history_df: refine.parquet (`iteration, start, criterion, grad_norm, accepted, ...`).
+      criterion_name: shown in the y label.
+
+    Raises:
+      ValueError: an empty table.
+    """
+    if history_df is None or history_df.empty:
+        raise ValueError("refinement history is empty")
+    fig = _new_figure(figsize=(10, 4.2), layout="constrained")
+    ax_c, ax_g = fig.subplots(1, 2)
+    for start, rows in history_df.sort_values("iteration").groupby("start"):
+        ok = rows["accepted"].astype(bool).to_numpy()
+        crit = np.where(ok, rows["criterion"].to_numpy(float), np.nan)
+        line, = ax_c.plot(rows["iteration"], crit, marker="o", ms=3, label=f"start {start}")
+        ax_g.plot(rows["iteration"], rows["grad_norm"], marker="o", ms=3, color=line.get_color())
+        if (~ok).any():      # steps that diverged (undone)
+            ax_c.plot(rows["iteration"][~ok], np.full((~ok).sum(), np.nanmax(crit)), "x",
+                      color=line.get_color())
+    for ax, label in ((ax_c, f"criterion ({criterion_name})" if criterion_name else "criterion"),
+                      (ax_g, "|d criterion / d z| (bounded coordinates)")):
+        ax.set_yscale("log")
+        ax.set_xlabel("Adam iteration")
+        ax.set_ylabel(label)
+        ax.grid(True, which="both", alpha=0.3)
+    ax_c.set_title("gradient refinement: criterion (summed motions)")
+    ax_g.set_title("gradient norm")
+    if history_df["start"].nunique() > 1:
+        ax_c.legend(fontsize=8)
+    return fig

@@ -7,6 +7,7 @@ the reference and of the best model after each pass) and writes
   out_dir/plots/gains_<motion>.png              gains and coherence (thesis Figs 4.4-4.6)
   out_dir/plots/surface_p<pass>_s<step>_<pair>.png   criterion over a grid (Appendix B)
   out_dir/plots/criterion_history.png           criterion per motion against pass
+  out_dir/plots/refine_history.png              gradient refinement (refine.parquet, if any)
   out_dir/report.md                             summary linking them
 
 A synthetic reference (sweep.yaml `reference: synthetic`, gains source
@@ -34,7 +35,9 @@ log = logging.getLogger(__name__)
 GAINS = "gains.parquet"
 REFERENCE_FILES = ("reference_synthetic.parquet", "reference.parquet")
 PLOTS, REPORT = "plots", "report.md"
-_OUR_PNGS = ("gains_*.png", "surface_p*_s*_*.png", "criterion_history.png")
+_OUR_PNGS = ("gains_*.png", "surface_p*_s*_*.png", "criterion_history.png",
+             "refine_history.png")
+REFINE = "refine.parquet"      # mjx_shm.search.refine.HISTORY (not imported: needs JAX)
 
 
 def surface_name(pass_index: int, step: int, pair: str) -> str:
@@ -236,6 +239,9 @@ def make_report(out_dir: str | Path, *, surfaces: str = "all", all_dofs: bool = 
     else:
         md += ["_No finished pass yet._", ""]
 
+    if (out / REFINE).exists():
+        md += _refine_section(out, plots, crit_name)
+
     warnings = list(manifest.get("boundary_warnings", [])) + boundary_warnings(nodes)
     md += ["## Boundary warnings", ""]
     md += ([f"- {w}" for w in dict.fromkeys(warnings)] + ["", "A chosen value on a grid's "
@@ -279,3 +285,31 @@ def make_report(out_dir: str | Path, *, surfaces: str = "all", all_dofs: bool = 
     atomic_write(path, lambda tmp: tmp.write_text("\n".join(md)))
     log.info("report: %s", path)
     return path
+
+
+def _refine_section(out: Path, plots: Path, crit_name: str) -> list[str]:
+    """Report lines for refine.parquet: first and best rows, changed parameters, figure."""
+    hist = pd.read_parquet(out / REFINE)
+    md = ["## Gradient refinement", ""]
+    ok = hist[hist["accepted"].astype(bool)]
+    if ok.empty:
+        return md + ["_refine.parquet has no accepted iteration._", ""]
+    first, best = ok.iloc[0], ok.loc[ok["criterion"].idxmin()]
+    crit_cols = [c for c in hist.columns if c.startswith("criterion_")]
+    md += [f"Adam on bounded coordinates (docs/refine.md): {hist['start'].nunique()} start(s), "
+           f"{len(hist)} evaluations; criterion {_fmt(first['criterion'])} -> "
+           f"{_fmt(best['criterion'])} (start {int(best['start'])}, iteration "
+           f"{int(best['iteration'])}), with a fixed-length settle. Best set: "
+           "`params_refined.yaml`.", ""]
+    md += _table(["", *[c.removeprefix("criterion_") for c in crit_cols], "total"],
+                 [["first", *[_fmt(first[c]) for c in crit_cols], _fmt(first["criterion"])],
+                  ["best", *[_fmt(best[c]) for c in crit_cols], _fmt(best["criterion"])]])
+    changed = [n for n in names.PARAM_NAMES if n in hist and first[n] != best[n]]
+    if changed:
+        from mjx_shm.model.params import PARAM_UNITS
+
+        md += ["", *_table(["parameter", "unit", "first", "best"],
+                           [[n, PARAM_UNITS[n], _fmt(first[n]), _fmt(best[n])]
+                            for n in changed])]
+    _save(figures.refine_history(hist, crit_name), plots / "refine_history.png")
+    return md + ["", f"![refinement history]({PLOTS}/refine_history.png)", ""]

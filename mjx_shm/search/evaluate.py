@@ -26,7 +26,7 @@ from mjx_shm.criterion import reference as reference_lib
 from mjx_shm.model import builder, names, params as params_lib
 from mjx_shm.response import spectra, table as table_lib
 from mjx_shm.search.loop import EvalResult
-from mjx_shm.simulate import rollout, signal as signal_lib
+from mjx_shm.simulate import distributed, rollout, signal as signal_lib
 
 # Criterion band. The thesis's criteria use (0, 8] Hz but its sums start at 0.3 Hz (Eqs 6.2-6.4)
 # and measured references start there: (0.25, 8] keeps the 0.3 ... 8.0 Hz bins of a 0.1 Hz grid.
@@ -71,10 +71,15 @@ class SimSettings:
 
 
 def resolve_backend(name: str) -> str:
+    """auto: MJX on a GPU or under `jax.distributed` (only MJX spans processes), else C."""
+    multi = jax.process_count() > 1
     if name == "auto":
-        return "mjx" if jax.default_backend() == "gpu" else "mujoco"
+        return "mjx" if (multi or jax.default_backend() == "gpu") else "mujoco"
     if name not in ("mjx", "mujoco"):
         raise ValueError(f"unknown backend {name!r}: use auto, mjx or mujoco")
+    if multi and name == "mujoco":
+        raise ValueError("backend mujoco runs on one host; a multi-process (jax.distributed) "
+                         "sweep needs backend mjx or auto")
     return name
 
 
@@ -256,7 +261,8 @@ def build_evaluator(config) -> SimEvaluator:
         ref = reference_lib.load_reference(config.reference.file)
     else:
         s = config.reference.synthetic
-        cache = Path(config.output) / "reference_synthetic.parquet"
+        # Each process of a jax.distributed run caches it in its own folder.
+        cache = distributed.output_folder(Path(config.output)) / "reference_synthetic.parquet"
         ref = _cached_synthetic(s, settings, cache)
     return SimEvaluator(settings, ref, criterion=config.criterion.name,
                         g_ref=config.criterion.g_ref)

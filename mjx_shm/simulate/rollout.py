@@ -22,7 +22,7 @@ import numpy as np
 from mujoco import mjx
 
 from mjx_shm.model import names, params as params_lib
-from mjx_shm.simulate import contact
+from mjx_shm.simulate import contact, distributed
 
 
 @dataclasses.dataclass(frozen=True)
@@ -158,7 +158,9 @@ class Simulator(ModelSetup):
         enable_compilation_cache()
         m = self._setup(config, model, fixed)
         self.mj_model = m
-        self.mx = mjx.put_model(m)
+        # On this process's device: put_model's default, jax.devices()[0], belongs to process 0
+        # under jax.distributed, and a jit may not close over another process's arrays.
+        self.mx = mjx.put_model(m, device=jax.local_devices()[0])
         self._sharding = _batch_sharding(config.devices)
         self._settle_jit = jax.jit(jax.vmap(self._settle_one))
         self._excite_jit = jax.jit(jax.vmap(self._excite_one, in_axes=(0, 0, None, None, None)))
@@ -251,9 +253,7 @@ class Simulator(ModelSetup):
     # ---- batched API -----------------------------------------------------------------
     def _put(self, x):
         """Batch-major array onto the devices: sharded along the batch axis if several."""
-        if self._sharding is None:
-            return jnp.asarray(x)
-        return jax.device_put(x, self._sharding)
+        return distributed.put(x, self._sharding)
 
     def _chunks(self, thetas: np.ndarray):
         thetas = np.atleast_2d(np.asarray(thetas, dtype=float))
@@ -271,11 +271,12 @@ class Simulator(ModelSetup):
     def settle(self, thetas):
         """Settles every parameter set. Returns (states, settle_time) with a batch axis."""
         states, times = [], []
+        distributed.check_same_batch(thetas)
         for _, block, keep in self._chunks(thetas):
             with _mjx_promotion():
                 d, t = self._settle_jit(self._put(block))
             states.append(jax.tree_util.tree_map(lambda x: x[:keep], d))
-            times.append(np.asarray(t[:keep]))
+            times.append(distributed.to_host(t)[:keep])
         return (jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *states),
                 np.concatenate(times))
 
@@ -283,18 +284,18 @@ class Simulator(ModelSetup):
         """Shakes settled bodies with `signal` (a `simulate.signal.PlatformSignal`)."""
         axis = np.zeros(3)
         axis["xyz".index(signal.axis)] = 1.0
-        disp, vel = jnp.asarray(signal.displacement), jnp.asarray(signal.velocity)
+        disp, vel, axis = (distributed.replicate(x, self._sharding)
+                           for x in (signal.displacement, signal.velocity, axis))
         segs, plat, div = [], None, []
         for start, block, keep in self._chunks(thetas):
             sub = jax.tree_util.tree_map(
                 lambda x: _pad_rows(x[start:start + keep], block.shape[0]), settled)
             with _mjx_promotion():
                 sub = jax.tree_util.tree_map(self._put, sub)
-                s, p, dv = self._excite_jit(self._put(block), sub, disp, vel,
-                                            jnp.asarray(axis))
-            segs.append(np.asarray(s[:keep]))
-            div.append(np.asarray(dv[:keep]))
-            plat = np.asarray(p[0])
+                s, p, dv = self._excite_jit(self._put(block), sub, disp, vel, axis)
+            segs.append(distributed.to_host(s)[:keep])
+            div.append(distributed.to_host(dv)[:keep])
+            plat = distributed.to_host(p)[0]
         n_samples = plat.shape[0]
         step = self.config.substeps
         time = np.asarray(signal.time)[step - 1:n_samples * step:step]
@@ -308,16 +309,24 @@ class Simulator(ModelSetup):
 
 
 def _batch_sharding(devices: int | None):
-    """NamedSharding of the batch axis over a 1-D mesh of local devices, or None for one."""
-    local = jax.local_devices()
-    n = len(local) if devices is None else int(devices)
-    if n < 1 or n > len(local):
-        raise ValueError(f"devices={devices}: this process has {len(local)} local devices")
+    """NamedSharding of the batch axis over a 1-D mesh, or None for one device.
+
+    The mesh holds this process's devices, or every process's under `jax.distributed`
+    (`distributed.mesh_devices`); `devices` takes the first n of them.
+    """
+    avail = distributed.mesh_devices()
+    n = len(avail) if devices is None else int(devices)
+    if n < 1 or n > len(avail):
+        raise ValueError(f"devices={devices}: {len(avail)} devices are available "
+                         f"({jax.process_count()} process(es))")
+    if distributed.is_multiprocess() and n != len(avail):
+        raise ValueError(f"devices={devices}: a multi-process run uses every device "
+                         f"({len(avail)}); leave batch.devices unset")
     if n == 1:
         return None
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-    mesh = Mesh(np.array(local[:n]), ("batch",))
+    mesh = Mesh(np.array(avail[:n]), ("batch",))
     return NamedSharding(mesh, PartitionSpec("batch"))
 
 

@@ -19,7 +19,13 @@ def register(subparsers) -> None:
     p.add_argument("--max-passes", type=int, help="override loop.max_passes")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--no-report", action="store_true", help="skip the plot report")
-    p.set_defaults(func=_sweep)
+    d = p.add_argument_group("several hosts (jax.distributed; docs/multi_gpu.md)")
+    d.add_argument("--distributed", action="store_true",
+                   help="join a multi-process run; alone, JAX detects the cluster (SLURM, MPI)")
+    d.add_argument("--coordinator", metavar="HOST:PORT", help="process 0's address")
+    d.add_argument("--num-processes", type=int, metavar="N", help="processes in the run")
+    d.add_argument("--process-id", type=int, metavar="I", help="this process, 0..N-1")
+    p.set_defaults(func=_sweep, before_jax=_distributed)
 
     r = subparsers.add_parser("reference", help="reference gains tables")
     rsub = r.add_subparsers(dest="reference_command", required=True)
@@ -42,6 +48,14 @@ def _logging() -> None:
         logging.basicConfig(level=logging.INFO, format="%(message)s")
 
 
+def _distributed(args: argparse.Namespace) -> None:
+    """`jax.distributed.initialize` when asked; must run before any JAX backend starts."""
+    if args.distributed or args.coordinator or args.num_processes or args.process_id is not None:
+        from mjx_shm.simulate import distributed
+
+        distributed.initialize(args.coordinator, args.num_processes, args.process_id)
+
+
 def _sweep(args: argparse.Namespace) -> int:
     from tqdm.contrib.logging import logging_redirect_tqdm
 
@@ -50,9 +64,16 @@ def _sweep(args: argparse.Namespace) -> int:
 
     _logging()
     config = with_overrides(load_config(args.file), output=args.out, max_passes=args.max_passes)
+    primary = True
+    if args.distributed or args.coordinator:
+        import jax
+
+        primary = jax.process_index() == 0
+        if not primary:           # one voice: the others only warn
+            logging.getLogger().setLevel(logging.WARNING)
     with logging_redirect_tqdm():
-        run_sweep(config, restart=args.restart, progress=not args.no_progress)
-    if not args.no_report:
+        run_sweep(config, restart=args.restart, progress=primary and not args.no_progress)
+    if primary and not args.no_report:
         try:
             from mjx_shm.plot.report import make_report
 

@@ -17,7 +17,7 @@ from typing import Any, Mapping
 import numpy as np
 import yaml
 
-from mjx_shm.model import names
+from mjx_shm.model import names, params as params_lib
 from mjx_shm.search.grid import Axis, GridError, PairGrid
 from mjx_shm.search.loop import SearchSettings
 
@@ -105,6 +105,39 @@ class BatchSpec:
     devices: int | None = None       # local devices the batch is sharded over (None: all)
 
 
+REFINE_MODES = ("reverse", "forward")     # mjx_shm.search.refine.MODES
+
+
+@dataclass(frozen=True)
+class RefineSpec:
+    """Optional gradient refinement after the grid search (YAML `refine:`, docs/refine.md).
+
+    Not part of the definition hash: it runs after the search and never changes its nodes.
+    Defaults mirror `mjx_shm.search.refine` (not imported here: it needs JAX).
+
+    Attributes:
+      params: free parameters; () means every parameter of `pairs`.
+      motions: motions whose criteria are summed.
+      iterations, learning_rate, mode, starts, spread, seed: `refine.RefineSettings`
+        (iterations, learning_rate, mode, n_starts, start_spread, seed).
+    """
+
+    params: tuple[str, ...] = ()
+    motions: tuple[str, ...] = names.MOTIONS
+    iterations: int = 30
+    learning_rate: float = 0.05
+    mode: str = "reverse"
+    starts: int = 1
+    spread: float = 1.0
+    seed: int = 0
+
+    def free_params(self, pairs) -> tuple[str, ...]:
+        """`params`, or the parameters of `pairs` in order (each once)."""
+        if self.params:
+            return self.params
+        return tuple(dict.fromkeys(n for g in pairs for n in g.names))
+
+
 @dataclass(frozen=True)
 class SweepConfig:
     """A whole run. `pairs` are the grids in tuning order; `loop` the search settings."""
@@ -119,6 +152,7 @@ class SweepConfig:
     batch: BatchSpec = field(default_factory=BatchSpec)
     output: Path = Path("results")
     source: Path | None = None
+    refine: RefineSpec | None = None          # gradient refinement after the search
 
     @property
     def n_nodes(self) -> int:
@@ -469,8 +503,38 @@ def _loop(ctx: _Ctx, value) -> SearchSettings:
         refine_factor=factor)
 
 
+def _refine(ctx: _Ctx, value) -> RefineSpec | None:
+    if value is None or value is False:
+        return None
+    d = ctx.mapping({} if value is True else value, "refine",
+                    ("params", "motions", "iterations", "learning_rate", "mode", "starts",
+                     "spread", "seed"))
+    base = RefineSpec()
+    free = d.get("params", [])
+    if not isinstance(free, list):
+        raise ctx.error("refine.params", "expected a list of parameter names")
+    free = tuple(ctx.param(v, f"refine.params[{i}]") for i, v in enumerate(free))
+    if len(set(free)) != len(free):
+        raise ctx.error("refine.params", "a parameter is listed twice")
+    motions = d.get("motions", list(base.motions))
+    if not isinstance(motions, list) or not motions:
+        raise ctx.error("refine.motions", "expected a non-empty list of motions")
+    motions = tuple(ctx.string(v, f"refine.motions[{i}]", names.MOTIONS)
+                    for i, v in enumerate(motions))
+    return RefineSpec(
+        params=free, motions=motions,
+        iterations=ctx.number(d.get("iterations", base.iterations), "refine.iterations",
+                              integer=True),
+        learning_rate=ctx.number(d.get("learning_rate", base.learning_rate),
+                                 "refine.learning_rate", strict=True),
+        mode=ctx.string(d.get("mode", base.mode), "refine.mode", REFINE_MODES),
+        starts=ctx.number(d.get("starts", base.starts), "refine.starts", low=1, integer=True),
+        spread=ctx.number(d.get("spread", base.spread), "refine.spread"),
+        seed=ctx.number(d.get("seed", base.seed), "refine.seed", integer=True))
+
+
 TOP_KEYS = ("name", "reference", "start", "simulation", "criterion", "pairs", "loop", "batch",
-            "output")
+            "output", "refine")
 
 
 def parse_config(data: Any, source: str | Path = "<sweep>",
@@ -494,7 +558,7 @@ def parse_config(data: Any, source: str | Path = "<sweep>",
     pairs = tuple(_pair(ctx, p, f"pairs[{i}]") for i, p in enumerate(d["pairs"]))
     batch = ctx.mapping(d.get("batch") or {}, "batch", ("chunk_size", "devices"))
     devices = batch.get("devices")
-    return SweepConfig(
+    config = SweepConfig(
         name=name,
         reference=_reference(ctx, d["reference"]),
         pairs=pairs,
@@ -507,7 +571,15 @@ def parse_config(data: Any, source: str | Path = "<sweep>",
                         None if devices is None else ctx.number(devices, "batch.devices", low=1,
                                                                 integer=True)),
         output=Path(ctx.string(d.get("output", f"results/{name}"), "output")),
-        source=Path(source) if base_dir is not None else None)
+        source=Path(source) if base_dir is not None else None,
+        refine=_refine(ctx, d.get("refine")))
+    if config.refine is not None:     # refinement needs bounds (Table 3-5) for its transform
+        unbounded = [n for n in config.refine.free_params(config.pairs)
+                     if n not in params_lib.GRID_TABLE]
+        if unbounded:
+            raise ctx.error("refine.params", f"no Table 3-5 bounds for {unbounded}; list "
+                            "bounded parameters explicitly")
+    return config
 
 
 def load_config(path: str | Path) -> SweepConfig:

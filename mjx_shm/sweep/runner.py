@@ -8,6 +8,7 @@ run continues where it stopped and a finished one is replayed without evaluating
 from __future__ import annotations
 
 import logging
+import sys
 from pathlib import Path
 
 from mjx_shm.search.loop import Evaluator, SearchResult, search
@@ -48,6 +49,10 @@ def run_sweep(config: SweepConfig, evaluator: Evaluator | None = None,
       store.SweepMismatch: `out` holds results of another definition or evaluator.
     """
     out = Path(out) if out is not None else config.output
+    if "jax" in sys.modules:          # under jax.distributed, process i > 0 keeps a mirror
+        from mjx_shm.simulate import distributed
+
+        out = distributed.output_folder(out)
     start = config.start_theta()      # fails early on an unknown start set
     if evaluator is None:
         evaluator = build_default_evaluator(config)
@@ -77,6 +82,11 @@ def run_sweep(config: SweepConfig, evaluator: Evaluator | None = None,
         raise
     store.finish(result)
     write_gains(evaluator, result, out)
+    if config.refine is not None:     # optional gradient refinement (docs/refine.md)
+        from mjx_shm.search.refine import refine_after_search   # lazy: heavy (JAX)
+
+        refine_after_search(config, result.theta, out,
+                            reference=getattr(evaluator, "reference", None))
     last = result.passes[-1]
     log.info("done after pass %d (%s): total criterion %.6g; %d nodes evaluated, %d skipped "
              "(already stored or repeated) -> %s", last.pass_index, result.stop_reason,
