@@ -300,12 +300,20 @@ def plot_roughness(doc: dict, path: Path) -> None:
 
 # --- (c) comparison on a synthetic reference with known parameters --------------------------
 
-def compare(out: Path, duration: float, settle_time: float, iterations: int, lr: float):
-    """Grid search alone, grid then refinement, refinement alone (from thesis_initial)."""
+def compare(out: Path, duration: float, settle_time: float, iterations: int, lr: float,
+            base: str = "thesis_initial"):
+    """Grid search alone, grid then refinement, refinement alone (from thesis_initial).
+
+    The SYNTHETIC truth is the parameter set `base` with the six free parameters set to
+    TRUTH_C. base = thesis_initial: only the six free parameters are wrong at the start, so
+    the criterion's minimum (0) is reachable and the parameter error measures recovery.
+    base = thesis_grid: the 26 fixed parameters are wrong too (thesis_initial differs from
+    thesis_grid in 25 of them), a misfit the free parameters cannot remove.
+    """
     from mjx_shm.search import grid, loop
     from mjx_shm.search.evaluate import SimEvaluator
 
-    truth = params.get_set("thesis_grid").to_array()
+    truth = params.get_set(base).to_array()
     for n, v in TRUTH_C.items():
         truth[names.PARAM_INDEX[n]] = v
     free = tuple(TRUTH_C)
@@ -337,10 +345,10 @@ def compare(out: Path, duration: float, settle_time: float, iterations: int, lr:
                "rel_error": err, "simulations": n_sims, "wall_s": wall, **(extra or {})}
         rows.append(row)
         print(json.dumps(row), flush=True)
-        (out / "compare.json").write_text(json.dumps({"machine": machine(), "truth": TRUTH_C,
-                                                      "duration_s": duration,
-                                                      "settle_s": settle_time, "rows": rows},
-                                                     indent=1))
+        doc = {"machine": machine(), "truth_base": base, "truth": TRUTH_C,
+               "duration_s": duration, "settle_s": settle_time, "iterations": iterations,
+               "learning_rate": lr, "rows": rows}
+        (out / f"compare_{base}.json").write_text(json.dumps(doc, indent=1))
 
     record("start (thesis_initial)", start, 0, 0.0)
     t = time.perf_counter()
@@ -350,12 +358,12 @@ def compare(out: Path, duration: float, settle_time: float, iterations: int, lr:
     ev.sim.close()
     record("grid search", res.theta, res.n_evaluated, t_grid)
     vg = refine.make_value_and_grad(obj, bounds, jnp.asarray(res.theta), "reverse")
-    r1 = refine.refine(obj, res.theta, rs, out=out / "grid_then_refine", vg=vg)
+    r1 = refine.refine(obj, res.theta, rs, out=out / f"grid_then_refine_{base}", vg=vg)
     # simulations: one settle + one excitation per motion per evaluation (each with gradient)
     record("grid search + refinement", r1.theta, res.n_evaluated + r1.n_evaluations * 3,
            t_grid + r1.wall_s, {"refine_evaluations": r1.n_evaluations})
     vg0 = refine.make_value_and_grad(obj, bounds, jnp.asarray(start), "reverse")
-    r2 = refine.refine(obj, start, rs, out=out / "refine_only", vg=vg0)
+    r2 = refine.refine(obj, start, rs, out=out / f"refine_only_{base}", vg=vg0)
     record("refinement alone (from thesis_initial)", r2.theta, r2.n_evaluations * 3, r2.wall_s,
            {"refine_evaluations": r2.n_evaluations})
     return rows
@@ -372,6 +380,8 @@ def main(argv=None):
     p.add_argument("--iterations", type=int, default=15)
     p.add_argument("--lr", type=float, default=refine.LEARNING_RATE)
     p.add_argument("--no-tangent", action="store_true")
+    p.add_argument("--base", default="thesis_initial",
+                   help="compare: the set the SYNTHETIC truth is built on")
     a = p.parse_args(argv)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -387,7 +397,7 @@ def main(argv=None):
     elif a.what == "plot":
         plot_roughness(json.loads((out / "roughness.json").read_text()), out / "roughness.png")
     else:
-        compare(out, a.duration or 3.0, a.settle or 1.0, a.iterations, a.lr)
+        compare(out, a.duration or 3.0, a.settle or 1.0, a.iterations, a.lr, a.base)
 
 
 if __name__ == "__main__":

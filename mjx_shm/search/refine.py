@@ -204,20 +204,12 @@ def excite(sim: rollout.Simulator, theta, settled, disp, vel, axis,
     sub = cfg.substeps
     n_samples = disp.shape[0] // sub
     n = n_samples * sub
-    bodies, pelvis = sim._resp_bodies, sim._pelvis
-    pos0, rot0, pelvis0 = settled.xpos[bodies], settled.xmat[bodies], settled.xpos[pelvis]
 
     def step(carry, x):
         d, diverged = carry
         p, v, end_of_sample = x
-        d_new = sim._step(mx, d, k, c, p * axis, v * axis)
-        bad = (~jnp.all(jnp.isfinite(d_new.qpos)) | ~jnp.all(jnp.isfinite(d_new.qvel))
-               | (jnp.linalg.norm(d_new.xpos[pelvis] - pelvis0) > cfg.max_excursion))
-        diverged = diverged | (end_of_sample & bad)
-        d = d_new.replace(qpos=jnp.where(diverged, settled.qpos, d_new.qpos),
-                          qvel=jnp.where(diverged, settled.qvel, d_new.qvel))
-        rel_rot = jnp.einsum("bji,bjk->bik", rot0, d_new.xmat[bodies])
-        seg = jnp.concatenate([d_new.xpos[bodies] - pos0, rollout.cardan_xyz(rel_rot)], axis=-1)
+        d, diverged, seg = sim._shake_step(mx, k, c, settled, d, diverged, p * axis, v * axis,
+                                           end_of_sample)
         return (d, diverged), seg
 
     end = (np.arange(n) % sub) == sub - 1

@@ -213,36 +213,47 @@ class Simulator(ModelSetup):
         d = mjx.fwd_position(mx, d.replace(qvel=jnp.zeros_like(d.qvel)))
         return d, t
 
+    def _shake_step(self, mx, k, c, settled, d, diverged, px, pv, end_of_sample):
+        """One physics step of the excitation from `settled`'s reference pose.
+
+        Returns (next Data, diverged flag, (3, 6) response row: translations relative to the
+        settled positions and Cardan angles relative to the settled orientations). The flag is
+        raised at a sample's last step once the state is non-finite or the pelvis has moved
+        more than `max_excursion`; a diverged run restarts from its settled state each step,
+        so its output stays finite.
+        """
+        bodies, pelvis = self._resp_bodies, self._pelvis
+        d_new = self._step(mx, d, k, c, px, pv)
+        bad = (~jnp.all(jnp.isfinite(d_new.qpos)) | ~jnp.all(jnp.isfinite(d_new.qvel))
+               | (jnp.linalg.norm(d_new.xpos[pelvis] - settled.xpos[pelvis])
+                  > self.config.max_excursion))
+        diverged = diverged | (end_of_sample & bad)
+        d = d_new.replace(qpos=jnp.where(diverged, settled.qpos, d_new.qpos),
+                          qvel=jnp.where(diverged, settled.qvel, d_new.qvel))
+        rel_rot = jnp.einsum("bji,bjk->bik", settled.xmat[bodies], d_new.xmat[bodies])
+        seg = jnp.concatenate([d_new.xpos[bodies] - settled.xpos[bodies], cardan_xyz(rel_rot)],
+                              axis=-1)
+        return d, diverged, seg
+
     def _excite_one(self, theta, settled, disp, vel, axis):
         cfg = self.config
         mx = self._model_for(theta)
         k, c = self._contact_coeffs(theta)
         sub = cfg.substeps
         n_samples = disp.shape[0] // sub
-        bodies, pelvis = self._resp_bodies, self._pelvis
-        pos0 = settled.xpos[bodies]
-        rot0 = settled.xmat[bodies]
-        pelvis0 = settled.xpos[pelvis]
 
         # Flat scan over physics steps; the response buffer (n_samples, 3, 6) lives in the
         # carry and each step overwrites its sample's row in place, so the last step of a
         # sample interval is what is kept (decimation without storing every step).
         def step(carry, i):
             d, diverged, buf = carry
-            d_new = self._step(mx, d, k, c, disp[i] * axis, vel[i] * axis)
-            end_of_sample = (i % sub) == sub - 1
-            bad = (~jnp.all(jnp.isfinite(d_new.qpos)) | ~jnp.all(jnp.isfinite(d_new.qvel))
-                   | (jnp.linalg.norm(d_new.xpos[pelvis] - pelvis0) > cfg.max_excursion))
-            diverged = diverged | (end_of_sample & bad)
-            # A diverged run restarts from its settled state each step: finite, flagged.
-            d = d_new.replace(qpos=jnp.where(diverged, settled.qpos, d_new.qpos),
-                              qvel=jnp.where(diverged, settled.qvel, d_new.qvel))
-            rel_rot = jnp.einsum("bji,bjk->bik", rot0, d_new.xmat[bodies])
-            seg = jnp.concatenate([d_new.xpos[bodies] - pos0, cardan_xyz(rel_rot)], axis=-1)
+            d, diverged, seg = self._shake_step(mx, k, c, settled, d, diverged,
+                                                disp[i] * axis, vel[i] * axis,
+                                                (i % sub) == sub - 1)
             buf = jax.lax.dynamic_update_index_in_dim(buf, seg, i // sub, axis=0)
             return (d, diverged, buf), None
 
-        buf0 = jnp.zeros((n_samples, len(bodies), 6))
+        buf0 = jnp.zeros((n_samples, len(self._resp_bodies), 6))
         (_, diverged, segs), _ = jax.lax.scan(
             step, (settled, jnp.array(False), buf0), jnp.arange(n_samples * sub),
             unroll=cfg.unroll)

@@ -27,6 +27,17 @@ def register(subparsers) -> None:
     d.add_argument("--process-id", type=int, metavar="I", help="this process, 0..N-1")
     p.set_defaults(func=_sweep, before_jax=_distributed)
 
+    f = subparsers.add_parser(
+        "refine", help="gradient refinement alone, with a sweep YAML's settings",
+        description="Run only the `refine:` stage of FILE.yaml (defaults if it has none) from "
+                    "its `start` set or --start, without the grid search (docs/refine.md). "
+                    "Writes refine.parquet and params_refined.yaml.")
+    f.add_argument("file", help="sweep definition: reference, simulation, criterion, refine")
+    f.add_argument("--start", help="bundled parameter set name or a params YAML file "
+                                   "(default: the file's `start`)")
+    f.add_argument("--out", help="output folder (default: <the file's output>/refine)")
+    f.set_defaults(func=_refine)
+
     r = subparsers.add_parser("reference", help="reference gains tables")
     rsub = r.add_subparsers(dest="reference_command", required=True)
     s = rsub.add_parser("synth", help="synthesise a reference from a bundled parameter set",
@@ -80,6 +91,27 @@ def _sweep(args: argparse.Namespace) -> int:
             make_report(config.output)
         except ImportError as err:
             logging.getLogger(__name__).info("no report (%s)", err)
+    return 0
+
+
+def _refine(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from mjx_shm.model import params as params_lib
+    from mjx_shm.search.refine import refine_after_search
+    from mjx_shm.sweep.config import RefineSpec, load_config
+
+    _logging()
+    config = load_config(args.file)
+    if config.refine is None:
+        config = replace(config, refine=RefineSpec())
+    theta = config.start_theta()
+    if args.start:
+        start = Path(args.start)
+        theta = (params_lib.Params.from_yaml(start) if start.is_file()
+                 else params_lib.get_set(args.start)).to_array()
+    out = Path(args.out) if args.out else config.output / "refine"
+    refine_after_search(config, theta, out)
     return 0
 
 
