@@ -271,8 +271,10 @@ def plot_roughness(doc: dict, path: Path) -> None:
     import pandas as pd
 
     df = pd.DataFrame(doc["rows"])
-    fig, axes = plt.subplots(2, len(ROUGH_PARAMS), figsize=(4.2 * len(ROUGH_PARAMS), 7),
-                             squeeze=False)
+    tangents = doc.get("tangents", {})
+    rows = 3 if tangents else 2
+    fig, axes = plt.subplots(rows, len(ROUGH_PARAMS), figsize=(4.2 * len(ROUGH_PARAMS),
+                                                               3.5 * rows), squeeze=False)
     for j, (name, motion) in enumerate(ROUGH_PARAMS):
         for i, crit in enumerate(("original", "new")):
             ax = axes[i, j]
@@ -292,8 +294,25 @@ def plot_roughness(doc: dict, path: Path) -> None:
             ax.set_ylabel("criterion - criterion at thesis_initial")
             ax.grid(alpha=0.3)
             ax.legend(fontsize=7)
+        if tangents:         # difference quotient over the exact slope: 1 where smooth
+            ax = axes[2, j]
+            d = df[(df.param == name) & (df.settle == "fixed")].sort_values("rel")
+            for crit, style in (("original", "o-"), ("new", "s--")):
+                slope = tangents[f"{crit}/{name}"]["slope"]
+                c0 = float(d.loc[d.rel == 0, crit].iloc[0])
+                for sign, fill in ((1, "full"), (-1, "none")):
+                    e = d[np.sign(d.rel) == sign]
+                    ax.plot(np.abs(e.rel), (e[crit] - c0) / e.rel / slope, style, ms=4, lw=1,
+                            fillstyle=fill, label=f"{crit}, {'+' if sign > 0 else '-'} change")
+            ax.axhline(1.0, color="k", lw=0.8, ls=":")
+            ax.set_xscale("log")
+            ax.set_xlabel("|relative change|")
+            ax.set_ylabel("difference quotient / MJX derivative")
+            ax.set_title(f"{name}: finite differences against the exact derivative", fontsize=9)
+            ax.grid(alpha=0.3, which="both")
+            ax.legend(fontsize=7)
     fig.suptitle(f"Criterion against small parameter changes (cf. thesis Fig 3.1); "
-                 f"{doc['duration_s']:g} s records, synthetic reference", fontsize=10)
+                 f"{doc['duration_s']:g} s records, SYNTHETIC reference", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
 
