@@ -327,7 +327,7 @@ def compare(out: Path, duration: float, settle_time: float, iterations: int, lr:
     TRUTH_C. base = thesis_initial: only the six free parameters are wrong at the start, so
     the criterion's minimum (0) is reachable and the parameter error measures recovery.
     base = thesis_grid: the 26 fixed parameters are wrong too (thesis_initial differs from
-    thesis_grid in 25 of them), a misfit the free parameters cannot remove.
+    thesis_grid in 19 of the 26), a misfit the free parameters cannot remove.
     """
     from mjx_shm.search import grid, loop
     from mjx_shm.search.evaluate import SimEvaluator
