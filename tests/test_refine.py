@@ -168,3 +168,22 @@ def test_sweep_with_refine_section_end_to_end(tmp_path):
     assert best["Sp"] == pytest.approx(h.loc[i, "Sp"]) and best["Ds"] == pytest.approx(h.loc[i, "Ds"])
     report = make_report(out).read_text()
     assert "## Gradient refinement" in report and (out / "plots" / "refine_history.png").is_file()
+
+
+def test_refine_cli_rejects_bad_input(tmp_path, capsys):
+    """`mjx-shm refine`: a missing file or an unknown start set is one clear error line."""
+    import yaml
+
+    from mjx_shm.cli import main
+
+    assert main(["refine", str(tmp_path / "missing.yaml")]) == 2
+    assert "missing.yaml" in capsys.readouterr().err
+    path = tmp_path / "s.yaml"
+    path.write_text(yaml.safe_dump({
+        "name": "r", "reference": {"synthetic": {}},
+        "pairs": [{"motion": "vertical", "params": ["Sp", "Ds"],
+                   "grid": {"Sp": {"values": [80000]}, "Ds": {"values": [750]}}}],
+        "refine": {"iterations": 1}}))
+    assert main(["refine", str(path), "--start", "no_such_set"]) == 2
+    err = capsys.readouterr().err
+    assert "mjx-shm refine: error" in err and "no_such_set" in err
