@@ -128,18 +128,23 @@ def test_sweep_config_refine_section():
             parse_config(base | {"refine": bad})
 
 
-def test_sweep_with_refine_section_end_to_end(tmp_path):
+def test_sweep_with_refine_section_end_to_end(objective, tmp_path):
     """`refine:` in a sweep YAML: grid search (MuJoCo C), then Adam (MJX) from its result;
     refine.parquet, params_refined.yaml and the report's refinement section appear.
-    Simulation settings equal SETTINGS, so the compiled stages come from JAX's cache."""
+    The sweep fits the module objective's reference (written to a file) with the same
+    simulation settings, so the runner can reuse the objective's compiled stages (tracing
+    them again costs ~2 minutes here)."""
     import yaml
 
+    from mjx_shm.criterion import reference as reference_lib
     from mjx_shm.plot.report import make_report
     from mjx_shm.sweep.config import load_config
     from mjx_shm.sweep.runner import run_sweep
 
+    ref = refine.synthetic_reference(SETTINGS, TRUTH, motions=("vertical",))   # SYNTHETIC
+    reference_lib.write_reference(ref.table, tmp_path / "ref.parquet", synthetic=True)
     definition = {
-        "name": "refine_e2e", "reference": {"synthetic": {"params": "thesis_grid", "noise": 0.0}},
+        "name": "refine_e2e", "reference": {"file": "ref.parquet"},
         "start": "thesis_initial",
         "simulation": {"duration": SETTINGS.duration, "settle_time": SETTINGS.settle_time,
                        "backend": "mujoco"},
@@ -152,7 +157,7 @@ def test_sweep_with_refine_section_end_to_end(tmp_path):
     path = tmp_path / "s.yaml"
     path.write_text(yaml.safe_dump(definition, sort_keys=False))
     config = load_config(path)
-    result = run_sweep(config, progress=False)
+    result = run_sweep(config, progress=False, refine_objective=objective)
     out = tmp_path / "out"
     h = pd.read_parquet(out / refine.HISTORY)
     assert len(h) == 3 and h["accepted"].all()

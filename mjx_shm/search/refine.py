@@ -653,7 +653,8 @@ REFINED_PARAMS = "params_refined.yaml"
 
 
 def refine_after_search(config, theta0, out: str | Path,
-                        reference: reference_lib.Reference | None = None) -> RefineResult:
+                        reference: reference_lib.Reference | None = None,
+                        objective: Objective | None = None) -> RefineResult:
     """The sweep runner's hook: refine the grid search's result (`config.refine` set).
 
     Writes refine.parquet (history) and params_refined.yaml (best vector) in `out`.
@@ -663,13 +664,15 @@ def refine_after_search(config, theta0, out: str | Path,
       theta0: (32,) the grid search's final vector.
       out: the sweep's output folder.
       reference: the evaluator's reference (None: loaded from `config.reference`).
+      objective: an `Objective` to reuse (its compiled stages; tests), built here if None.
+        It must have been built for `config`'s reference, settings, criterion and motions.
     """
     from mjx_shm.search.evaluate import _cached_synthetic
     from mjx_shm.sweep.store import atomic_write, params_yaml
 
     spec, out = config.refine, Path(out)
     settings = SimSettings.from_spec(config.simulation)
-    if reference is None:
+    if reference is None and objective is None:
         reference = (reference_lib.load_reference(config.reference.file)
                      if config.reference.file is not None else
                      _cached_synthetic(config.reference.synthetic, settings,
@@ -678,8 +681,13 @@ def refine_after_search(config, theta0, out: str | Path,
                         iterations=spec.iterations, learning_rate=spec.learning_rate,
                         mode=spec.mode, n_starts=spec.starts, start_spread=spec.spread,
                         seed=spec.seed)
-    objective = Objective(settings, reference, motions=rs.motions,
-                          criterion=config.criterion.name, g_ref=config.criterion.g_ref)
+    if objective is None:
+        objective = Objective(settings, reference, motions=rs.motions,
+                              criterion=config.criterion.name, g_ref=config.criterion.g_ref)
+    elif (objective.motions, objective.criterion_name) != (rs.motions, config.criterion.name):
+        raise ValueError(f"refine: the given objective is for motions {objective.motions} and "
+                         f"criterion {objective.criterion_name!r}, the sweep asks for "
+                         f"{rs.motions} and {config.criterion.name!r}")
     log.info("refine: Adam on %s (%s mode), %d iterations x %d start(s), motions %s",
              ", ".join(rs.params), rs.mode, rs.iterations, rs.n_starts, ", ".join(rs.motions))
     result = refine(objective, theta0, rs, out=out)

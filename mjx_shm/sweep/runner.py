@@ -32,7 +32,7 @@ def build_default_evaluator(config: SweepConfig) -> Evaluator:
 
 def run_sweep(config: SweepConfig, evaluator: Evaluator | None = None,
               out: str | Path | None = None, restart: bool = False, *,
-              progress: bool = True) -> SearchResult:
+              progress: bool = True, refine_objective=None) -> SearchResult:
     """Run (or resume) the sweep `config`.
 
     Args:
@@ -41,6 +41,7 @@ def run_sweep(config: SweepConfig, evaluator: Evaluator | None = None,
       out: output folder (default `config.output`).
       restart: move existing results in `out` aside and start afresh.
       progress: tqdm bars.
+      refine_objective: a `refine.Objective` for the `refine:` step to reuse (tests).
 
     Returns:
       The `SearchResult`; the same tables are in `out` (see `store`).
@@ -86,7 +87,8 @@ def run_sweep(config: SweepConfig, evaluator: Evaluator | None = None,
         from mjx_shm.search.refine import refine_after_search   # lazy: heavy (JAX)
 
         refine_after_search(config, result.theta, out,
-                            reference=getattr(evaluator, "reference", None))
+                            reference=getattr(evaluator, "reference", None),
+                            objective=refine_objective)
     last = result.passes[-1]
     log.info("done after pass %d (%s): total criterion %.6g; %d nodes evaluated, %d skipped "
              "(already stored or repeated) -> %s", last.pass_index, result.stop_reason,
