@@ -23,7 +23,7 @@ sigmoid(z) in [BOUND_EPS, 1 - BOUND_EPS].
 Derivatives (measured in bench/GRADIENTS.md): "reverse" is `jax.value_and_grad` with the time
 loops split into `jax.checkpoint`ed chunks of `remat_chunk` steps (memory ~ steps/chunk saved
 states + one chunk of residuals); "forward" pushes one tangent per free parameter through
-`jax.jvp` (batched with `jax.vmap`), memory independent of the horizon.
+`jax.jvp`, one after another, memory independent of the horizon.
 """
 
 from __future__ import annotations
@@ -470,25 +470,14 @@ def synthetic_reference(settings: SimSettings, theta, motions: Sequence[str] = n
     signal, ~1e-10 m from MJX) with the fixed-length settle of `Objective`, so the objective
     of `theta` against its noise-free reference is 0 up to that round-off.
     """
-    from mjx_shm.response import table as table_lib
-    from mjx_shm.search.evaluate import responses_to_gains
+    from mjx_shm.search.evaluate import noisy_gains_table
     from mjx_shm.simulate import mujoco_c
 
     csim = mujoco_c.CSimulator(dataclasses.replace(settings.sim_config(), settle_tol=0.0))
-    welch = settings.welch()
-    rng = np.random.default_rng(seed)
-    frames = []
-    for m in motions:
-        resp = csim.simulate(np.asarray(theta, dtype=float), settings.signal(m))
-        if resp.diverged[0]:
-            raise ValueError(f"synthetic reference: the parameter set diverged in {m} motion")
-        g = responses_to_gains(resp, welch)
-        gain = np.asarray(g.gain) * np.clip(1.0 + noise * rng.standard_normal(g.gain.shape),
-                                            0.05, None)
-        df = table_lib.gains_to_table(m, g.freqs, gain, g.phase_deg, g.coherence)
-        df = df[np.isfinite(df["gain"].to_numpy())]
-        frames.append(df.drop(columns=[c for c in ("node", "source") if c in df.columns]))
-    table = reference_lib.validate_reference(pd.concat(frames, ignore_index=True))
+    theta = np.asarray(theta, dtype=float)
+    df = noisy_gains_table(lambda m: csim.simulate(theta, settings.signal(m)), motions,
+                           settings.welch(), seed, noise, "given")
+    table = reference_lib.validate_reference(df.drop(columns=["source"]))
     return reference_lib.Reference(table=table, synthetic=True,
                                    meta={"note": "SYNTHETIC: model gains (mjx_shm.search.refine)"})
 
@@ -505,7 +494,6 @@ class RefineSettings:
       iterations: Adam steps per start.
       learning_rate: Adam step size in z units (module docstring).
       mode: "reverse" or "forward" derivatives.
-      remat_chunk: physics steps per checkpointed chunk (None: none).
       n_starts: starts: the given start, then n_starts - 1 random ones (uniform in z within
         +-start_spread of it).
       start_spread: spread of the extra starts in z units.
@@ -517,7 +505,6 @@ class RefineSettings:
     iterations: int = ITERATIONS
     learning_rate: float = LEARNING_RATE
     mode: str = "reverse"
-    remat_chunk: int | None = REMAT_CHUNK
     n_starts: int = 1
     start_spread: float = 1.0
     seed: int = 0
@@ -667,16 +654,13 @@ def refine_after_search(config, theta0, out: str | Path,
       objective: an `Objective` to reuse (its compiled stages; tests), built here if None.
         It must have been built for `config`'s reference, settings, criterion and motions.
     """
-    from mjx_shm.search.evaluate import _cached_synthetic
+    from mjx_shm.search.evaluate import sweep_reference
     from mjx_shm.sweep.store import atomic_write, params_yaml
 
     spec, out = config.refine, Path(out)
     settings = SimSettings.from_spec(config.simulation)
     if reference is None and objective is None:
-        reference = (reference_lib.load_reference(config.reference.file)
-                     if config.reference.file is not None else
-                     _cached_synthetic(config.reference.synthetic, settings,
-                                       out / "reference_synthetic.parquet"))
+        reference = sweep_reference(config, settings, out)
     rs = RefineSettings(params=spec.free_params(config.pairs), motions=spec.motions,
                         iterations=spec.iterations, learning_rate=spec.learning_rate,
                         mode=spec.mode, n_starts=spec.starts, start_spread=spec.spread,

@@ -75,13 +75,11 @@ def _sweep(args: argparse.Namespace) -> int:
 
     _logging()
     config = with_overrides(load_config(args.file), output=args.out, max_passes=args.max_passes)
-    primary = True
-    if args.distributed or args.coordinator:
-        import jax
+    import jax                    # already started by the CLI (jax.distributed or not)
 
-        primary = jax.process_index() == 0
-        if not primary:           # one voice: the others only warn
-            logging.getLogger().setLevel(logging.WARNING)
+    primary = jax.process_index() == 0
+    if not primary:               # one voice: the others only warn
+        logging.getLogger().setLevel(logging.WARNING)
     with logging_redirect_tqdm():
         run_sweep(config, restart=args.restart, progress=primary and not args.no_progress)
     if primary and not args.no_report:
