@@ -113,6 +113,14 @@ def bench_c(batch: int, duration: float, workers: int):
                 peak_bytes=None, workers=workers)
 
 
+def save_table(df: pd.DataFrame, path: Path) -> None:
+    """Parquet where pyarrow is installed, else CSV beside it (the GPU image may lack it)."""
+    try:
+        df.to_parquet(path)
+    except ImportError:
+        df.to_csv(path.with_suffix(".csv"), index=False)
+
+
 def markdown_table(df: pd.DataFrame) -> str:
     """A plain markdown table (no tabulate dependency)."""
     def fmt(v):
@@ -155,13 +163,13 @@ def main():
             row = bench_mjx(batch, args.duration, unroll, dtype)
             rows.append(row)
             print(json.dumps(row), flush=True)
-            pd.DataFrame(rows).assign(**info).to_parquet(args.out / "bench.parquet")
+            save_table(pd.DataFrame(rows).assign(**info), args.out / "bench.parquet")
     if args.c_batch:
         row = bench_c(args.c_batch, args.duration, args.c_workers)
         rows.append(row)
         print(json.dumps(row), flush=True)
     df = pd.DataFrame(rows).assign(**info)
-    df.to_parquet(args.out / "bench.parquet")
+    save_table(df, args.out / "bench.parquet")
     cols = ["kind", "batch", "unroll", "dtype", "steps_per_s", "ms_per_step", "compile_s",
             "peak_bytes", "wall_s"]
     (args.out / "bench.md").write_text(

@@ -227,3 +227,84 @@ def test_bad_evaluator_output_and_inputs():
         search(Quad(), start()[:5], pairs(), progress=False)
     with pytest.raises(ValueError, match="max_passes"):
         SearchSettings(max_passes=0)
+
+
+class Batched(Quad):
+    """Quad with `evaluate_many`: records how many motions each call carried."""
+
+    def __init__(self, *a, **k):
+        super().__init__(*a, **k)
+        self.batches = []
+
+    def evaluate_many(self, requests):
+        self.batches.append(tuple(m for m, _ in requests))
+        return [Quad.evaluate(self, m, th) for m, th in requests]
+
+
+def test_end_of_pass_checks_go_in_one_batch():
+    ev = Batched()
+    res = search(ev, start(), pairs(), SearchSettings(max_passes=1), progress=False)
+    ref = search(Quad(), start(), pairs(), SearchSettings(max_passes=1), progress=False)
+    np.testing.assert_array_equal(res.theta, ref.theta)
+    assert ev.batches[0] == ("vertical", "fore_aft", "lateral")      # pass 0: one call
+    assert all(len(b) == 1 for b in ev.batches[1:4])                 # the grids, in sequence
+
+
+def _chains():
+    """Two vertical, one fore-aft and two lateral grids: the longest chain has two."""
+    g = pairs()
+    extra_v = PairGrid("vertical", Axis.from_range("Sth", 10000, 100000, 30000),
+                       Axis.from_range("Dss", 0, 1250, 250))
+    extra_l = PairGrid("lateral", Axis.from_range("Shx", 1000, 9000, 2000),
+                       Axis.from_range("Dhx", 0, 100, 25))
+    return [g[0], extra_v, g[1], g[2], extra_l]
+
+
+def test_concurrent_schedule_equals_sequential_when_motions_are_separable():
+    # Quad without coupling: a motion's criterion ignores the other motions' parameters,
+    # the case in which Sec 3.1's argument makes the two schedules identical.
+    seq = search(Quad(), start(), _chains(), SearchSettings(max_passes=2, rel_tol=None),
+                 progress=False)
+    ev = Batched()
+    con = search(ev, start(), _chains(),
+                 SearchSettings(max_passes=2, rel_tol=None, schedule="concurrent"),
+                 progress=False)
+    np.testing.assert_array_equal(con.theta, seq.theta)
+    assert [p.total for p in con.passes] == pytest.approx([p.total for p in seq.passes])
+    # rounds: (vertical, fore_aft, lateral) then (vertical, lateral), then the pass-end check
+    assert ev.batches[1:4] == [("vertical", "fore_aft", "lateral"), ("vertical", "lateral"),
+                               ("vertical", "fore_aft", "lateral")]
+    assert sorted(s.step for s in con.steps if s.pass_index == 1) == [0, 1, 2, 3, 4]
+
+
+def test_concurrent_schedule_differs_when_motions_are_coupled():
+    settings = SearchSettings(max_passes=1, rel_tol=None)
+    seq = search(Quad(coupling=2.0), start(), _chains(), settings, progress=False)
+    con = search(Quad(coupling=2.0), start(), _chains(),
+                 SearchSettings(max_passes=1, rel_tol=None, schedule="concurrent"),
+                 progress=False)
+    # every concurrent step saw the other chains at their start values ...
+    for s in con.steps:
+        others = [IDX[n] for n, m in MOTION_OF.items() if m != s.grid.motion]
+        np.testing.assert_array_equal(s.theta_before[others], start()[others])
+    # ... while sequential fore-aft saw the vertical choices, so the paths part
+    fa_seq = next(s for s in seq.steps if s.grid.motion == "fore_aft")
+    assert fa_seq.theta_before[IDX["Sp"]] != start()[IDX["Sp"]]
+    # the merged result holds each chain's last choice
+    for motion in MOTION_OF.values():
+        chain = [t for t in con.steps if t.grid.motion == motion]
+        idx = [i for t in chain for i in t.grid.indices]
+        np.testing.assert_array_equal(con.theta[idx], chain[-1].theta_after[idx])
+    assert not np.array_equal(con.theta, seq.theta)
+
+
+def test_concurrent_schedule_rejects_a_parameter_in_two_motions():
+    from mjx_shm.search.loop import check_concurrent
+    g = pairs()
+    clash = [g[0], PairGrid("lateral", g[0].stiffness, Axis.from_range("Dwx", 0, 40, 10),)]
+    with pytest.raises(ValueError, match="Sp is searched in both vertical and lateral"):
+        check_concurrent(clash)
+    with pytest.raises(ValueError, match="Sp is searched"):
+        search(Quad(), start(), clash, SearchSettings(schedule="concurrent"), progress=False)
+    with pytest.raises(ValueError, match="schedule"):
+        SearchSettings(schedule="parallel")

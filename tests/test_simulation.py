@@ -69,6 +69,20 @@ def test_mjx_matches_mujoco_c():
         assert np.abs(ref.segments[0]).max() > 1e-4     # it did move
     assert not got.diverged.any()
 
+    # Several signals in one batch (excite_rows): row 0 keeps the lateral ("y") signal, row 1
+    # gets a vertical one; each equals its own single-signal run.
+    sig_z = signal.random_vibration(duration=1.0, seed=4, axis="z", fade_in=0.2)
+    segs, div = sim.excite_rows(thetas, settled, [sig_z, sig], which=[1, 0])
+    np.testing.assert_allclose(segs[0], got.segments[0], rtol=0, atol=1e-12)
+    ref_z = csim.simulate(thetas[1], sig_z)
+    np.testing.assert_allclose(segs[1, :, :, :3], ref_z.segments[0, :, :, :3], atol=_MJX_TOL_M)
+    np.testing.assert_allclose(segs[1, :, :, 3:], ref_z.segments[0, :, :, 3:], atol=_MJX_TOL_RAD)
+    assert np.abs(segs[1, :, :, 2] - got.segments[1, :, :, 2]).max() > 1e-4   # not the y run
+    np.testing.assert_array_equal(sim.signal_record(sig)[1], got.platform)
+    assert not div.any()
+    with pytest.raises(ValueError, match="out of range"):
+        sim.excite_rows(thetas, settled, [sig], which=[0, 1])
+
 
 @pytest.mark.parametrize("motion", names.MOTIONS)
 def test_pelvis_follows_platform_at_low_frequency(csim, motion):

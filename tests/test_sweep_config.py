@@ -104,6 +104,11 @@ def test_defaults_and_reordering(tmp_path):
     ({"loop__max_passes": 0}, "loop.max_passes", ">= 1"),
     ({"pairs__0__grid__Ds": KeyError}, "pairs[0].grid", "no grid for Ds"),
     ({"reference": {"synthetic": {}, "file": "x.parquet"}}, "reference", "exactly one"),
+    ({"loop__schedule": "paralel"}, "loop.schedule", "unknown value 'paralel'"),
+    ({"pairs__1__grid": {"table": 0}}, "pairs[1].grid.table", ">= 1"),
+    ({"pairs__1__grid": {"table": 2.5}}, "pairs[1].grid.table", "integer"),
+    ({"pairs__0__grid__Sp": {"table": 10, "lower": 1}}, "pairs[0].grid.Sp.lower",
+     "unknown key (valid: table)"),
 ])
 def test_errors_name_file_and_key(tmp_path, changes, where, text):
     with pytest.raises(ConfigError) as err:
@@ -169,3 +174,32 @@ def test_definition_hash():
     assert parse_config(edit(pairs__0__grid__Ds__upper=2250)).definition_hash() != h
     assert parse_config(edit(criterion="original")).definition_hash() != h
     assert parse_config(edit(simulation__duration=13.0)).definition_hash() != h
+
+
+def test_finer_table_grids_keep_the_table_nodes(tmp_path):
+    d = edit(pairs__1__grid={"table": 10})
+    d["pairs"][0]["grid"]["Ds"] = {"table": 2}
+    c = load_config(write(tmp_path, d, "ok.yaml"))
+    sto, dsb = c.pairs[1].stiffness.values, c.pairs[1].damping.values
+    assert len(sto) == 10 * (len(params.grid_values("Sto")) - 1) + 1
+    assert set(params.grid_values("Sto")) <= set(sto) and np.diff(sto).max() == 1000
+    assert set(params.grid_values("Dsb")) <= set(dsb) and np.diff(dsb).max() == 20
+    assert c.pairs[0].damping.values == tuple(np.arange(0, 2001, 125.0))
+    # multi-resolution axes divide each step, not the breakpoints
+    swy = params.grid_values("Swy", 10)
+    assert swy[:3].tolist() == [1000, 1100, 1200] and 10000 in swy and 11000 in swy
+    assert 10100 not in swy and swy[-1] == 100000
+
+
+def test_schedule(tmp_path):
+    c = load_config(write(tmp_path, edit(loop={"schedule": "concurrent"}), "ok.yaml"))
+    assert c.loop.schedule == "concurrent"
+    base = parse_config(BASE)
+    assert base.loop.schedule == "sequential"
+    # the schedule changes the search path, so it changes the definition hash
+    assert c.definition_hash() != base.definition_hash()
+    assert with_overrides(base, schedule="concurrent").definition_hash() == c.definition_hash()
+    clash = edit(loop={"schedule": "concurrent"})
+    clash["pairs"].append({"motion": "lateral", "params": ["Sp", "Ds"], "grid": "table"})
+    with pytest.raises(ConfigError, match="loop.schedule: .*Sp is searched in both"):
+        load_config(write(tmp_path, clash))

@@ -257,19 +257,23 @@ GRID_SOURCE: dict[str, str] = {n: "Table 3-5" for n in GRID_TABLE_PRINTED} | {
      for n in ("Strz", "Dtrz", "Snx", "Dnx", "Snz", "Dnz")}
 
 
-def grid_values(name: str) -> np.ndarray:
+def grid_values(name: str, finer: int = 1) -> np.ndarray:
     """Grid nodes of one parameter (float64, ascending), from `GRID_TABLE`.
 
     Resolutions r0 < r1 < ... apply on the sub-ranges [lower, r1], [r1, r2], ...,
     [r_last, upper], each stepped by its own resolution; e.g. Swy 1000..100000 by
-    (1000, 10000) gives 1000, 2000, ..., 10000, 20000, ..., 100000.
+    (1000, 10000) gives 1000, 2000, ..., 10000, 20000, ..., 100000. `finer` divides every
+    step (not the breakpoints): 10 gives 1000, 1100, ..., 10000, 11000, ..., 100000.
     """
     if name not in GRID_TABLE:
         raise ValueError(f"no grid for {name!r}")
+    if int(finer) != finer or finer < 1:
+        raise ValueError(f"finer must be an integer >= 1, got {finer!r}")
     lower, upper, res = GRID_TABLE[name]
     edges = (lower, *res[1:], upper)
     nodes = []
     for r, lo, hi in zip(res, edges[:-1], edges[1:]):
+        r = r / finer
         n = round((hi - lo) / r)
         if n < 0 or abs(lo + n * r - hi) > 1e-9 * max(abs(hi), 1.0):
             raise ValueError(f"grid of {name}: resolution {r} does not divide [{lo}, {hi}]")

@@ -118,22 +118,50 @@ class Simulation:
         return self._signals[motion]
 
     def run(self, motion: str, thetas: np.ndarray) -> rollout.Responses:
-        thetas = np.atleast_2d(np.asarray(thetas, dtype=float))
-        sig = self._signals[motion]
+        return self.run_many([(motion, thetas)])[0]
+
+    def run_many(self, requests) -> list[rollout.Responses]:
+        """Responses of several (motion, thetas (N, 32)) requests, simulated together: one
+        batch for MJX (each row with its motion's signal), one pool map for MuJoCo C."""
+        requests = [(m, np.atleast_2d(np.asarray(t, dtype=float))) for m, t in requests]
+        for m, _ in requests:
+            if m not in self._signals:
+                raise ValueError(f"unknown motion {m!r} (known: {', '.join(names.MOTIONS)})")
+        if not requests:
+            return []
+        sizes = [t.shape[0] for _, t in requests]
+        bounds = np.cumsum([0] + sizes)
+        thetas = np.concatenate([t for _, t in requests])
         if self.backend == "mjx":
             if self._mjx is None:
                 self._mjx = rollout.Simulator(self.config)
-            settled, t = self._mjx.settle(thetas)
-            return self._mjx.excite(thetas, settled, t, sig)
+            motions = list(names.MOTIONS)   # always all three signals: one compiled program
+            which = np.concatenate([np.full(n, motions.index(m)) for (m, _), n
+                                    in zip(requests, sizes)])
+            settled, t_settle = self._mjx.settle(thetas)
+            segs, div = self._mjx.excite_rows(thetas, settled,
+                                              [self._signals[m] for m in motions], which)
+            out = []
+            for (m, _), lo, hi in zip(requests, bounds[:-1], bounds[1:]):
+                time, plat = self._mjx.signal_record(self._signals[m])
+                out.append(rollout.Responses(time=time, platform=plat, segments=segs[lo:hi],
+                                             diverged=div[lo:hi], settle_time=t_settle[lo:hi]))
+            return out
         if self._pool is None:
             # "spawn": forking a process that runs JAX threads can deadlock.
             self._pool = cf.ProcessPoolExecutor(
                 self._workers, mp_context=multiprocessing.get_context("spawn"),
                 initializer=_worker_init, initargs=(self.config,))
-        out = list(self._pool.map(_worker_run, [(th, sig) for th in thetas]))
-        return rollout.Responses(
-            time=out[0][4], platform=out[0][1], segments=np.stack([o[0] for o in out]),
-            diverged=np.array([o[2] for o in out]), settle_time=np.array([o[3] for o in out]))
+        jobs = [(th, self._signals[m]) for m, ts in requests for th in ts]
+        res = list(self._pool.map(_worker_run, jobs))
+        out = []
+        for lo, hi in zip(bounds[:-1], bounds[1:]):
+            part = res[lo:hi]
+            out.append(rollout.Responses(
+                time=part[0][4], platform=part[0][1], segments=np.stack([o[0] for o in part]),
+                diverged=np.array([o[2] for o in part]),
+                settle_time=np.array([o[3] for o in part])))
+        return out
 
     def close(self):
         if self._pool is not None:
@@ -175,21 +203,31 @@ class SimEvaluator:
         return self._ref[motion]
 
     def gains(self, motion: str, thetas) -> tuple[spectra.GainsArrays, np.ndarray]:
-        resp = self.sim.run(motion, thetas)
-        return responses_to_gains(resp, self.welch), np.asarray(resp.diverged)
+        return self.gains_many([(motion, thetas)])[0]
+
+    def gains_many(self, requests) -> list[tuple[spectra.GainsArrays, np.ndarray]]:
+        """(gains, diverged) of several (motion, thetas) requests, simulated together."""
+        return [(responses_to_gains(r, self.welch), np.asarray(r.diverged))
+                for r in self.sim.run_many(requests)]
 
     def evaluate(self, motion: str, thetas: np.ndarray) -> EvalResult:
-        ref = self.reference_gains(motion)
-        g, diverged = self.gains(motion, thetas)
-        crit = np.asarray(self._criterion(g.gain, ref, motion), dtype=float)
-        crit = np.where(diverged | ~np.isfinite(crit), np.inf, crit)
-        return EvalResult(criterion=crit, diverged=diverged | ~np.isfinite(crit))
+        return self.evaluate_many([(motion, thetas)])[0]
+
+    def evaluate_many(self, requests) -> list[EvalResult]:
+        """`evaluate` of several (motion, thetas) requests in one simulation batch."""
+        out = []
+        for (motion, _), (g, diverged) in zip(requests, self.gains_many(requests)):
+            ref = self.reference_gains(motion)
+            crit = np.asarray(self._criterion(g.gain, ref, motion), dtype=float)
+            crit = np.where(diverged | ~np.isfinite(crit), np.inf, crit)
+            out.append(EvalResult(criterion=crit, diverged=diverged | ~np.isfinite(crit)))
+        return out
 
     def gains_table(self, thetas: np.ndarray, node_ids) -> pd.DataFrame:
         """Tidy gains of `thetas` in all three motions plus the reference (for gains.parquet)."""
         frames = []
-        for motion in names.MOTIONS:
-            g, _ = self.gains(motion, thetas)
+        many = self.gains_many([(m, thetas) for m in names.MOTIONS])
+        for motion, (g, _) in zip(names.MOTIONS, many):
             frames.append(table_lib.gains_to_table(motion, g.freqs, g.gain, g.phase_deg,
                                                    g.coherence, node_ids=list(node_ids)))
         ref = self.reference.table.copy()
@@ -247,7 +285,8 @@ def synthesize_table(theta: np.ndarray, settings: SimSettings, seed: int, noise:
     """Gains of the model at `theta` with multiplicative noise: a SYNTHETIC reference."""
     sim = Simulation(settings)
     try:
-        df = noisy_gains_table(lambda motion: sim.run(motion, theta[None]), names.MOTIONS,
+        resp = dict(zip(names.MOTIONS, sim.run_many([(m, theta[None]) for m in names.MOTIONS])))
+        df = noisy_gains_table(resp.__getitem__, names.MOTIONS,
                                settings.welch(), seed, noise, label)
     finally:
         sim.close()

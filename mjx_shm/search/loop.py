@@ -36,6 +36,7 @@ log = logging.getLogger(__name__)
 INCUMBENT = -1          # node id of the incumbent row of a step
 PASS_END = -1           # step id of the end-of-pass evaluations
 PASS_END_LABEL = "pass_end"
+SCHEDULES = ("sequential", "concurrent")
 
 
 # --- The evaluator interface (implemented by mjx_shm.search.evaluate.SimEvaluator). ---
@@ -63,6 +64,10 @@ class Evaluator(Protocol):
     def fingerprint(self) -> str:
         """Hash of everything that affects results (model, sim settings, reference, criterion)."""
         ...
+
+    # Optional: evaluate_many(requests: list[(motion, thetas)]) -> list[EvalResult] runs
+    # several motions' batches as one simulation (used for end-of-pass checks and concurrent
+    # rounds); without it they are evaluated one after another.
 
 
 # --- Node keys and the cache. -------------------------------------------------------
@@ -113,6 +118,14 @@ class SearchSettings:
       rel_tol: stop when |total change| / |previous total| < rel_tol (None: not used).
       refine: refine each grid around its chosen node between passes.
       refine_factor: `grid.Axis.refine_around` factor (0.5 halves the step).
+      schedule: "sequential" walks the pairs in order, each grid at the parameters the
+        previous grids chose (the thesis's procedure). "concurrent" runs the motions' chains
+        side by side (Sec 3.1: each parameter mostly affects one motion): round r evaluates
+        the r-th grid of every motion in one batch, each chain at its own choices and at the
+        other chains' values from the start of the pass; the chains' choices are merged at
+        the end of the pass. Fewer evaluation rounds (on a GPU, where a grid is latency-
+        bound, ~the longest chain instead of all grids), but NOT the same search path as
+        "sequential": a grid does not see the other motions' choices of the same pass.
     """
 
     max_passes: int = 3
@@ -120,8 +133,11 @@ class SearchSettings:
     rel_tol: float | None = 0.01
     refine: bool = False
     refine_factor: float = 0.5
+    schedule: str = "sequential"
 
     def __post_init__(self):
+        if self.schedule not in SCHEDULES:
+            raise ValueError(f"schedule must be one of {SCHEDULES}, got {self.schedule!r}")
         if int(self.max_passes) != self.max_passes or self.max_passes < 1:
             raise ValueError(f"max_passes must be an integer >= 1, got {self.max_passes}")
         for key in ("abs_tol", "rel_tol"):
@@ -266,26 +282,42 @@ def _evaluate(evaluator: Evaluator, fingerprint: str, motion: str, thetas: np.nd
 
     Returns (criterion (M,), diverged (M,), keys, number evaluated).
     """
-    keys = tuple(node_key(fingerprint, motion, t) for t in thetas)
-    todo: dict[str, int] = {}
-    for i, k in enumerate(keys):
-        if k not in cache and k not in todo:
-            todo[k] = i
-    if todo:
-        idx = np.fromiter(todo.values(), dtype=int)
-        res = evaluator.evaluate(motion, thetas[idx])
-        crit = np.asarray(res.criterion, dtype=float).reshape(-1)
-        div = np.asarray(res.diverged, dtype=bool).reshape(-1)
-        if crit.shape != (idx.size,) or div.shape != (idx.size,):
-            raise ValueError(f"evaluator returned shapes {crit.shape}, {div.shape} "
-                             f"for {idx.size} parameter vectors")
-        div = div | ~np.isfinite(crit)     # NaN or inf also counts as diverged
-        crit = np.where(div, np.inf, crit)
-        for k, c, d in zip(todo, crit, div):
-            cache.put(k, c, d)
-    got = [cache.get(k) for k in keys]
-    return (np.array([g[0] for g in got], dtype=float), np.array([g[1] for g in got], dtype=bool),
-            keys, len(todo))
+    return _evaluate_many(evaluator, fingerprint, [(motion, thetas)], cache)[0]
+
+
+def _evaluate_many(evaluator: Evaluator, fingerprint: str, requests, cache: NodeCache):
+    """`_evaluate` of several (motion, thetas) requests, the uncached rows of all of them
+    sent to the evaluator at once (`evaluate_many` where it has one)."""
+    keys, todo = [], []
+    for motion, thetas in requests:
+        ks = tuple(node_key(fingerprint, motion, t) for t in thetas)
+        seen: dict[str, int] = {}
+        for i, k in enumerate(ks):
+            if k not in cache and k not in seen and not any(k in t for _, _, t in todo):
+                seen[k] = i
+        keys.append(ks)
+        todo.append((motion, thetas, seen))
+    batch = [(m, th[np.fromiter(seen.values(), dtype=int)]) for m, th, seen in todo if seen]
+    if batch:
+        many = getattr(evaluator, "evaluate_many", None)
+        results = (many(batch) if many is not None
+                   else [evaluator.evaluate(m, th) for m, th in batch])
+        for (m, th), res, seen in zip(batch, results, [s for _, _, s in todo if s]):
+            crit = np.asarray(res.criterion, dtype=float).reshape(-1)
+            div = np.asarray(res.diverged, dtype=bool).reshape(-1)
+            if crit.shape != (th.shape[0],) or div.shape != (th.shape[0],):
+                raise ValueError(f"evaluator returned shapes {crit.shape}, {div.shape} "
+                                 f"for {th.shape[0]} parameter vectors")
+            div = div | ~np.isfinite(crit)     # NaN or inf also counts as diverged
+            crit = np.where(div, np.inf, crit)
+            for k, c, d in zip(seen, crit, div):
+                cache.put(k, c, d)
+    out = []
+    for ks, (_, _, seen) in zip(keys, todo):
+        got = [cache.get(k) for k in ks]
+        out.append((np.array([g[0] for g in got], dtype=float),
+                    np.array([g[1] for g in got], dtype=bool), ks, len(seen)))
+    return out
 
 
 def choose(node_criteria: np.ndarray, incumbent_criterion: float) -> int:
@@ -296,6 +328,17 @@ def choose(node_criteria: np.ndarray, incumbent_criterion: float) -> int:
     if not node_criteria[best] < incumbent_criterion:
         return INCUMBENT
     return best
+
+
+def grid_thetas(theta: np.ndarray, grid: PairGrid) -> np.ndarray:
+    """Rows of one step: every grid node with the other parameters at `theta`, then the
+    incumbent `theta` itself (last row). Shape (grid.size + 1, 32)."""
+    theta = np.asarray(theta, dtype=float)
+    thetas = np.repeat(theta[None, :], grid.size + 1, axis=0)
+    i_s, i_d = grid.indices
+    nodes = grid.nodes()
+    thetas[:-1, i_s], thetas[:-1, i_d] = nodes[:, 0], nodes[:, 1]
+    return thetas
 
 
 def search_pair(evaluator: Evaluator, theta: np.ndarray, grid: PairGrid, *,
@@ -317,18 +360,21 @@ def search_pair(evaluator: Evaluator, theta: np.ndarray, grid: PairGrid, *,
     """
     cache = NodeCache() if cache is None else cache
     fingerprint = evaluator.fingerprint() if fingerprint is None else fingerprint
-    theta = np.asarray(theta, dtype=float)
-    nodes = grid.nodes()
-    thetas = np.repeat(theta[None, :], grid.size + 1, axis=0)
-    i_s, i_d = grid.indices
-    thetas[:-1, i_s], thetas[:-1, i_d] = nodes[:, 0], nodes[:, 1]   # last row: the incumbent
-
+    thetas = grid_thetas(theta, grid)
     with tqdm(total=grid.size + 1, unit="node", leave=False, disable=not progress,
               desc=f"  {grid.motion} {grid.label}") as bar:
-        crit, div, keys, n_eval = _evaluate(evaluator, fingerprint, grid.motion, thetas, cache)
+        evaluated = _evaluate(evaluator, fingerprint, grid.motion, thetas, cache)
         bar.update(grid.size + 1)
-        bar.set_postfix(skipped=grid.size + 1 - n_eval)
+        bar.set_postfix(skipped=grid.size + 1 - evaluated[3])
+    return _step_result(grid, thetas, *evaluated, pass_index=pass_index, step=step)
 
+
+def _step_result(grid: PairGrid, thetas: np.ndarray, crit: np.ndarray, div: np.ndarray,
+                 keys: tuple[str, ...], n_eval: int, *, pass_index: int,
+                 step: int) -> StepResult:
+    """The step's choice (`choose`) and records, from its evaluated rows (`grid_thetas`)."""
+    theta = thetas[-1].copy()
+    i_s, i_d = grid.indices
     chosen = choose(crit[:-1], crit[-1])
     row = grid.size if chosen == INCUMBENT else chosen
     all_div = bool(div.all())
@@ -360,8 +406,9 @@ def search_pair(evaluator: Evaluator, theta: np.ndarray, grid: PairGrid, *,
 
 def _pass_end(evaluator, fingerprint, theta, motions, cache, pass_index, previous_total):
     records, criteria, n_eval = [], {}, 0
-    for m in motions:
-        crit, div, keys, n = _evaluate(evaluator, fingerprint, m, theta[None, :], cache)
+    # All motions in one simulation batch.
+    many = _evaluate_many(evaluator, fingerprint, [(m, theta[None, :]) for m in motions], cache)
+    for m, (crit, div, keys, n) in zip(motions, many):
         n_eval += n
         criteria[m] = float(crit[0])
         records.append(NodeRecords(
@@ -424,21 +471,30 @@ def search(evaluator: Evaluator, start_theta: np.ndarray, pairs: Sequence[PairGr
     if on_pass_done:
         on_pass_done(summary)
     stop = "max_passes"
+    if settings.schedule == "concurrent":
+        check_concurrent(grids)
     for p in range(1, settings.max_passes + 1):
         with tqdm(total=sum(g.size + 1 for g in grids), unit="node", disable=not progress,
                   desc=f"pass {p}/{settings.max_passes}") as bar:
-            for i, grid in enumerate(grids):
-                res = search_pair(evaluator, theta, grid, cache=cache, fingerprint=fp,
-                                  pass_index=p, step=i, progress=progress)
-                theta = res.theta_after
+            def done(res):
+                nonlocal n_evaluated, n_skipped
                 steps.append(res)
                 n_evaluated += res.n_evaluated
                 n_skipped += res.n_skipped
-                bar.update(grid.size + 1)
-                bar.set_postfix(pair=grid.label, crit=f"{res.criterion_after:.4g}",
+                bar.update(res.grid.size + 1)
+                bar.set_postfix(pair=res.grid.label, crit=f"{res.criterion_after:.4g}",
                                 skipped=n_skipped)
                 if on_grid_done:
                     on_grid_done(res)
+
+            if settings.schedule == "concurrent":
+                theta = _concurrent_pass(evaluator, fp, theta, grids, cache, p, done)
+            else:
+                for i, grid in enumerate(grids):
+                    res = search_pair(evaluator, theta, grid, cache=cache, fingerprint=fp,
+                                      pass_index=p, step=i, progress=progress)
+                    theta = res.theta_after
+                    done(res)
         previous = passes[-1].total
         summary, n_eval = _pass_end(evaluator, fp, theta, motions, cache, p, previous)
         n_evaluated += n_eval
@@ -453,7 +509,7 @@ def search(evaluator: Evaluator, start_theta: np.ndarray, pairs: Sequence[PairGr
             stop = reason
             break
         if settings.refine and p < settings.max_passes:
-            last = steps[-len(grids):]
+            last = sorted(steps[-len(grids):], key=lambda r: r.step)   # grid order
             grids = [_refined(g, s, settings.refine_factor) for g, s in zip(grids, last)]
     return SearchResult(theta=theta, passes=tuple(passes), steps=tuple(steps), stop_reason=stop,
                         n_evaluated=n_evaluated, n_skipped=n_skipped)
@@ -463,3 +519,40 @@ def _refined(grid: PairGrid, step: StepResult, factor: float) -> PairGrid:
     i_s, i_d = grid.indices
     return grid.refine_around((step.theta_after[i_s], step.theta_after[i_d]), factor)
 
+
+
+def check_concurrent(pairs: Sequence[PairGrid]) -> None:
+    """The "concurrent" schedule needs each parameter searched in one motion only.
+
+    Raises:
+      ValueError: naming the parameter and its motions.
+    """
+    owner: dict[str, str] = {}
+    for g in pairs:
+        for name in g.names:
+            if owner.setdefault(name, g.motion) != g.motion:
+                raise ValueError(f"schedule concurrent: {name} is searched in both "
+                                 f"{owner[name]} and {g.motion} motion; give each parameter "
+                                 f"to one motion or use schedule: sequential")
+
+
+def _concurrent_pass(evaluator, fingerprint, theta, grids, cache, pass_index, done):
+    """One pass of the "concurrent" schedule (`SearchSettings`); returns the merged theta."""
+    chains: dict[str, list[tuple[int, PairGrid]]] = {}
+    for i, g in enumerate(grids):
+        chains.setdefault(g.motion, []).append((i, g))
+    current = {m: theta.copy() for m in chains}
+    for r in range(max(len(c) for c in chains.values())):
+        rnd = [(m, c[r]) for m, c in chains.items() if r < len(c)]
+        rows = [grid_thetas(current[m], g) for m, (_, g) in rnd]
+        evaluated = _evaluate_many(evaluator, fingerprint,
+                                   [(g.motion, th) for (_, (_, g)), th in zip(rnd, rows)], cache)
+        for (m, (i, g)), th, ev in zip(rnd, rows, evaluated):
+            res = _step_result(g, th, *ev, pass_index=pass_index, step=i)
+            current[m] = res.theta_after
+            done(res)
+    merged = theta.copy()
+    for m, chain in chains.items():
+        idx = [k for _, g in chain for k in g.indices]
+        merged[idx] = current[m][idx]
+    return merged

@@ -164,6 +164,10 @@ class Simulator(ModelSetup):
         self._sharding = _batch_sharding(config.devices)
         self._settle_jit = jax.jit(jax.vmap(self._settle_one))
         self._excite_jit = jax.jit(jax.vmap(self._excite_one, in_axes=(0, 0, None, None, None)))
+        # Several signals in one batch (each row picks one): the three motions' grids or
+        # end-of-pass checks run as one program instead of one after another.
+        self._excite_rows_jit = jax.jit(jax.vmap(self._excite_one,
+                                                 in_axes=(0, 0, None, None, None, 0)))
 
     # ---- one trajectory --------------------------------------------------------------
     def _model_for(self, theta):
@@ -235,12 +239,17 @@ class Simulator(ModelSetup):
                               axis=-1)
         return d, diverged, seg
 
-    def _excite_one(self, theta, settled, disp, vel, axis):
+    def _excite_one(self, theta, settled, disp, vel, axis, which=None):
+        """disp, vel (T,) and axis (3,); or (S, T) and (S, 3) with `which` picking the row."""
         cfg = self.config
         mx = self._model_for(theta)
         k, c = self._contact_coeffs(theta)
         sub = cfg.substeps
-        n_samples = disp.shape[0] // sub
+        n_samples = disp.shape[-1] // sub
+        if which is None:
+            platform = lambda x, i: x[i] * axis                       # noqa: E731
+        else:
+            platform = lambda x, i: x[which, i] * axis[which]         # noqa: E731
 
         # Flat scan over physics steps; the response buffer (n_samples, 3, 6) lives in the
         # carry and each step overwrites its sample's row in place, so the last step of a
@@ -248,7 +257,7 @@ class Simulator(ModelSetup):
         def step(carry, i):
             d, diverged, buf = carry
             d, diverged, seg = self._shake_step(mx, k, c, settled, d, diverged,
-                                                disp[i] * axis, vel[i] * axis,
+                                                platform(disp, i), platform(vel, i),
                                                 (i % sub) == sub - 1)
             buf = jax.lax.dynamic_update_index_in_dim(buf, seg, i // sub, axis=0)
             return (d, diverged, buf), None
@@ -258,6 +267,8 @@ class Simulator(ModelSetup):
             step, (settled, jnp.array(False), buf0), jnp.arange(n_samples * sub),
             unroll=cfg.unroll)
         segs = jnp.where(diverged, jnp.zeros_like(segs), segs)
+        if which is not None:
+            return segs, diverged
         plat = disp[sub - 1:n_samples * sub:sub]
         return segs, plat, diverged
 
@@ -312,6 +323,52 @@ class Simulator(ModelSetup):
         time = np.asarray(signal.time)[step - 1:n_samples * step:step]
         return Responses(time=time, platform=plat, segments=np.concatenate(segs),
                          diverged=np.concatenate(div), settle_time=np.asarray(settle_time))
+
+    def excite_rows(self, thetas, settled, signals, which) -> tuple[np.ndarray, np.ndarray]:
+        """Shakes settled bodies, row i with `signals[which[i]]`, all rows in one program.
+
+        Args:
+          thetas: (B, 32); settled: their settled states (`settle`).
+          signals: `PlatformSignal`s of one length (e.g. the three motions'). Their number is
+            a static shape: keep it fixed (one compiled program per count).
+          which: (B,) int, the signal of each row.
+
+        Returns:
+          segments (B, n_samples, 3, 6) and diverged (B,), as in `Responses`; the platform
+          record and time axis of signal s are `signal_record(signals[s])`.
+        """
+        if len({s.n_samples for s in signals}) != 1:
+            raise ValueError("excite_rows: the signals must have the same length")
+        which = np.asarray(which, dtype=np.int32).reshape(-1)
+        if which.size and (which.min() < 0 or which.max() >= len(signals)):
+            raise ValueError(f"excite_rows: signal index out of range 0..{len(signals) - 1}")
+        axes = np.zeros((len(signals), 3))
+        for j, sig in enumerate(signals):
+            axes[j, "xyz".index(sig.axis)] = 1.0
+        disp, vel, axes = (distributed.replicate(x, self._sharding) for x in (
+            np.stack([s.displacement for s in signals]), np.stack([s.velocity for s in signals]),
+            axes))
+        segs, div = [], []
+        for start, block, keep in self._chunks(thetas):
+            sub = jax.tree_util.tree_map(
+                lambda x: _pad_rows(x[start:start + keep], block.shape[0]), settled)
+            idx = np.concatenate([which[start:start + keep],
+                                  np.repeat(which[start + keep - 1:start + keep],
+                                            block.shape[0] - keep)])
+            with _mjx_promotion():
+                sub = jax.tree_util.tree_map(self._put, sub)
+                s, dv = self._excite_rows_jit(self._put(block), sub, disp, vel, axes,
+                                              self._put(idx))
+            segs.append(distributed.to_host(s)[:keep])
+            div.append(distributed.to_host(dv)[:keep])
+        return np.concatenate(segs), np.concatenate(div)
+
+    def signal_record(self, signal) -> tuple[np.ndarray, np.ndarray]:
+        """(time, platform displacement) at the recorded samples, as `excite` returns them."""
+        step = self.config.substeps
+        n = signal.n_samples // step
+        return (np.asarray(signal.time)[step - 1:n * step:step],
+                np.asarray(signal.displacement)[step - 1:n * step:step])
 
     def simulate(self, thetas, signals: dict) -> dict[str, Responses]:
         """Settles once per parameter set, then runs each motion's signal from that state."""

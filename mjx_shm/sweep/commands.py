@@ -17,6 +17,8 @@ def register(subparsers) -> None:
     p.add_argument("--restart", action="store_true",
                    help="move existing results in the output folder aside and start afresh")
     p.add_argument("--max-passes", type=int, help="override loop.max_passes")
+    p.add_argument("--schedule", choices=("sequential", "concurrent"),
+                   help="override loop.schedule (concurrent: the motions' chains side by side)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--no-report", action="store_true", help="skip the plot report")
     d = p.add_argument_group("several hosts (jax.distributed; docs/multi_gpu.md)")
@@ -74,7 +76,8 @@ def _sweep(args: argparse.Namespace) -> int:
     from mjx_shm.sweep.runner import run_sweep
 
     _logging()
-    config = with_overrides(load_config(args.file), output=args.out, max_passes=args.max_passes)
+    config = with_overrides(load_config(args.file), output=args.out, max_passes=args.max_passes,
+                            schedule=args.schedule)
     import jax                    # already started by the CLI (jax.distributed or not)
 
     primary = jax.process_index() == 0

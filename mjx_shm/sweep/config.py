@@ -19,7 +19,7 @@ import yaml
 
 from mjx_shm.model import names, params as params_lib
 from mjx_shm.search.grid import Axis, GridError, PairGrid
-from mjx_shm.search.loop import SearchSettings
+from mjx_shm.search.loop import SCHEDULES, SearchSettings, check_concurrent
 
 CRITERIA = ("new", "original")            # Eqs 6.1-6.4 / Eqs 3.2-3.7
 BACKENDS = ("auto", "mjx", "mujoco")      # mujoco: the MuJoCo C backend (same contact code)
@@ -176,7 +176,7 @@ class SweepConfig:
                        g.damping.name: list(g.damping.values), "order": list(g.names)}
                       for g in self.pairs],
             "refine": [self.loop.refine, self.loop.refine_factor if self.loop.refine else None],
-        }
+        } | ({"schedule": self.loop.schedule} if self.loop.schedule != "sequential" else {})
 
     def definition_hash(self) -> str:
         text = json.dumps(self.definition(), sort_keys=True)
@@ -212,8 +212,10 @@ def bundled_set(name: str) -> np.ndarray:
     return params_to_vector(get_set(name))
 
 
-def table_axis(name: str) -> Axis:
-    """The bundled Table 3-5 grid of one parameter (`mjx_shm.model.params.GRID_TABLE`).
+def table_axis(name: str, finer: int = 1) -> Axis:
+    """The bundled Table 3-5 grid of one parameter (`mjx_shm.model.params.GRID_TABLE`),
+    every resolution divided by `finer` (10: the 10x finer search wished for in Sec 6.1;
+    same bounds and breakpoints, so the table's nodes are all kept).
 
     Raises:
       KeyError: no bundled grid for `name`.
@@ -222,7 +224,7 @@ def table_axis(name: str) -> Axis:
 
     if name not in P.GRID_TABLE:
         raise KeyError(name)
-    return Axis.from_values(name, P.grid_values(name))
+    return Axis.from_values(name, P.grid_values(name, finer))
 
 
 def load_param_file(path: Path) -> dict[str, float]:
@@ -417,11 +419,22 @@ def _criterion(ctx: _Ctx, value) -> CriterionSpec:
     return CriterionSpec(name, ctx.optional_number(d.get("g_ref"), "criterion.g_ref"))
 
 
+def _table_factor(ctx: _Ctx, value, path: str) -> int | None:
+    """1 for `table`, N for `{table: N}` (N times finer), None for anything else."""
+    if value == "table":
+        return 1
+    if isinstance(value, Mapping) and "table" in value:
+        d = ctx.mapping(value, path, ("table",))
+        return ctx.number(d["table"], _join(path, "table"), low=1, integer=True)
+    return None
+
+
 def _axis(ctx: _Ctx, name: str, value, path: str) -> Axis:
     try:
-        if value == "table":
+        finer = _table_factor(ctx, value, path)
+        if finer is not None:
             try:
-                return table_axis(name)
+                return table_axis(name, finer)
             except ImportError as err:
                 raise ctx.error(path, f"'table' needs the bundled Table 3-5 grids "
                                       f"(mjx_shm.model.params): {err}") from None
@@ -474,8 +487,8 @@ def _pair(ctx: _Ctx, value, path: str) -> PairGrid:
                               f"contact{hint}; set allow_any_pair: true to search them together")
     grid = d.get("grid", "table")
     gpath = _join(path, "grid")
-    if grid == "table":
-        axes = {n: "table" for n in (a, b)}
+    if _table_factor(ctx, grid, gpath) is not None:     # table, or {table: N} for both axes
+        axes = {n: grid for n in (a, b)}
     else:
         axes = ctx.mapping(grid, gpath, (a, b))
         for n in (a, b):
@@ -488,7 +501,7 @@ def _pair(ctx: _Ctx, value, path: str) -> PairGrid:
 
 def _loop(ctx: _Ctx, value) -> SearchSettings:
     d = ctx.mapping(value or {}, "loop", ("max_passes", "abs_tol", "rel_tol", "refine",
-                                          "refine_factor"))
+                                          "refine_factor", "schedule"))
     base = SearchSettings()
     factor = ctx.number(d.get("refine_factor", base.refine_factor), "loop.refine_factor",
                         strict=True)
@@ -500,7 +513,8 @@ def _loop(ctx: _Ctx, value) -> SearchSettings:
         abs_tol=ctx.optional_number(d.get("abs_tol", base.abs_tol), "loop.abs_tol"),
         rel_tol=ctx.optional_number(d.get("rel_tol", base.rel_tol), "loop.rel_tol"),
         refine=ctx.boolean(d.get("refine", base.refine), "loop.refine"),
-        refine_factor=factor)
+        refine_factor=factor,
+        schedule=ctx.string(d.get("schedule", base.schedule), "loop.schedule", SCHEDULES))
 
 
 def _refine(ctx: _Ctx, value) -> RefineSpec | None:
@@ -573,6 +587,11 @@ def parse_config(data: Any, source: str | Path = "<sweep>",
         output=Path(ctx.string(d.get("output", f"results/{name}"), "output")),
         source=Path(source) if base_dir is not None else None,
         refine=_refine(ctx, d.get("refine")))
+    if config.loop.schedule == "concurrent":
+        try:
+            check_concurrent(config.pairs)
+        except ValueError as err:
+            raise ctx.error("loop.schedule", str(err)) from None
     if config.refine is not None:     # refinement needs bounds (Table 3-5) for its transform
         unbounded = [n for n in config.refine.free_params(config.pairs)
                      if n not in params_lib.GRID_TABLE]
@@ -595,12 +614,17 @@ def load_config(path: str | Path) -> SweepConfig:
 
 
 def with_overrides(config: SweepConfig, *, output: str | Path | None = None,
-                   max_passes: int | None = None) -> SweepConfig:
-    """`config` with CLI overrides (neither changes the definition hash)."""
+                   max_passes: int | None = None, schedule: str | None = None) -> SweepConfig:
+    """`config` with CLI overrides (output and max_passes keep the definition hash; a
+    schedule changes the search path, so it changes the hash: give it its own output)."""
     if output is not None:
         config = replace(config, output=Path(output))
     if max_passes is not None:
         config = replace(config, loop=replace(config.loop, max_passes=int(max_passes)))
+    if schedule is not None:
+        if schedule == "concurrent":
+            check_concurrent(config.pairs)
+        config = replace(config, loop=replace(config.loop, schedule=schedule))
     return config
 
 
