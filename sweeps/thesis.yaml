@@ -53,5 +53,8 @@ pairs:
 # Sec 6.1: repeat all grids until the total criterion changes by less than 1 %.
 loop: {max_passes: 5, abs_tol: null, rel_tol: 0.01, refine: false}
 
-batch: {chunk_size: 160}         # one chunk holds the largest grid (Snz/Dnz: 140 nodes + incumbent)
+# One chunk holds the largest grid (Snz/Dnz: 140 nodes + incumbent) and the largest round of
+# the concurrent schedule (253 rows); on a GPU a step costs about the same from batch 64 to
+# 1,024 (bench/RESULTS.md), so padding to 256 is free there.
+batch: {chunk_size: 256}
 output: results/thesis

@@ -1,0 +1,90 @@
+"""Wall time of one pass of sweeps/thesis.yaml (16 grids, 40 s records at 1 ms), per schedule.
+
+Plain Python: `python bench/thesis_pass.py --out DIR [--schedules sequential,concurrent]`.
+Runs the real evaluator (MJX on a GPU) through `search.loop.search` with one pass; records
+the reference synthesis, the compile-and-first-call time, every grid step and the pass end,
+and the chosen parameters of each schedule (so the two schedules' results can be compared).
+Writes DIR/thesis_pass.json and prints a summary. Compilation happens once, in a warm-up
+call before the timed passes, and is reported on its own row.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from mjx_shm.model import names
+from mjx_shm.search import evaluate, loop
+from mjx_shm.sweep.config import load_config, with_overrides
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--sweep", type=Path, default=ROOT / "sweeps" / "thesis.yaml")
+    ap.add_argument("--schedules", default="sequential,concurrent")
+    ap.add_argument("--duration", type=float, help="override simulation.duration (s)")
+    args = ap.parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    dev = jax.devices()[0]
+    info = dict(device=getattr(dev, "device_kind", str(dev)), jax=jax.__version__,
+                xla_flags=os.environ.get("XLA_FLAGS", ""), sweep=str(args.sweep),
+                date=time.strftime("%Y-%m-%dT%H:%M:%S"))
+    config = with_overrides(load_config(args.sweep), max_passes=1)
+    if args.duration:
+        config = dataclasses.replace(config, simulation=dataclasses.replace(
+            config.simulation, duration=args.duration))
+    info.update(duration_s=config.simulation.duration, chunk_size=config.batch.chunk_size,
+                nodes=config.n_nodes)
+    t0 = time.perf_counter()
+    ev = evaluate.build_evaluator(config)          # simulates the SYNTHETIC reference
+    info["reference_s"] = time.perf_counter() - t0
+    info["backend"] = ev.sim.backend
+    t0 = time.perf_counter()                       # compile: one warm-up batch
+    ev.evaluate_many([(m, config.start_theta()[None]) for m in names.MOTIONS])
+    info["warm_call_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    ev.evaluate_many([(m, config.start_theta()[None] * 1.01) for m in names.MOTIONS])
+    info["one_batch_s"] = time.perf_counter() - t0   # a compiled call: one 43 s simulation
+    runs = {}
+    for schedule in args.schedules.split(","):
+        settings = dataclasses.replace(config.loop, schedule=schedule)
+        steps = []
+        t_start = time.perf_counter()
+
+        def on_step(res, steps=steps, t_start=t_start):
+            steps.append(dict(step=res.step, pair=res.grid.label, motion=res.grid.motion,
+                              nodes=res.grid.size + 1, t_s=time.perf_counter() - t_start,
+                              criterion=res.criterion_after))
+
+        res = loop.search(ev, config.start_theta(), config.pairs, settings,
+                          on_grid_done=on_step, progress=False)
+        wall = time.perf_counter() - t_start
+        runs[schedule] = dict(wall_s=wall, steps=steps, n_evaluated=res.n_evaluated,
+                              criteria=res.passes[-1].criteria, total=res.passes[-1].total,
+                              start_total=res.passes[0].total,
+                              theta=dict(zip(names.PARAM_NAMES, map(float, res.theta))))
+        print(json.dumps({"schedule": schedule, "wall_s": round(wall, 1),
+                          "total": res.passes[-1].total, "evaluated": res.n_evaluated}),
+              flush=True)
+        (args.out / "thesis_pass.json").write_text(json.dumps(info | {"runs": runs}, indent=1))
+    if {"sequential", "concurrent"} <= set(runs):
+        a, b = (np.array(list(runs[s]["theta"].values())) for s in ("sequential", "concurrent"))
+        diff = {n: (x, y) for n, x, y in zip(names.PARAM_NAMES, a, b) if x != y}
+        info["schedules_differ_in"] = diff
+        print("parameters where the schedules differ:", diff or "none")
+    (args.out / "thesis_pass.json").write_text(json.dumps(info | {"runs": runs}, indent=1))
+    print(json.dumps({k: v for k, v in info.items() if k != "schedules_differ_in"}))
+
+
+if __name__ == "__main__":
+    main()
