@@ -107,6 +107,62 @@ def test_adam_decreases_the_criterion(objective, tmp_path):
     assert not list(tmp_path.glob(".*tmp*"))      # the atomic write left no temp file
 
 
+class _Bowl:
+    """A cheap stand-in objective: a quadratic bowl in z, minimum at (1, -1), that "diverges"
+    (inf) for z0 > 1.2, so Adam steps overshoot into it and get rejected, undone and the
+    learning rate halved."""
+
+    motions = ("vertical",)
+
+    @staticmethod
+    def vg(z):
+        import jax.numpy as jnp
+
+        value = jnp.sum((z - jnp.array([1.0, -1.0])) ** 2)
+        value = jnp.where(z[0] > 1.2, jnp.inf, value)
+        return (value, value[None]), 2 * (z - jnp.array([1.0, -1.0]))
+
+
+def test_batched_starts_follow_the_sequential_iterates():
+    """Same starts, same Adam rules per start (rejections, undo, halving, a start that
+    diverges at once): batched and sequential histories are equal."""
+    rs = dict(params=("Sp", "Ds"), iterations=12, learning_rate=0.4, n_starts=4,
+              start_spread=1.5, seed=4)
+    theta0 = TRUTH.copy()
+    theta0[names.PARAM_INDEX["Sp"]] = 77460.0       # z0 ~ 0 (the range's geometric middle)
+    seq = refine.refine(_Bowl(), theta0, refine.RefineSettings(**rs, batch_starts=False),
+                        vg=_Bowl.vg)
+    bat = refine.refine(_Bowl(), theta0, refine.RefineSettings(**rs, batch_starts=True),
+                        vg=_Bowl.vg)
+    h_seq, h_bat = (r.history.drop(columns="wall_s") for r in (seq, bat))
+    # seed 4: starts 1 and 2 land in the diverging region and stop at once; 0 and 3 run on,
+    # with rejected steps and halved learning rates
+    assert h_seq.groupby("start").size().tolist() == [13, 1, 1, 13]
+    assert (~h_seq["accepted"]).sum() > 2 and h_seq["learning_rate"].min() < 0.4 / 8
+    pd.testing.assert_frame_equal(h_bat, h_seq, check_exact=False, rtol=1e-12)
+    assert bat.criterion == pytest.approx(seq.criterion, rel=1e-12) and bat.criterion < 0.05
+    assert bat.n_evaluations == seq.n_evaluations == 28
+
+
+# Opt-in (pytest -m heavy): the vmapped stages take ~3 min to compile on a 2-core CPU, too
+# much for CI; bench/gpu_refine.py runs it on a GPU (bench/GRADIENTS.md).
+@pytest.mark.heavy
+def test_vmapped_gradient_equals_one_at_a_time(objective):
+    """The batched path's jax.vmap over the staged derivatives gives each start's own
+    criterion and gradient."""
+    import jax
+
+    bounds = refine.Bounds.from_table(FREE)
+    vg = refine.make_value_and_grad(objective, bounds, TRUTH, "reverse")
+    z = np.stack(Z_SETS)
+    (value, _), grad = jax.vmap(vg)(z)
+    for i, zi in enumerate(Z_SETS):
+        (v1, _), g1 = vg(zi)
+        assert float(value[i]) == pytest.approx(float(v1), rel=1e-9)
+        np.testing.assert_allclose(np.asarray(grad[i]), np.asarray(g1), rtol=1e-7,
+                                   atol=1e-9 * np.abs(np.asarray(g1)).max())
+
+
 def test_sweep_config_refine_section():
     from mjx_shm.sweep.config import ConfigError, RefineSpec, parse_config
 

@@ -498,6 +498,11 @@ class RefineSettings:
         +-start_spread of it).
       start_spread: spread of the extra starts in z units.
       seed: seed of the extra starts.
+      batch_starts: evaluate all starts as one batch (`jax.vmap` over the staged
+        derivatives; one launch sequence for all starts, the fast path on a GPU) instead of
+        one after another (the fast path on CPU, where vmap costs 10-20x per trajectory,
+        bench/NOTES.md). None: batched when JAX's default backend is a GPU. Both give the
+        same iterates (tests/test_refine.py).
     """
 
     params: tuple[str, ...]
@@ -508,6 +513,7 @@ class RefineSettings:
     n_starts: int = 1
     start_spread: float = 1.0
     seed: int = 0
+    batch_starts: bool | None = None
 
     def __post_init__(self):
         if not self.params:
@@ -580,6 +586,11 @@ def refine(objective: Objective, theta0, settings: RefineSettings,
     best = (np.inf, np.asarray(base))
     starts = start_points(np.asarray(base), bounds, settings.n_starts, settings.start_spread,
                           settings.seed)
+    batched = settings.batch_starts
+    if batched is None:
+        batched = jax.default_backend() == "gpu" and settings.n_starts > 1
+    if batched:
+        return _refine_batched(objective, bounds, base, settings, starts, vg, out, t0)
     for s, z in enumerate(starts):
         z = jnp.asarray(z)
         state = opt.init(z)
@@ -613,6 +624,59 @@ def refine(objective: Objective, theta0, settings: RefineSettings,
             prev, prev_grad = (z, state), grad
             z, state = z + lr * updates, new_state
     history = pd.DataFrame(rows, columns=history_columns(objective.motions))
+    return RefineResult(theta=np.asarray(best[1]), criterion=float(best[0]), history=history,
+                        n_evaluations=n_eval, wall_s=time.perf_counter() - t0)
+
+
+def _refine_batched(objective, bounds, base, settings, starts, vg, out, t0) -> RefineResult:
+    """`refine` with all starts in one `jax.vmap`ped evaluation per iteration. Per start the
+    same rules as the sequential loop: Adam state, learning rate, undo of a rejected step,
+    and a start that diverges at its first point stops (its rows end there)."""
+    opt = optax.adam(1.0)
+    vg_all = jax.vmap(vg)
+    n = len(starts)
+    z = jnp.asarray(starts)
+    state = jax.vmap(opt.init)(z)
+    lr = np.full(n, settings.learning_rate)
+    active = np.ones(n, dtype=bool)
+    have_prev = np.zeros(n, dtype=bool)
+    prev_z, prev_state, prev_grad = z, state, jnp.zeros_like(z)
+    rows, n_eval, best = [], 0, (np.inf, np.asarray(base))
+    pick = lambda mask, a, b: jax.tree_util.tree_map(     # noqa: E731 - per start: a or b
+        lambda x, y: jnp.where(mask.reshape((-1,) + (1,) * (x.ndim - 1)), x, y), a, b)
+    for it in range(settings.iterations + 1):
+        (value, per_motion), grad = vg_all(z)
+        n_eval += int(active.sum())
+        value, grad, per_motion = np.asarray(value), np.asarray(grad), np.asarray(per_motion)
+        ok = np.isfinite(value) & np.all(np.isfinite(grad), axis=1)
+        theta = np.asarray(jax.vmap(lambda zz: bounds.embed(zz, base))(z))
+        wall = time.perf_counter() - t0
+        for s in np.flatnonzero(active):
+            rows.append(_row(it, int(s), float(value[s]), per_motion[s], objective.motions,
+                             theta[s], float(np.linalg.norm(grad[s])) if ok[s] else np.nan,
+                             float(lr[s]), bool(ok[s]), wall))
+            if ok[s] and value[s] < best[0]:
+                best = (float(value[s]), theta[s])
+            log.info("refine start %d it %d: criterion %.6g |grad| %.3g%s", s, it, value[s],
+                     rows[-1]["grad_norm"], "" if ok[s] else " (rejected: step undone)")
+        if out is not None:
+            write_history(Path(out), pd.DataFrame(rows, columns=history_columns(
+                objective.motions)))
+        if it == settings.iterations:
+            break
+        active &= ok | have_prev             # a start whose own point diverged stops
+        if not active.any():
+            break
+        undo = jnp.asarray(~ok & active)
+        z, state = pick(undo, prev_z, z), pick(undo, prev_state, state)
+        grad = jnp.where(undo[:, None], prev_grad, jnp.asarray(grad))
+        lr = np.where(~ok & active, lr * 0.5, lr)
+        updates, new_state = jax.vmap(opt.update)(grad, state, z)
+        prev_z, prev_state, prev_grad = z, state, grad
+        have_prev[:] = True
+        z, state = z + jnp.asarray(lr)[:, None] * updates, new_state
+    history = pd.DataFrame(rows, columns=history_columns(objective.motions))
+    history = history.sort_values(["start", "iteration"], kind="stable", ignore_index=True)
     return RefineResult(theta=np.asarray(best[1]), criterion=float(best[0]), history=history,
                         n_evaluations=n_eval, wall_s=time.perf_counter() - t0)
 
