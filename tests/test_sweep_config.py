@@ -203,3 +203,12 @@ def test_schedule(tmp_path):
     clash["pairs"].append({"motion": "lateral", "params": ["Sp", "Ds"], "grid": "table"})
     with pytest.raises(ConfigError, match="loop.schedule: .*Sp is searched in both"):
         load_config(write(tmp_path, clash))
+
+
+def test_thesis_fine_sweep():
+    fine, coarse = (load_config(ROOT / "sweeps" / f) for f in ("thesis_fine.yaml", "thesis.yaml"))
+    assert [g.label for g in fine.pairs] == TABLE_3_3 and fine.loop.schedule == "concurrent"
+    assert fine.n_nodes == 101236 and coarse.n_nodes == 1309
+    for f, c in zip(fine.pairs, coarse.pairs):
+        assert set(c.stiffness.values) <= set(f.stiffness.values)
+        assert set(c.damping.values) <= set(f.damping.values)
