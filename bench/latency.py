@@ -103,11 +103,18 @@ def main():
     ap.add_argument("--duration", type=float, default=2.0)
     ap.add_argument("--unroll", type=int, default=1)
     ap.add_argument("--variants", default=",".join(VARIANTS))
+    ap.add_argument("--print-best", type=int, metavar="BATCH",
+                    help="print the XLA_FLAGS of the fastest variant at BATCH in --out, exit")
     ap.add_argument("--worker", action="store_true")
     ap.add_argument("--variant", default="default")
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.print_best:
+        rows = [json.loads(line) for line in open(out / "latency.jsonl")]
+        rows = [r for r in rows if r["batch"] == args.print_best and r.get("ms_per_step")]
+        print(min(rows, key=lambda r: r["ms_per_step"])["xla_flags"] if rows else "")
+        return None
     if args.worker:
         return _worker(args)
     for name in args.variants.split(","):

@@ -61,10 +61,13 @@ def main():
         steps = []
         t_start = time.perf_counter()
 
-        def on_step(res, steps=steps, t_start=t_start):
+        def on_step(res, steps=steps, t_start=t_start, schedule=schedule):
             steps.append(dict(step=res.step, pair=res.grid.label, motion=res.grid.motion,
                               nodes=res.grid.size + 1, t_s=time.perf_counter() - t_start,
                               criterion=res.criterion_after))
+            # partial results survive a run cut off at its time limit
+            (args.out / "thesis_pass.json").write_text(json.dumps(
+                info | {"runs": runs | {schedule: {"partial": True, "steps": steps}}}, indent=1))
 
         res = loop.search(ev, config.start_theta(), config.pairs, settings,
                           on_grid_done=on_step, progress=False)
