@@ -82,9 +82,10 @@ def _worker(args):
                 sig = signal.random_vibration(duration=0.1, axis="x", fade_in=0.02)
                 rep = lambda x: distributed.replicate(x, None)   # noqa: E731
                 with rollout._mjx_promotion():
-                    text = sim._excite_jit.lower(
-                        sim._put(th), settled, rep(sig.displacement), rep(sig.velocity),
-                        rep(np.array([1.0, 0.0, 0.0]))).compile().as_text()
+                    text = sim._excite_rows_jit.lower(
+                        sim._put(th), settled, rep(sig.displacement[None]),
+                        rep(sig.velocity[None]), rep(np.array([[1.0, 0.0, 0.0]])),
+                        sim._put(np.zeros(batch, dtype=np.int32))).compile().as_text()
                 k = scan_body_kernels(text)
                 row.update(launches_per_step=k.get("launches"),
                            by_opcode=json.dumps(k.get("by_opcode", {})))

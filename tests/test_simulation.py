@@ -51,34 +51,24 @@ def test_settled_state_carries_body_weight_and_is_at_rest(csim):
 
 
 def test_mjx_matches_mujoco_c():
+    # One batch, each row with its own signal (excite_rows, as a sweep runs the motions):
+    # row 0 lateral ("y"), row 1 vertical; each equals MuJoCo C with that signal.
     cfg = rollout.SimConfig(settle_time=0.5, chunk_size=2, sample_rate=100.0)
     sig = signal.random_vibration(duration=1.0, seed=3, axis="y", fade_in=0.2)
+    sig_z = signal.random_vibration(duration=1.0, seed=4, axis="z", fade_in=0.2)
     thetas = np.stack([GRID, params.get_set("thesis_initial").to_array()])
     sim = rollout.Simulator(cfg)
     settled, t = sim.settle(thetas)
-    got = sim.excite(thetas, settled, t, sig)
-    csim = mujoco_c.CSimulator(cfg)
-    for i, theta in enumerate(thetas):
-        ref = csim.simulate(theta, sig)
-        assert got.settle_time[i] == pytest.approx(ref.settle_time[0])
-        np.testing.assert_allclose(got.platform, ref.platform, atol=1e-15)
-        np.testing.assert_allclose(got.segments[i, :, :, :3], ref.segments[0, :, :, :3],
-                                   atol=_MJX_TOL_M)
-        np.testing.assert_allclose(got.segments[i, :, :, 3:], ref.segments[0, :, :, 3:],
-                                   atol=_MJX_TOL_RAD)
-        assert np.abs(ref.segments[0]).max() > 1e-4     # it did move
-    assert not got.diverged.any()
-
-    # Several signals in one batch (excite_rows): row 0 keeps the lateral ("y") signal, row 1
-    # gets a vertical one; each equals its own single-signal run.
-    sig_z = signal.random_vibration(duration=1.0, seed=4, axis="z", fade_in=0.2)
     segs, div = sim.excite_rows(thetas, settled, [sig_z, sig], which=[1, 0])
-    np.testing.assert_allclose(segs[0], got.segments[0], rtol=0, atol=1e-12)
-    ref_z = csim.simulate(thetas[1], sig_z)
-    np.testing.assert_allclose(segs[1, :, :, :3], ref_z.segments[0, :, :, :3], atol=_MJX_TOL_M)
-    np.testing.assert_allclose(segs[1, :, :, 3:], ref_z.segments[0, :, :, 3:], atol=_MJX_TOL_RAD)
-    assert np.abs(segs[1, :, :, 2] - got.segments[1, :, :, 2]).max() > 1e-4   # not the y run
-    np.testing.assert_array_equal(sim.signal_record(sig)[1], got.platform)
+    csim = mujoco_c.CSimulator(cfg)
+    for i, (theta, s) in enumerate(zip(thetas, (sig, sig_z))):
+        ref = csim.simulate(theta, s)
+        assert t[i] == pytest.approx(ref.settle_time[0])
+        np.testing.assert_allclose(sim.signal_record(s)[1], ref.platform, atol=1e-15)
+        np.testing.assert_allclose(segs[i, :, :, :3], ref.segments[0, :, :, :3], atol=_MJX_TOL_M)
+        np.testing.assert_allclose(segs[i, :, :, 3:], ref.segments[0, :, :, 3:], atol=_MJX_TOL_RAD)
+        assert np.abs(ref.segments[0]).max() > 1e-4     # it did move
+    assert np.abs(segs[1, :, :, 2]).max() > 10 * np.abs(segs[0, :, :, 2]).max()   # z shaken
     assert not div.any()
     with pytest.raises(ValueError, match="out of range"):
         sim.excite_rows(thetas, settled, [sig], which=[0, 1])

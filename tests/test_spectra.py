@@ -135,6 +135,33 @@ def test_gains_for_responses_layout_and_vmap():
     np.testing.assert_allclose(per_node, out.gain, rtol=1e-12)
 
 
+def test_evaluator_gains_pad_rows_to_a_bucket_and_slice_back():
+    """responses_to_gains pads the batch to a power of two (one compiled shape for many grid
+    sizes); rows keep their own gains and a diverged row becomes NaN."""
+    from mjx_shm.search.evaluate import bucket_rows, responses_to_gains
+    from mjx_shm.simulate.rollout import Responses
+
+    x = np.arange(5.0)[:, None]
+    assert bucket_rows(x, 8).shape == (8, 1) and bucket_rows(x, 8)[5:].ravel().tolist() == [4] * 3
+    assert bucket_rows(np.zeros((8, 2)), 8).shape == (8, 2)
+    assert bucket_rows(np.zeros((9, 2)), 8).shape == (16, 2)
+    assert bucket_rows(np.zeros((1, 2))).shape == (64, 2)
+    assert bucket_rows(np.zeros((141, 2))).shape == (256, 2)
+    rng = np.random.default_rng(7)
+    t, cfg = 400, spectra.WelchConfig(fs=10.0, nperseg=100)
+    platform = rng.standard_normal(t)
+    segs = rng.standard_normal((3, t, 3, 6))
+    resp = Responses(time=np.arange(t) / 10.0, platform=platform, segments=segs,
+                     diverged=np.array([False, True, False]), settle_time=np.zeros(3))
+    got = responses_to_gains(resp, cfg)
+    assert got.gain.shape == (3, 3, 6, 50)
+    for i in (0, 2):
+        one = spectra.gains_for_responses(platform, segs[i:i + 1], cfg)
+        np.testing.assert_allclose(got.gain[i], np.asarray(one.gain)[0], rtol=1e-12)
+        np.testing.assert_allclose(got.coherence[i], np.asarray(one.coherence)[0], rtol=1e-12)
+    assert np.isnan(got.gain[1]).all()
+
+
 def test_band_mask_is_half_open():
     freqs = np.arange(1, 101) * 0.1                                 # 0.1 .. 10 Hz
     m = np.asarray(spectra.band_mask(freqs, 0.0, 8.0))

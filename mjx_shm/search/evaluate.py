@@ -169,13 +169,29 @@ class Simulation:
             self._pool = None
 
 
+def bucket_rows(x: np.ndarray, smallest: int = 64) -> np.ndarray:
+    """`x` with its first axis padded (last row repeated) to the next power of two
+    >= `smallest`.
+
+    The gains and criteria are jitted per shape; a grid search hands them every grid size
+    (21-141 rows for sweeps/thesis.yaml), and on an H100 the rounds that brought new sizes
+    took up to 12 s longer than a compiled batch (~2 s per new shape and motion, bench/
+    RESULTS.md). Buckets bound that to three shapes (64, 128, 256) for the thesis sweep."""
+    n = x.shape[0]
+    size = max(smallest, 1 << max(n - 1, 0).bit_length())
+    return x if size == n else np.concatenate([x, np.repeat(x[-1:], size - n, axis=0)])
+
+
 def responses_to_gains(resp: rollout.Responses, welch: spectra.WelchConfig) -> spectra.GainsArrays:
     """Gains of a batch; a diverged run's gains are NaN (its criterion becomes +inf)."""
-    g = spectra.gains_for_responses(np.asarray(resp.platform), np.asarray(resp.segments), welch)
+    segs = np.asarray(resp.segments)
+    g = spectra.gains_for_responses(np.asarray(resp.platform), bucket_rows(segs), welch)
+    n = segs.shape[0]
     bad = np.asarray(resp.diverged)[:, None, None, None]
     nan = np.where(bad, np.nan, 1.0)
-    return spectra.GainsArrays(np.asarray(g.freqs), np.asarray(g.gain) * nan,
-                               np.asarray(g.phase_deg) * nan, np.asarray(g.coherence) * nan)
+    return spectra.GainsArrays(np.asarray(g.freqs), np.asarray(g.gain)[:n] * nan,
+                               np.asarray(g.phase_deg)[:n] * nan,
+                               np.asarray(g.coherence)[:n] * nan)
 
 
 class SimEvaluator:
@@ -218,7 +234,8 @@ class SimEvaluator:
         out = []
         for (motion, _), (g, diverged) in zip(requests, self.gains_many(requests)):
             ref = self.reference_gains(motion)
-            crit = np.asarray(self._criterion(g.gain, ref, motion), dtype=float)
+            n = g.gain.shape[0]
+            crit = np.asarray(self._criterion(bucket_rows(g.gain), ref, motion), dtype=float)[:n]
             crit = np.where(diverged | ~np.isfinite(crit), np.inf, crit)
             out.append(EvalResult(criterion=crit, diverged=diverged | ~np.isfinite(crit)))
         return out

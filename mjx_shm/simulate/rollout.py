@@ -163,9 +163,8 @@ class Simulator(ModelSetup):
         self.mx = mjx.put_model(m, device=jax.local_devices()[0])
         self._sharding = _batch_sharding(config.devices)
         self._settle_jit = jax.jit(jax.vmap(self._settle_one))
-        self._excite_jit = jax.jit(jax.vmap(self._excite_one, in_axes=(0, 0, None, None, None)))
-        # Several signals in one batch (each row picks one): the three motions' grids or
-        # end-of-pass checks run as one program instead of one after another.
+        # Each row picks one of several signals: the three motions' grids or end-of-pass
+        # checks run as one program instead of one after another.
         self._excite_rows_jit = jax.jit(jax.vmap(self._excite_one,
                                                  in_axes=(0, 0, None, None, None, 0)))
 
@@ -304,25 +303,11 @@ class Simulator(ModelSetup):
 
     def excite(self, thetas, settled, settle_time, signal) -> Responses:
         """Shakes settled bodies with `signal` (a `simulate.signal.PlatformSignal`)."""
-        axis = np.zeros(3)
-        axis["xyz".index(signal.axis)] = 1.0
-        disp, vel, axis = (distributed.replicate(x, self._sharding)
-                           for x in (signal.displacement, signal.velocity, axis))
-        segs, plat, div = [], None, []
-        for start, block, keep in self._chunks(thetas):
-            sub = jax.tree_util.tree_map(
-                lambda x: _pad_rows(x[start:start + keep], block.shape[0]), settled)
-            with _mjx_promotion():
-                sub = jax.tree_util.tree_map(self._put, sub)
-                s, p, dv = self._excite_jit(self._put(block), sub, disp, vel, axis)
-            segs.append(distributed.to_host(s)[:keep])
-            div.append(distributed.to_host(dv)[:keep])
-            plat = distributed.to_host(p)[0]
-        n_samples = plat.shape[0]
-        step = self.config.substeps
-        time = np.asarray(signal.time)[step - 1:n_samples * step:step]
-        return Responses(time=time, platform=plat, segments=np.concatenate(segs),
-                         diverged=np.concatenate(div), settle_time=np.asarray(settle_time))
+        n = np.atleast_2d(np.asarray(thetas)).shape[0]
+        segs, div = self.excite_rows(thetas, settled, [signal], np.zeros(n, dtype=int))
+        time, plat = self.signal_record(signal)
+        return Responses(time=time, platform=plat, segments=segs, diverged=div,
+                         settle_time=np.asarray(settle_time))
 
     def excite_rows(self, thetas, settled, signals, which) -> tuple[np.ndarray, np.ndarray]:
         """Shakes settled bodies, row i with `signals[which[i]]`, all rows in one program.
