@@ -288,21 +288,23 @@ def _evaluate(evaluator: Evaluator, fingerprint: str, motion: str, thetas: np.nd
 def _evaluate_many(evaluator: Evaluator, fingerprint: str, requests, cache: NodeCache):
     """`_evaluate` of several (motion, thetas) requests, the uncached rows of all of them
     sent to the evaluator at once (`evaluate_many` where it has one)."""
-    keys, todo = [], []
+    keys, todo = [], []          # todo: per request, its uncached keys -> row index
     for motion, thetas in requests:
         ks = tuple(node_key(fingerprint, motion, t) for t in thetas)
         seen: dict[str, int] = {}
         for i, k in enumerate(ks):
-            if k not in cache and k not in seen and not any(k in t for _, _, t in todo):
+            if k not in cache and k not in seen and not any(k in t for t in todo):
                 seen[k] = i
         keys.append(ks)
-        todo.append((motion, thetas, seen))
-    batch = [(m, th[np.fromiter(seen.values(), dtype=int)]) for m, th, seen in todo if seen]
-    if batch:
+        todo.append(seen)
+    pending = [(motion, thetas[np.fromiter(seen.values(), dtype=int)], seen)
+               for (motion, thetas), seen in zip(requests, todo) if seen]
+    if pending:
+        batch = [(m, th) for m, th, _ in pending]
         many = getattr(evaluator, "evaluate_many", None)
         results = (many(batch) if many is not None
                    else [evaluator.evaluate(m, th) for m, th in batch])
-        for (m, th), res, seen in zip(batch, results, [s for _, _, s in todo if s]):
+        for (m, th, seen), res in zip(pending, results):
             crit = np.asarray(res.criterion, dtype=float).reshape(-1)
             div = np.asarray(res.diverged, dtype=bool).reshape(-1)
             if crit.shape != (th.shape[0],) or div.shape != (th.shape[0],):
@@ -313,7 +315,7 @@ def _evaluate_many(evaluator: Evaluator, fingerprint: str, requests, cache: Node
             for k, c, d in zip(seen, crit, div):
                 cache.put(k, c, d)
     out = []
-    for ks, (_, _, seen) in zip(keys, todo):
+    for ks, seen in zip(keys, todo):
         got = [cache.get(k) for k in ks]
         out.append((np.array([g[0] for g in got], dtype=float),
                     np.array([g[1] for g in got], dtype=bool), ks, len(seen)))
@@ -518,7 +520,6 @@ def search(evaluator: Evaluator, start_theta: np.ndarray, pairs: Sequence[PairGr
 def _refined(grid: PairGrid, step: StepResult, factor: float) -> PairGrid:
     i_s, i_d = grid.indices
     return grid.refine_around((step.theta_after[i_s], step.theta_after[i_d]), factor)
-
 
 
 def check_concurrent(pairs: Sequence[PairGrid]) -> None:

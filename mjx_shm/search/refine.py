@@ -602,16 +602,13 @@ def refine(objective: Objective, theta0, settings: RefineSettings,
             value, grad, per_motion = float(value), np.asarray(grad), np.asarray(per_motion)
             ok = np.isfinite(value) and np.all(np.isfinite(grad))
             theta = np.asarray(bounds.embed(z, base))
-            rows.append(_row(it, s, value, per_motion, objective.motions, theta,
-                             float(np.linalg.norm(grad)) if ok else np.nan, lr, ok,
-                             time.perf_counter() - t0))
+            _record(rows, it, s, value, per_motion, objective.motions, theta, grad, lr, ok,
+                    time.perf_counter() - t0)
             if ok and value < best[0]:
                 best = (value, theta)
             if out is not None:
                 write_history(Path(out), pd.DataFrame(rows, columns=history_columns(
                     objective.motions)))
-            log.info("refine start %d it %d: criterion %.6g |grad| %.3g%s", s, it, value,
-                     rows[-1]["grad_norm"], "" if ok else " (rejected: step undone)")
             if it == settings.iterations:
                 break
             if not ok:
@@ -652,13 +649,10 @@ def _refine_batched(objective, bounds, base, settings, starts, vg, out, t0) -> R
         theta = np.asarray(jax.vmap(lambda zz: bounds.embed(zz, base))(z))
         wall = time.perf_counter() - t0
         for s in np.flatnonzero(active):
-            rows.append(_row(it, int(s), float(value[s]), per_motion[s], objective.motions,
-                             theta[s], float(np.linalg.norm(grad[s])) if ok[s] else np.nan,
-                             float(lr[s]), bool(ok[s]), wall))
+            _record(rows, it, int(s), float(value[s]), per_motion[s], objective.motions,
+                    theta[s], grad[s], float(lr[s]), bool(ok[s]), wall)
             if ok[s] and value[s] < best[0]:
                 best = (float(value[s]), theta[s])
-            log.info("refine start %d it %d: criterion %.6g |grad| %.3g%s", s, it, value[s],
-                     rows[-1]["grad_norm"], "" if ok[s] else " (rejected: step undone)")
         if out is not None:
             write_history(Path(out), pd.DataFrame(rows, columns=history_columns(
                 objective.motions)))
@@ -679,6 +673,14 @@ def _refine_batched(objective, bounds, base, settings, starts, vg, out, t0) -> R
     history = history.sort_values(["start", "iteration"], kind="stable", ignore_index=True)
     return RefineResult(theta=np.asarray(best[1]), criterion=float(best[0]), history=history,
                         n_evaluations=n_eval, wall_s=time.perf_counter() - t0)
+
+
+def _record(rows, it, start, value, per_motion, motions, theta, grad, lr, ok, wall) -> None:
+    """Appends one history row (`history_columns`) and logs it."""
+    rows.append(_row(it, start, value, per_motion, motions, theta,
+                     float(np.linalg.norm(grad)) if ok else np.nan, lr, ok, wall))
+    log.info("refine start %d it %d: criterion %.6g |grad| %.3g%s", start, it, value,
+             rows[-1]["grad_norm"], "" if ok else " (rejected: step undone)")
 
 
 def _row(it, start, value, per_motion, motions, theta, grad_norm, lr, ok, wall) -> dict:

@@ -337,9 +337,7 @@ class Simulator(ModelSetup):
         for start, block, keep in self._chunks(thetas):
             sub = jax.tree_util.tree_map(
                 lambda x: _pad_rows(x[start:start + keep], block.shape[0]), settled)
-            idx = np.concatenate([which[start:start + keep],
-                                  np.repeat(which[start + keep - 1:start + keep],
-                                            block.shape[0] - keep)])
+            idx = np.pad(which[start:start + keep], (0, block.shape[0] - keep), mode="edge")
             with _mjx_promotion():
                 sub = jax.tree_util.tree_map(self._put, sub)
                 s, dv = self._excite_rows_jit(self._put(block), sub, disp, vel, axes,

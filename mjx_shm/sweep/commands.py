@@ -17,6 +17,7 @@ def register(subparsers) -> None:
     p.add_argument("--restart", action="store_true",
                    help="move existing results in the output folder aside and start afresh")
     p.add_argument("--max-passes", type=int, help="override loop.max_passes")
+    # loop.SCHEDULES, spelled out: importing the search here would load NumPy for every command
     p.add_argument("--schedule", choices=("sequential", "concurrent"),
                    help="override loop.schedule (concurrent: the motions' chains side by side)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
