@@ -33,6 +33,8 @@ def main():
     ap.add_argument("--sweep", type=Path, default=ROOT / "sweeps" / "thesis.yaml")
     ap.add_argument("--schedules", default="sequential,concurrent")
     ap.add_argument("--duration", type=float, help="override simulation.duration (s)")
+    ap.add_argument("--backend", help="override simulation.backend (mjx, fused, ...)")
+    ap.add_argument("--tag", default="", help="suffix of the output file name")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     dev = jax.devices()[0]
@@ -43,6 +45,10 @@ def main():
     if args.duration:
         config = dataclasses.replace(config, simulation=dataclasses.replace(
             config.simulation, duration=args.duration))
+    if args.backend:
+        config = dataclasses.replace(config, simulation=dataclasses.replace(
+            config.simulation, backend=args.backend))
+    out_file = args.out / f"thesis_pass{args.tag}.json"
     info.update(duration_s=config.simulation.duration, chunk_size=config.batch.chunk_size,
                 nodes=config.n_nodes)
     t0 = time.perf_counter()
@@ -66,7 +72,7 @@ def main():
                               nodes=res.grid.size + 1, t_s=time.perf_counter() - t_start,
                               criterion=res.criterion_after))
             # partial results survive a run cut off at its time limit
-            (args.out / "thesis_pass.json").write_text(json.dumps(
+            out_file.write_text(json.dumps(
                 info | {"runs": runs | {schedule: {"partial": True, "steps": steps}}}, indent=1))
 
         res = loop.search(ev, config.start_theta(), config.pairs, settings,
@@ -79,13 +85,13 @@ def main():
         print(json.dumps({"schedule": schedule, "wall_s": round(wall, 1),
                           "total": res.passes[-1].total, "evaluated": res.n_evaluated}),
               flush=True)
-        (args.out / "thesis_pass.json").write_text(json.dumps(info | {"runs": runs}, indent=1))
+        out_file.write_text(json.dumps(info | {"runs": runs}, indent=1))
     if {"sequential", "concurrent"} <= set(runs):
         a, b = (np.array(list(runs[s]["theta"].values())) for s in ("sequential", "concurrent"))
         diff = {n: (x, y) for n, x, y in zip(names.PARAM_NAMES, a, b) if x != y}
         info["schedules_differ_in"] = diff
         print("parameters where the schedules differ:", diff or "none")
-    (args.out / "thesis_pass.json").write_text(json.dumps(info | {"runs": runs}, indent=1))
+    out_file.write_text(json.dumps(info | {"runs": runs}, indent=1))
     print(json.dumps({k: v for k, v in info.items() if k != "schedules_differ_in"}))
 
 

@@ -70,13 +70,17 @@ class SimSettings:
                                                          self.duration / 2))
 
 
+# fused: this model's dynamics as one GPU kernel per batch (simulate/fused.py, kernel.py).
+BACKENDS = ("auto", "mjx", "fused", "mujoco")
+
+
 def resolve_backend(name: str) -> str:
     """auto: MJX on a GPU or under `jax.distributed` (only MJX spans processes), else C."""
     multi = jax.process_count() > 1
     if name == "auto":
         return "mjx" if (multi or jax.default_backend() == "gpu") else "mujoco"
-    if name not in ("mjx", "mujoco"):
-        raise ValueError(f"unknown backend {name!r}: use auto, mjx or mujoco")
+    if name not in BACKENDS[1:]:
+        raise ValueError(f"unknown backend {name!r}: use {', '.join(BACKENDS)}")
     if multi and name == "mujoco":
         raise ValueError("backend mujoco runs on one host; a multi-process (jax.distributed) "
                          "sweep needs backend mjx or auto")
@@ -132,9 +136,14 @@ class Simulation:
         sizes = [t.shape[0] for _, t in requests]
         bounds = np.cumsum([0] + sizes)
         thetas = np.concatenate([t for _, t in requests])
-        if self.backend == "mjx":
+        if self.backend in ("mjx", "fused"):
             if self._mjx is None:
-                self._mjx = rollout.Simulator(self.config)
+                if self.backend == "fused":
+                    from mjx_shm.simulate import fused
+
+                    self._mjx = fused.FusedSimulator(self.config)
+                else:
+                    self._mjx = rollout.Simulator(self.config)
             motions = list(names.MOTIONS)   # always all three signals: one compiled program
             which = np.concatenate([np.full(n, motions.index(m)) for (m, _), n
                                     in zip(requests, sizes)])

@@ -22,7 +22,7 @@ from mjx_shm.search.grid import Axis, GridError, PairGrid
 from mjx_shm.search.loop import SCHEDULES, SearchSettings, check_concurrent
 
 CRITERIA = ("new", "original")            # Eqs 6.1-6.4 / Eqs 3.2-3.7
-BACKENDS = ("auto", "mjx", "mujoco")      # mujoco: the MuJoCo C backend (same contact code)
+BACKENDS = ("auto", "mjx", "fused", "mujoco")  # mujoco: MuJoCo C; fused: one GPU kernel per batch
 _BAND_HZ = 8.0                            # criterion band (0, 8] Hz: sampling must resolve it
 
 # Stiffness -> its damping, for the same joint (Table 2-4) or contact (Table 2-5).

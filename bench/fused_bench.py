@@ -1,0 +1,105 @@
+"""The fused backend (one GPU kernel per batch) against MJX, in one run on one device.
+
+Plain Python: `python bench/fused_bench.py --out DIR [--batches 128,1024,16384]`.
+For each batch: compile and run times of the fused settle and excitation kernels, steps per
+second; at the first batch also MJX on the same parameters and signal (the baseline, and the
+check that both give the same responses: max |difference| of the recorded segments against
+their range). Writes DIR/fused.jsonl (one row per measurement, appended as it goes, so a run
+cut off keeps what it finished) and DIR/fused.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import gpu_bench  # noqa: E402
+
+from mjx_shm.simulate import fused, rollout, signal  # noqa: E402
+
+
+def _timed(fn):
+    t0 = time.perf_counter()
+    out = fn()
+    jax.block_until_ready(out)
+    return out, time.perf_counter() - t0
+
+
+def run_backend(name, batch, duration, settle_time, block, num_warps):
+    cfg = rollout.SimConfig(chunk_size=batch, settle_time=settle_time)
+    sim = (rollout.Simulator(cfg) if name == "mjx" else
+           fused.FusedSimulator(cfg, kernel="pallas", block=block, num_warps=num_warps))
+    th = gpu_bench._thetas(batch)
+    sig = signal.random_vibration(duration=duration, axis="x", fade_in=0.2)
+    (settled, ts), t_settle_first = _timed(lambda: sim.settle(th))
+    _, t_settle = _timed(lambda: sim.settle(th))
+    r, t_first = _timed(lambda: sim.excite(th, settled, ts, sig).segments)
+    runs = [_timed(lambda: sim.excite(th, settled, ts, sig).segments)[1] for _ in range(2)]
+    t_run = float(np.median(runs))
+    steps = sig.n_samples // cfg.substeps * cfg.substeps
+    settle_steps = int(round(settle_time / cfg.timestep))
+    row = dict(backend=name, batch=batch, block=block, num_warps=num_warps,
+               duration_s=duration, steps=steps, settle_compile_s=t_settle_first - t_settle,
+               settle_s=t_settle, settle_ms_per_step=1e3 * t_settle / settle_steps,
+               excite_compile_s=t_first - t_run, excite_s=t_run,
+               ms_per_step=1e3 * t_run / steps, steps_per_s=batch * steps / t_run,
+               settle_time_mean=float(np.mean(ts)))
+    return row, np.asarray(r), np.asarray(ts)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--batches", default="128,1024,16384")
+    ap.add_argument("--duration", type=float, default=2.0)
+    ap.add_argument("--settle-time", type=float, default=0.5)
+    ap.add_argument("--block", type=int, default=32)
+    ap.add_argument("--num-warps", type=int, default=1)
+    ap.add_argument("--mjx-baseline", type=int, default=1, help="0: skip MJX")
+    args = ap.parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    dev = jax.devices()[0]
+    info = dict(device=getattr(dev, "device_kind", str(dev)), jax=jax.__version__,
+                date=time.strftime("%Y-%m-%dT%H:%M:%S"))
+    rows = []
+
+    def record(row):
+        row = info | row
+        rows.append(row)
+        with open(args.out / "fused.jsonl", "a") as f:
+            f.write(json.dumps(row) + "\n")
+        print(json.dumps(row), flush=True)
+
+    for i, batch in enumerate(int(b) for b in args.batches.split(",")):
+        row, segs, ts = run_backend("fused", batch, args.duration, args.settle_time,
+                                    args.block, args.num_warps)
+        if i == 0 and args.mjx_baseline:
+            mrow, msegs, mts = run_backend("mjx", batch, args.duration, args.settle_time,
+                                           args.block, args.num_warps)
+            scale = np.abs(msegs).max(axis=(0, 1))          # per segment and channel
+            rel = np.abs(segs - msegs).max(axis=(0, 1)) / np.where(scale > 0, scale, 1.0)
+            row.update(max_rel_diff_vs_mjx=float(rel.max()),
+                       max_abs_diff_vs_mjx=float(np.abs(segs - msegs).max()),
+                       settle_time_diff_s=float(np.abs(ts - mts).max()))
+            record(mrow)
+        record(row)
+    cols = ["backend", "batch", "block", "ms_per_step", "steps_per_s", "excite_compile_s",
+            "settle_ms_per_step", "settle_compile_s", "max_rel_diff_vs_mjx"]
+    lines = [f"Device: {info['device']}, jax {info['jax']}, {info['date']}", "",
+             "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    for r in rows:
+        lines.append("| " + " | ".join(
+            f"{r.get(c):.4g}" if isinstance(r.get(c), float) else str(r.get(c, ""))
+            for c in cols) + " |")
+    (args.out / "fused.md").write_text("\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+    main()

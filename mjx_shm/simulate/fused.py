@@ -1,0 +1,240 @@
+"""The `fused` backend: the same settle/excite programs as `rollout.Simulator`, with MJX's step
+replaced by this model's dynamics unrolled into scalar arithmetic (`simulate.tree`).
+
+Same physics, same contact law, same recording and divergence rules as the MJX backend (tests
+compare both with MuJoCo C); what changes is how XLA sees one step: a chain of elementwise
+operations on (batch,) arrays instead of ~490 small kernels, so a GPU step at the thesis's
+grid sizes costs a few kernel launches (bench/NOTES.md entry 7). Only the simulation is fused;
+the gradient refinement keeps MJX.
+
+State between settle and excite: a dict of qpos (nq,), qvel (nv,) and the settled pose of the
+response bodies (xpos (3, 3), xmat (3, 3, 3)), batch axis first.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mjx_shm.simulate import contact, rollout, tree
+
+
+KERNELS = ("auto", "pallas", "interpret", "xla")
+
+
+class FusedSimulator(rollout.Simulator):
+    """`rollout.Simulator` with the fused step (backend `fused`).
+
+    kernel: "pallas" runs each batch chunk as one GPU kernel (`simulate.kernel`); "xla" keeps
+    the vmapped scans of the base class with the fused step inside (any platform; on XLA:CPU
+    its compilation takes minutes); "interpret" is the Pallas kernel run by Pallas's
+    interpreter (CPU tests of the kernel's loops); "auto" is pallas on one GPU, else xla.
+    """
+
+    def __init__(self, config: rollout.SimConfig = rollout.SimConfig(), model=None, fixed=None,
+                 kernel: str = "auto", block: int = 32, num_warps: int = 1):
+        if kernel not in KERNELS:
+            raise ValueError(f"kernel {kernel!r}: use one of {', '.join(KERNELS)}")
+        super().__init__(config, model, fixed)
+        self.tree = tree.TreeModel.from_model(self.mj_model)
+        if kernel == "auto":
+            kernel = ("pallas" if jax.default_backend() == "gpu" and self._sharding is None
+                      else "xla")
+        if kernel != "xla" and self._sharding is not None:
+            raise ValueError("the fused kernel runs on one device: set batch.devices: 1 or "
+                             "use kernel xla")
+        self.kernel = kernel
+        self._runner = None
+        if kernel in ("pallas", "interpret"):
+            from mjx_shm.simulate import kernel as kernel_lib
+
+            self._runner = kernel_lib.KernelRunner(self, block=block, num_warps=num_warps,
+                                                   interpret=kernel == "interpret")
+            self._settled_jit = jax.jit(jax.vmap(self._settled_state))
+        pm = self.param_map
+        self._stiff_of_joint = {int(j): int(p) for j, p in zip(pm.stiff_jnt, pm.stiff_param)}
+        self._damp_of_dof = {int(k): int(p) for k, p in zip(pm.damp_dof, pm.damp_param)}
+        g = self.geom
+        self._pairs = [dict(body=int(g.body_id[p]), semi_axes=tree.const(g.semi_axes[p]),
+                            degree=float(g.degree[p]), geom_pos=tree.const(g.geom_pos[p]),
+                            geom_mat=tree.const(g.geom_mat[p]),
+                            plane_point=tree.const(g.plane_point[p]),
+                            normal=tree.const(g.plane_normal[p]),
+                            friction=float(g.friction[p]))
+                       for p in range(len(g.names))]
+
+    # ---- batched API on the kernel (the base class's scans otherwise) ------------------
+    def _settled_state(self, qpos):
+        xpos, xmat = self._pose(tree.kinematics(self.tree, tuple(qpos[i]
+                                                                for i in range(self.tree.nq))))
+        return dict(qpos=qpos, qvel=jnp.zeros(self.tree.nv, qpos.dtype), xpos=xpos, xmat=xmat)
+
+    def settle(self, thetas):
+        if self._runner is None:
+            return super().settle(thetas)
+        states, times = [], []
+        for _, block, keep in self._chunks(thetas):
+            q, t = self._runner.settle(block)
+            states.append(self._settled_jit(q[:keep]))
+            times.append(np.asarray(t)[:keep])
+        return (jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *states),
+                np.concatenate(times))
+
+    def excite_rows(self, thetas, settled, signals, which):
+        if self._runner is None:
+            return super().excite_rows(thetas, settled, signals, which)
+        if len({s.n_samples for s in signals}) != 1:
+            raise ValueError("excite_rows: the signals must have the same length")
+        which = np.asarray(which, dtype=np.int32).reshape(-1)
+        if which.size and (which.min() < 0 or which.max() >= len(signals)):
+            raise ValueError(f"excite_rows: signal index out of range 0..{len(signals) - 1}")
+        dtype = jnp.result_type(float)
+        disp = jnp.asarray(np.stack([s.displacement for s in signals]), dtype)
+        vel = jnp.asarray(np.stack([s.velocity for s in signals]), dtype)
+        segs, div = [], []
+        for start, block, keep in self._chunks(thetas):
+            rows = block.shape[0]
+            part = jax.tree_util.tree_map(lambda x: rollout._pad_rows(x[start:start + keep],
+                                                                      rows), settled)
+            idx = np.pad(which[start:start + keep], (0, rows - keep), mode="edge")
+            amp = np.zeros((rows, len(signals), 3))
+            for j, sig in enumerate(signals):   # row r follows signal idx[r] along its axis
+                amp[idx == j, j, "xyz".index(sig.axis)] = 1.0
+            pose = jnp.concatenate([part["xpos"], part["xmat"].reshape(rows, -1, 9)], axis=-1)
+            s, dv = self._runner.excite(block, part["qpos"], pose.reshape(rows, -1),
+                                        jnp.asarray(amp.reshape(rows, -1), dtype), disp, vel)
+            segs.append(np.asarray(s)[:keep])
+            div.append(np.asarray(dv)[:keep])
+        return np.concatenate(segs), np.concatenate(div)
+
+    # ---- parameters -------------------------------------------------------------------
+    def _joint_params(self, theta, extra_damping=None):
+        """Per-joint stiffness and per-dof damping (tuples of scalars) from theta (32,)."""
+        stiff = tuple(theta[self._stiff_of_joint[j]] if j in self._stiff_of_joint else s
+                      for j, s in enumerate(self.tree.stiffness))
+        damp = [theta[self._damp_of_dof[k]] if k in self._damp_of_dof else b
+                for k, b in enumerate(self.tree.damping)]
+        if extra_damping is not None:
+            damp = [tree._add(b, float(e)) for b, e in zip(damp, extra_damping)]
+        return stiff, tuple(damp)
+
+    # ---- one step ---------------------------------------------------------------------
+    def _contact_wrenches(self, kin, vel, k, c, px, pv):
+        """`contact.contact_forces` for every pair, in scalar form: spatial forces (torque
+        about the world origin, force) per body. Tested equal to the array version."""
+        cfg = self.config
+        eps, peps = contact._SUPPORT_EPS, contact.POINT_EPS
+        wrenches = {}
+        for p, pair in enumerate(self._pairs):
+            b, n = pair["body"], pair["normal"]
+            rmat = kin.xmat[b]
+            rot = tree.matmul(rmat, pair["geom_mat"])
+            centre = tree.vadd(kin.xpos[b], tree.matvec(rmat, pair["geom_pos"]))
+            d_local = tree.tmatvec(rot, tuple(-x for x in n))
+            q = pair["degree"] / (pair["degree"] - 1.0)
+            u = tuple(a * x for a, x in zip(pair["semi_axes"], d_local))
+            power = (lambda x, e: x if e == 1.0 else x**e)               # noqa: E731
+            h = power(sum(power(ui * ui + eps**2, 0.5 * q) for ui in u), 1.0 / q)
+            hq = power(h, q - 1.0)
+            p_local = tuple(a * ui * power(ui * ui + peps**2, 0.5 * (q - 2.0)) / hq
+                            for a, ui in zip(pair["semi_axes"], u))
+            point = tree.vadd(centre, tree.matvec(rot, p_local))
+            surface = tree.vadd(pair["plane_point"], px)
+            delta = tree.dot(n, tree.vsub(surface, centre)) + h
+            w, v0 = vel[b]
+            v_rel = tree.vsub(tree.vadd(v0, tree.cross(w, point)), pv)
+            v_n = tree.dot(v_rel, n)
+            xp = tree.xp_of(delta, v_n, k[p], c[p])
+            onset = (xp.clip(delta / cfg.damping_onset, 0.0, 1.0) if cfg.damping_onset > 0
+                     else 1.0)
+            f_n = xp.where(delta > 0, xp.maximum(k[p] * delta - onset * c[p] * v_n, 0.0), 0.0)
+            v_t = tree.vsub(v_rel, tree.scale(v_n, n))
+            slip = xp.sqrt(tree.dot(v_t, v_t) + cfg.friction_velocity**2)
+            force = tree.vsub(tree.scale(f_n, n), tree.scale(pair["friction"] * f_n / slip, v_t))
+            wrench = (tree.cross(point, force), force)
+            wrenches[b] = wrench if b not in wrenches else tree._sadd(wrenches[b], wrench)
+        return wrenches
+
+    def _fused_step(self, qpos, qvel, stiff, damp, k, c, px, pv):
+        """One physics step from arrays qpos (nq,), qvel (nv,). Returns the new (qpos, qvel)
+        arrays and the kinematics of the state the step started from (what the MJX backend
+        records)."""
+        q = tuple(qpos[i] for i in range(self.tree.nq))
+        v = tuple(qvel[i] for i in range(self.tree.nv))
+        kin = tree.kinematics(self.tree, q)
+        vel, acc = tree.velocities(self.tree, kin, v)
+        px, pv = tuple(px[i] for i in range(3)), tuple(pv[i] for i in range(3))
+        wrenches = self._contact_wrenches(kin, vel, k, c, px, pv)
+        qn, vn = tree.euler_step(self.tree, q, v, stiff, damp, wrenches, kin=kin,
+                                 vel_acc=(vel, acc))
+        xp = tree.xp_of(*qn, *vn)
+        return xp.stack(qn), xp.stack(vn), kin
+
+    def _pose(self, kin):
+        bodies = [int(b) for b in self._resp_bodies]
+        return (jnp.stack([jnp.stack(kin.xpos[b]) for b in bodies]),
+                jnp.stack([jnp.stack([jnp.stack(r) for r in kin.xmat[b]]) for b in bodies]))
+
+    # ---- one trajectory (vmapped by the base class) ------------------------------------
+    def _settle_one(self, theta):
+        cfg, tm = self.config, self.tree
+        stiff, damp = self._joint_params(theta, self._settle_damping)
+        k, c = self._contact_coeffs(theta)
+        zero = jnp.zeros(3)
+        n_chunks = max(1, int(round(cfg.settle_time / (cfg.settle_chunk * cfg.timestep))))
+        qpos0 = jnp.asarray(self.mj_model.qpos0) + 0.0 * theta[0]
+
+        def step(carry, i):
+            qpos, qvel, done, t = carry
+            qn, vn, _ = self._fused_step(qpos, qvel, stiff, damp, k, c, zero, zero)
+            qpos, qvel = jnp.where(done, qpos, qn), jnp.where(done, qvel, vn)
+            t = jnp.where(done, t, t + cfg.timestep)
+            check = (i % cfg.settle_chunk) == cfg.settle_chunk - 1
+            done = done | (check & (jnp.max(jnp.abs(qvel)) < cfg.settle_tol))
+            return (qpos, qvel, done, t), None
+
+        carry0 = (qpos0, jnp.zeros(tm.nv, qpos0.dtype), jnp.array(False), jnp.array(0.0))
+        (qpos, _, _, t), _ = jax.lax.scan(step, carry0,
+                                          jnp.arange(n_chunks * cfg.settle_chunk))
+        xpos, xmat = self._pose(tree.kinematics(tm, tuple(qpos[i] for i in range(tm.nq))))
+        return dict(qpos=qpos, qvel=jnp.zeros(tm.nv, qpos.dtype), xpos=xpos, xmat=xmat), t
+
+    def _excite_one(self, theta, settled, disp, vel, axis, which=None):
+        cfg = self.config
+        stiff, damp = self._joint_params(theta)
+        k, c = self._contact_coeffs(theta)
+        sub = cfg.substeps
+        n_samples = disp.shape[-1] // sub
+        if which is None:
+            platform = lambda x, i: x[i] * axis                       # noqa: E731
+        else:
+            platform = lambda x, i: x[which, i] * axis[which]         # noqa: E731
+        pelvis = list(int(b) for b in self._resp_bodies).index(self._pelvis)
+        ref_pos, ref_mat = settled["xpos"], settled["xmat"]
+
+        def step(carry, i):
+            qpos, qvel, diverged, buf = carry
+            qn, vn, kin = self._fused_step(qpos, qvel, stiff, damp, k, c,
+                                           platform(disp, i), platform(vel, i))
+            xpos, xmat = self._pose(kin)
+            bad = (~jnp.all(jnp.isfinite(qn)) | ~jnp.all(jnp.isfinite(vn))
+                   | (jnp.linalg.norm(xpos[pelvis] - ref_pos[pelvis]) > cfg.max_excursion))
+            diverged = diverged | (((i % sub) == sub - 1) & bad)
+            qpos = jnp.where(diverged, settled["qpos"], qn)
+            qvel = jnp.where(diverged, settled["qvel"], vn)
+            rel = jnp.einsum("bji,bjk->bik", ref_mat, xmat)
+            seg = jnp.concatenate([xpos - ref_pos, rollout.cardan_xyz(rel)], axis=-1)
+            buf = jax.lax.dynamic_update_index_in_dim(buf, seg, i // sub, axis=0)
+            return (qpos, qvel, diverged, buf), None
+
+        buf0 = jnp.zeros((n_samples, len(self._resp_bodies), 6), settled["qpos"].dtype)
+        (_, _, diverged, segs), _ = jax.lax.scan(
+            step, (settled["qpos"], settled["qvel"], jnp.array(False), buf0),
+            jnp.arange(n_samples * sub), unroll=cfg.unroll)
+        segs = jnp.where(diverged, jnp.zeros_like(segs), segs)
+        if which is not None:
+            return segs, diverged
+        plat = disp[sub - 1:n_samples * sub:sub]
+        return segs, plat, diverged
+

@@ -1,0 +1,170 @@
+"""The fused backend's physics (simulate/tree.py, fused.py) against MuJoCo C, in float64.
+
+The scalar code runs eagerly on NumPy floats here (no XLA compilation: a traced step of this
+model takes minutes to compile on XLA:CPU), the same code that the GPU kernel and the XLA
+scans trace. The kernel's loops are checked by the opt-in heavy test at the end and, on a
+GPU, by bench/fused_bench.py against MJX.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+from mjx_shm.model import builder, params
+from mjx_shm.simulate import contact, fused, mujoco_c, rollout, signal, tree
+
+
+@pytest.fixture(scope="module")
+def model():
+    return builder.load_model()
+
+
+@pytest.fixture(scope="module")
+def tm(model):
+    return tree.TreeModel.from_model(model)
+
+
+def _random_state(m, rng, spread=0.05):
+    q = m.qpos0 + spread * rng.standard_normal(m.nq)
+    q[3:7] /= np.linalg.norm(q[3:7])
+    return q, 0.5 * rng.standard_normal(m.nv)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_tree_step_matches_mj_step(model, tm, seed):
+    """One Euler step (implicit damping, springs, gravity, external forces on every body)
+    equals `mj_step` to round-off: 1e-11 in qpos, 1e-9 in qvel (|qvel| ~ 1)."""
+    m = model
+    rng = np.random.default_rng(seed)
+    d = mujoco.MjData(m)
+    damping = m.dof_damping.copy()
+    m.dof_damping[:] = np.abs(rng.standard_normal(m.nv)) * 5.0
+    try:
+        d.qpos[:], d.qvel[:] = _random_state(m, rng)
+        xfrc = 10.0 * rng.standard_normal((m.nbody, 6))
+        xfrc[0] = 0.0
+        d.xfrc_applied[:] = xfrc
+        q0, v0 = d.qpos.copy(), d.qvel.copy()
+        mujoco.mj_step(m, d)
+        q, v = tuple(map(float, q0)), tuple(map(float, v0))
+        kin = tree.kinematics(tm, q)
+        wrenches = {b: (tree.vadd(tuple(xfrc[b, 3:]), tree.cross(kin.com[b], tuple(xfrc[b, :3]))),
+                        tuple(xfrc[b, :3])) for b in tm.bodies}
+        qn, vn = tree.euler_step(tm, q, v, tm.stiffness, tuple(m.dof_damping), wrenches, kin=kin)
+    finally:
+        m.dof_damping[:] = damping
+    np.testing.assert_allclose(qn, d.qpos, rtol=0, atol=1e-11)
+    np.testing.assert_allclose(vn, d.qvel, rtol=0, atol=1e-9)
+
+
+def test_tree_kinematics_matches_mj_kinematics(model, tm):
+    rng = np.random.default_rng(3)
+    d = mujoco.MjData(model)
+    d.qpos[:], _ = _random_state(model, rng, spread=0.3)
+    mujoco.mj_kinematics(model, d)
+    kin = tree.kinematics(tm, tuple(map(float, d.qpos)))
+    for b in tm.bodies:
+        np.testing.assert_allclose(kin.xpos[b], d.xpos[b], atol=1e-13)
+        np.testing.assert_allclose(kin.xmat[b], d.xmat[b].reshape(3, 3), atol=1e-13)
+        np.testing.assert_allclose(kin.com[b], d.xipos[b], atol=1e-13)
+
+
+def test_tree_refuses_what_it_does_not_implement():
+    xml = """<mujoco><worldbody><body><joint type="hinge" range="-1 1" limited="true"/>
+             <geom size="0.1" mass="1"/></body></worldbody><actuator/></mujoco>"""
+    with pytest.raises(ValueError, match="joint limits"):
+        tree.TreeModel.from_model(mujoco.MjModel.from_xml_string(xml))
+
+
+@pytest.fixture(scope="module")
+def sim():
+    return fused.FusedSimulator(rollout.SimConfig(), kernel="xla")
+
+
+def test_fused_contact_matches_contact_forces(model, sim):
+    """The scalar contact wrenches equal `contact.contact_forces` (the MJX/MuJoCo C law),
+    with every pair penetrating and sliding (pelvis lowered 2 cm, random velocities)."""
+    rng = np.random.default_rng(4)
+    m = sim.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:], d.qvel[:] = _random_state(m, rng, spread=0.01)
+    d.qpos[2] -= 0.02
+    mujoco.mj_forward(m, d)
+    theta = params.get_set("thesis_initial").to_array()
+    k, c = (np.asarray(x) for x in params.contact_coefficients(theta, sim.fixed))
+    px, pv = np.array([0.012, -0.002, 0.003]), np.array([0.05, 0.02, -0.03])
+    ref = contact.contact_forces(sim.geom, d.xpos, d.xmat.reshape(-1, 3, 3), d.cvel,
+                                 d.subtree_com[m.body_rootid], px, pv, k, c,
+                                 sim.config.friction_velocity, sim.config.damping_onset)
+    assert np.all(ref["penetration"] > 0)
+    xfrc = contact.to_xfrc(sim.geom, ref["force"], ref["point"], d.xipos)
+    kin = tree.kinematics(sim.tree, tuple(map(float, d.qpos)))
+    vel, _ = tree.velocities(sim.tree, kin, tuple(map(float, d.qvel)))
+    got = sim._contact_wrenches(kin, vel, tuple(k), tuple(c), tuple(px), tuple(pv))
+    assert set(got) == set(int(b) for b in sim.geom.body_id)
+    for b, (torque, force) in got.items():
+        f, t = xfrc[b, :3], xfrc[b, 3:]
+        np.testing.assert_allclose(force, f, rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(torque, t + np.cross(d.xipos[b], f), rtol=1e-12, atol=1e-9)
+
+
+def test_fused_steps_follow_mujoco_c_with_contacts(sim):
+    """150 steps of the fused step, seat shaking vertically, from the unsettled posture (the
+    body drops onto the seat: contacts engage mid-run), against `mujoco_c.CSimulator.step`:
+    positions within 1e-9 m/rad."""
+    csim = mujoco_c.CSimulator(sim.config)
+    theta = params.get_set("thesis_initial").to_array()
+    m = csim._model_for(theta)
+    d = mujoco.MjData(m)
+    k, c = (np.asarray(x) for x in params.contact_coefficients(theta, sim.fixed))
+    stiff, damp = sim._joint_params(tuple(map(float, theta)))
+    sig = signal.random_vibration(duration=0.2, axis="z", fade_in=0.05, seed=1)
+    axis = np.array([0.0, 0.0, 1.0])
+    q, v = m.qpos0.copy(), np.zeros(m.nv)
+    touched = False
+    for i in range(150):
+        px, pv = sig.displacement[i] * axis, sig.velocity[i] * axis
+        out = csim.step(m, d, k, c, px, pv)
+        touched |= bool(np.any(out["normal_force"] > 0))
+        q, v, _ = sim._fused_step(q, v, stiff, damp, tuple(k), tuple(c), px, pv)
+    assert touched
+    np.testing.assert_allclose(q, d.qpos, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(v, d.qvel, rtol=0, atol=1e-7)
+
+
+def test_fused_backend_is_selectable():
+    from mjx_shm.search import evaluate
+
+    assert evaluate.resolve_backend("fused") == "fused"
+    with pytest.raises(ValueError, match="fused"):
+        evaluate.resolve_backend("fast")
+    with pytest.raises(ValueError, match="kernel"):
+        fused.FusedSimulator(rollout.SimConfig(), kernel="cuda")
+
+
+# Opt-in (pytest -m heavy): the kernel in Pallas's interpreter and the XLA scans each take
+# minutes to compile on a 2-core CPU.
+@pytest.mark.heavy
+def test_kernel_interpreted_matches_mjx():
+    import jax
+
+    cfg = rollout.SimConfig(chunk_size=4, settle_time=0.2)
+    th = np.stack([params.get_set("thesis_initial").to_array()] * 3)
+    th[1] *= 1.1
+    th[2] *= 0.9
+    sigs = [signal.random_vibration(duration=0.3, axis=a, fade_in=0.1, seed=i)
+            for i, a in enumerate("xyz")]
+    which = np.array([2, 0, 1])
+    with jax.experimental.enable_x64():
+        ref = rollout.Simulator(cfg)
+        st, ts = ref.settle(th)
+        segs, div = ref.excite_rows(th, st, sigs, which)
+        ker = fused.FusedSimulator(cfg, kernel="interpret", block=4)
+        st2, ts2 = ker.settle(th)
+        segs2, div2 = ker.excite_rows(th, st2, sigs, which)
+    np.testing.assert_allclose(ts2, ts)
+    np.testing.assert_array_equal(div2, div)
+    np.testing.assert_allclose(np.asarray(st2["qpos"]), np.asarray(st.qpos), atol=1e-10)
+    np.testing.assert_allclose(segs2, segs, atol=1e-10)
