@@ -206,10 +206,7 @@ class FusedSimulator(rollout.Simulator):
         k, c = self._contact_coeffs(theta)
         sub = cfg.substeps
         n_samples = disp.shape[-1] // sub
-        if which is None:
-            platform = lambda x, i: x[i] * axis                       # noqa: E731
-        else:
-            platform = lambda x, i: x[which, i] * axis[which]         # noqa: E731
+        platform = rollout.platform_reader(axis, which)
         pelvis = list(int(b) for b in self._resp_bodies).index(self._pelvis)
         ref_pos, ref_mat = settled["xpos"], settled["xmat"]
 

@@ -245,10 +245,7 @@ class Simulator(ModelSetup):
         k, c = self._contact_coeffs(theta)
         sub = cfg.substeps
         n_samples = disp.shape[-1] // sub
-        if which is None:
-            platform = lambda x, i: x[i] * axis                       # noqa: E731
-        else:
-            platform = lambda x, i: x[which, i] * axis[which]         # noqa: E731
+        platform = platform_reader(axis, which)
 
         # Flat scan over physics steps; the response buffer (n_samples, 3, 6) lives in the
         # carry and each step overwrites its sample's row in place, so the last step of a
@@ -357,6 +354,14 @@ class Simulator(ModelSetup):
         """Settles once per parameter set, then runs each motion's signal from that state."""
         settled, t = self.settle(thetas)
         return {motion: self.excite(thetas, settled, t, sig) for motion, sig in signals.items()}
+
+
+def platform_reader(axis, which=None):
+    """(signal array, step) -> platform vector (3,): a signal (T,) along `axis` (3,), or row
+    `which` of stacked signals (S, T) along its own axis (S, 3)."""
+    if which is None:
+        return lambda x, i: x[i] * axis
+    return lambda x, i: x[which, i] * axis[which]
 
 
 def _batch_sharding(devices: int | None):
