@@ -1,0 +1,140 @@
+"""Compile time of the fused Pallas kernel against the size of its loop body (GPU).
+
+Plain Python: `python bench/kernel_compile.py --out DIR [--pieces kin,vel,dynamics,solve,full]`.
+Why: on one H100 (2026-12-13) the settle kernel of `simulate/kernel.py` (one 12,199-operation
+physics step inside a loop) had not finished compiling after 185 s (bench/NOTES.md entry 7).
+Each piece below is a prefix of the step (kinematics; + velocities; + mass matrix and bias;
++ the L^T D L solve; the full step with contacts and integration) in a 10-step loop of one
+block of 32 rows, compiled in its own process under a time limit, so the scaling of Triton's
+compile time with the operation count shows where to cut. Records operations per step,
+lowering and compile seconds and ms per step of the compiled loop. Writes DIR/compile.jsonl.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+PIECES = ("kin", "vel", "dynamics", "solve", "full")
+
+
+def _piece_fn(sim, piece):
+    """(q, v) tuples -> (q, v) tuples through a prefix of the step; outputs folded into v[0]
+    so nothing is dead code."""
+    from mjx_shm.simulate import tree
+
+    tm = sim.tree
+    theta = tuple(1000.0 + 0.0 * i for i in range(32))
+    stiff, damp = sim._joint_params(theta)
+    k, c = theta[:7], theta[7:14]
+
+    def fold(q, v, outs):
+        acc = 0.0
+        for x in outs:
+            acc = tree._add(acc, x)
+        return q, (v[0] + 1e-12 * acc,) + tuple(v[1:])
+
+    def fn(q, v):
+        kin = tree.kinematics(tm, q)
+        if piece == "kin":
+            return fold(q, v, [x for b in tm.bodies for x in kin.xpos[b]])
+        vel, acc = tree.velocities(tm, kin, v)
+        if piece == "vel":
+            return fold(q, v, [x for b in tm.bodies for s in vel[b] + acc[b] for x in s])
+        if piece == "full":
+            w = sim._contact_wrenches(kin, vel, k, c, (0.0,) * 3, (0.0,) * 3)
+            return tree.euler_step(tm, q, v, stiff, damp, w, kin=kin, vel_acc=(vel, acc))
+        mass, force = tree.generalized_forces(tm, kin, vel, acc, {})
+        if piece == "dynamics":
+            return fold(q, v, list(mass.values()) + list(force))
+        return fold(q, v, tree.solve_tree(tm, mass, force))
+
+    return fn
+
+
+def _worker(piece, steps, out):
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    from jax.experimental import pallas as pl
+
+    from mjx_shm.simulate import fused, kernel, rollout
+
+    sim = fused.FusedSimulator(rollout.SimConfig(), kernel="xla")
+    fn = _piece_fn(sim, piece)
+    nq, nv = sim.tree.nq, sim.tree.nv
+    n_ops = len(jax.make_jaxpr(lambda q, v: fn(tuple(q[i] for i in range(nq)),
+                                               tuple(v[i] for i in range(nv))))(
+        jnp.zeros(nq), jnp.zeros(nv)).eqns)
+
+    def kern(q_ref, v_ref, qo_ref, vo_ref):
+        q = tuple(q_ref[i, :] for i in range(nq))
+        v = tuple(v_ref[i, :] for i in range(nv))
+        q, v = jax.lax.fori_loop(0, steps, lambda _, c: fn(*c), (q, v))
+        for i in range(nq):
+            qo_ref[i, :] = q[i]
+        for i in range(nv):
+            vo_ref[i, :] = v[i]
+
+    block = 32
+    shapes = [jax.ShapeDtypeStruct((32, block), jnp.float32)] * 2
+    spec = pl.BlockSpec((32, block), lambda b: (0, b))
+    call = jax.jit(lambda q, v: pl.pallas_call(
+        kern, grid=(1,), in_specs=[spec, spec], out_specs=[spec, spec], out_shape=shapes,
+        compiler_params=kernel._compiler_params(1))(q, v))
+    q0 = jnp.zeros((32, block), jnp.float32).at[:nq].set(
+        jnp.asarray(sim.mj_model.qpos0, jnp.float32)[:, None])
+    v0 = jnp.zeros((32, block), jnp.float32)
+    t0 = time.perf_counter()
+    lowered = call.lower(q0, v0)
+    t1 = time.perf_counter()
+    compiled = lowered.compile()
+    t2 = time.perf_counter()
+    jax.block_until_ready(compiled(q0, v0))
+    t3 = time.perf_counter()
+    jax.block_until_ready(compiled(q0, v0))
+    t4 = time.perf_counter()
+    dev = jax.devices()[0]
+    row = dict(piece=piece, ops_per_step=n_ops, steps=steps, lower_s=t1 - t0,
+               compile_s=t2 - t1, first_run_s=t3 - t2, ms_per_step=1e3 * (t4 - t3) / steps,
+               device=getattr(dev, "device_kind", str(dev)), jax=jax.__version__,
+               finite=bool(np.all(np.isfinite(np.asarray(compiled(q0, v0)[1])))))
+    with open(out, "a") as f:
+        f.write(json.dumps(row) + "\n")
+    print(json.dumps(row), flush=True)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--pieces", default=",".join(PIECES))
+    ap.add_argument("--steps", type=int, default=10)
+    ap.add_argument("--timeout", type=float, default=120.0, help="seconds per piece")
+    ap.add_argument("--worker", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    out = args.out / "compile.jsonl"
+    if args.worker:
+        _worker(args.worker, args.steps, out)
+        return
+    for piece in args.pieces.split(","):
+        if piece not in PIECES:
+            raise SystemExit(f"unknown piece {piece!r}: use {', '.join(PIECES)}")
+        cmd = [sys.executable, __file__, "--out", str(args.out), "--steps", str(args.steps),
+               "--worker", piece]
+        t0 = time.perf_counter()
+        try:
+            subprocess.run(cmd, timeout=args.timeout, check=False)
+        except subprocess.TimeoutExpired:
+            row = dict(piece=piece, timed_out_after_s=time.perf_counter() - t0)
+            with open(out, "a") as f:
+                f.write(json.dumps(row) + "\n")
+            print(json.dumps(row), flush=True)
+
+
+if __name__ == "__main__":
+    main()
