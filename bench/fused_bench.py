@@ -32,10 +32,11 @@ def _timed(fn):
     return out, time.perf_counter() - t0
 
 
-def run_backend(name, batch, duration, settle_time, block, num_warps):
+def run_backend(name, batch, duration, settle_time, block, num_warps, fast_math=False):
     cfg = rollout.SimConfig(chunk_size=batch, settle_time=settle_time)
     sim = (rollout.Simulator(cfg) if name == "mjx" else
-           fused.FusedSimulator(cfg, kernel="pallas", block=block, num_warps=num_warps))
+           fused.FusedSimulator(cfg, kernel="pallas", block=block, num_warps=num_warps,
+                                fast_math=fast_math))
     th = gpu_bench._thetas(batch)
     sig = signal.random_vibration(duration=duration, axis="x", fade_in=0.2)
     (settled, ts), t_settle_first = _timed(lambda: sim.settle(th))
@@ -45,7 +46,7 @@ def run_backend(name, batch, duration, settle_time, block, num_warps):
     t_run = float(np.median(runs))
     steps = sig.n_samples // cfg.substeps * cfg.substeps
     settle_steps = int(round(settle_time / cfg.timestep))
-    row = dict(backend=name, batch=batch, block=block, num_warps=num_warps,
+    row = dict(backend=name, batch=batch, block=block, num_warps=num_warps, fast_math=fast_math,
                duration_s=duration, steps=steps, settle_compile_s=t_settle_first - t_settle,
                settle_s=t_settle, settle_ms_per_step=1e3 * t_settle / settle_steps,
                excite_compile_s=t_first - t_run, excite_s=t_run,
@@ -63,6 +64,7 @@ def main():
     ap.add_argument("--block", type=int, default=32)
     ap.add_argument("--num-warps", type=int, default=1)
     ap.add_argument("--mjx-baseline", type=int, default=1, help="0: skip MJX")
+    ap.add_argument("--fast-math", action="store_true", help="tree.sincos/power short forms")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     dev = jax.devices()[0]
@@ -79,7 +81,7 @@ def main():
 
     for i, batch in enumerate(int(b) for b in args.batches.split(",")):
         row, segs, ts = run_backend("fused", batch, args.duration, args.settle_time,
-                                    args.block, args.num_warps)
+                                    args.block, args.num_warps, args.fast_math)
         if i == 0 and args.mjx_baseline:
             mrow, msegs, mts = run_backend("mjx", batch, args.duration, args.settle_time,
                                            args.block, args.num_warps)

@@ -1,12 +1,15 @@
 """Compile time of the fused Pallas kernel against the size of its loop body (GPU).
 
-Plain Python: `python bench/kernel_compile.py --out DIR [--pieces kin,vel,dynamics,solve,full]`.
+Plain Python: `python bench/kernel_compile.py --out DIR [--pieces kin,vel,dynamics,solve,full]
+[--variants exact,fast] [--timeout 120]`.
 Why: on one H100 (2026-12-13) the settle kernel of `simulate/kernel.py` (one 12,199-operation
 physics step inside a loop) had not finished compiling after 185 s (bench/NOTES.md entry 7).
 Each piece below is a prefix of the step (kinematics; + velocities; + mass matrix and bias;
 + the L^T D L solve; the full step with contacts and integration) in a 10-step loop of one
 block of 32 rows, compiled in its own process under a time limit, so the scaling of Triton's
-compile time with the operation count shows where to cut. Records operations per step,
+compile time with the operation count shows where to cut; each piece is compiled with the
+GPU's library sin/cos/pow ("exact") and with `tree.sincos`/`tree.power`'s short forms ("fast":
+the accurate library routines are large and inlined at every call). Records operations per step,
 lowering and compile seconds and ms per step of the compiled loop. Writes DIR/compile.jsonl.
 """
 
@@ -56,7 +59,7 @@ def _piece_fn(sim, piece):
     return fn
 
 
-def _worker(piece, steps, out):
+def _worker(piece, steps, out, fast_math):
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -64,7 +67,7 @@ def _worker(piece, steps, out):
 
     from mjx_shm.simulate import fused, kernel, rollout
 
-    sim = fused.FusedSimulator(rollout.SimConfig(), kernel="xla")
+    sim = fused.FusedSimulator(rollout.SimConfig(), kernel="xla", fast_math=fast_math)
     fn = _piece_fn(sim, piece)
     nq, nv = sim.tree.nq, sim.tree.nv
     n_ops = len(jax.make_jaxpr(lambda q, v: fn(tuple(q[i] for i in range(nq)),
@@ -99,7 +102,8 @@ def _worker(piece, steps, out):
     jax.block_until_ready(compiled(q0, v0))
     t4 = time.perf_counter()
     dev = jax.devices()[0]
-    row = dict(piece=piece, ops_per_step=n_ops, steps=steps, lower_s=t1 - t0,
+    row = dict(piece=piece, fast_math=fast_math, ops_per_step=n_ops, steps=steps,
+               lower_s=t1 - t0,
                compile_s=t2 - t1, first_run_s=t3 - t2, ms_per_step=1e3 * (t4 - t3) / steps,
                device=getattr(dev, "device_kind", str(dev)), jax=jax.__version__,
                finite=bool(np.all(np.isfinite(np.asarray(compiled(q0, v0)[1])))))
@@ -114,23 +118,29 @@ def main():
     ap.add_argument("--pieces", default=",".join(PIECES))
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--timeout", type=float, default=120.0, help="seconds per piece")
+    ap.add_argument("--variants", default="exact,fast",
+                    help="exact: library sin/cos/pow; fast: tree.sincos/power's short forms")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
+    ap.add_argument("--fast", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     out = args.out / "compile.jsonl"
     if args.worker:
-        _worker(args.worker, args.steps, out)
+        _worker(args.worker, args.steps, out, args.fast)
         return
-    for piece in args.pieces.split(","):
-        if piece not in PIECES:
-            raise SystemExit(f"unknown piece {piece!r}: use {', '.join(PIECES)}")
+    runs = [(p, v) for p in args.pieces.split(",") for v in args.variants.split(",")]
+    for piece, variant in runs:
+        if piece not in PIECES or variant not in ("exact", "fast"):
+            raise SystemExit(f"unknown piece {piece!r} or variant {variant!r}: use "
+                             f"{', '.join(PIECES)} and exact, fast")
         cmd = [sys.executable, __file__, "--out", str(args.out), "--steps", str(args.steps),
-               "--worker", piece]
+               "--worker", piece] + (["--fast"] if variant == "fast" else [])
         t0 = time.perf_counter()
         try:
             subprocess.run(cmd, timeout=args.timeout, check=False)
         except subprocess.TimeoutExpired:
-            row = dict(piece=piece, timed_out_after_s=time.perf_counter() - t0)
+            row = dict(piece=piece, fast_math=variant == "fast",
+                       timed_out_after_s=time.perf_counter() - t0)
             with open(out, "a") as f:
                 f.write(json.dumps(row) + "\n")
             print(json.dumps(row), flush=True)

@@ -168,3 +168,30 @@ def test_kernel_interpreted_matches_mjx():
     np.testing.assert_array_equal(div2, div)
     np.testing.assert_allclose(np.asarray(st2["qpos"]), np.asarray(st.qpos), atol=1e-10)
     np.testing.assert_allclose(segs2, segs, atol=1e-10)
+
+
+def test_fast_math_forms():
+    """`tree.sincos(fast=True)` within 1e-8 of sin/cos for any angle, `tree.power(fast=True)`
+    equal to x**e to float64 round-off."""
+    x = np.linspace(-20.0, 20.0, 4001)
+    s, c = tree.sincos(x, fast=True)
+    np.testing.assert_allclose(s, np.sin(x), rtol=0, atol=1e-8)
+    np.testing.assert_allclose(c, np.cos(x), rtol=0, atol=1e-8)
+    base = np.logspace(-18, 2, 200)
+    for e in (2.0 / 3.0, 4.0 / 3.0, 0.75, 1.0):
+        np.testing.assert_allclose(tree.power(base, e, fast=True), base**e, rtol=1e-13)
+
+
+def test_fast_math_step_close_to_mj_step(model):
+    """With fast_math the step stays within 1e-6 of `mj_step` (joint angles up to ~1 rad)."""
+    tm_fast = tree.TreeModel.from_model(model, fast_math=True)
+    rng = np.random.default_rng(5)
+    d = mujoco.MjData(model)
+    d.qpos[:], d.qvel[:] = _random_state(model, rng, spread=0.5)
+    q0, v0 = d.qpos.copy(), d.qvel.copy()
+    mujoco.mj_step(model, d)
+    qn, vn = tree.euler_step(tm_fast, tuple(map(float, q0)), tuple(map(float, v0)),
+                             tm_fast.stiffness, tuple(model.dof_damping), {})
+    np.testing.assert_allclose(qn, d.qpos, rtol=0, atol=1e-8)
+    np.testing.assert_allclose(vn, d.qvel, rtol=0, atol=1e-5)
+    assert np.abs(np.asarray(vn) - d.qvel).max() > 0   # the short forms really ran

@@ -30,14 +30,17 @@ class FusedSimulator(rollout.Simulator):
     the vmapped scans of the base class with the fused step inside (any platform; on XLA:CPU
     its compilation takes minutes); "interpret" is the Pallas kernel run by Pallas's
     interpreter (CPU tests of the kernel's loops); "auto" is pallas on one GPU, else xla.
+    fast_math: sines, cosines and powers by `tree.sincos`/`tree.power`'s short forms (error
+    < 1e-8, below float32's round-off) instead of the GPU's large library routines.
     """
 
     def __init__(self, config: rollout.SimConfig = rollout.SimConfig(), model=None, fixed=None,
-                 kernel: str = "auto", block: int = 32, num_warps: int = 1):
+                 kernel: str = "auto", block: int = 32, num_warps: int = 1,
+                 fast_math: bool = False):
         if kernel not in KERNELS:
             raise ValueError(f"kernel {kernel!r}: use one of {', '.join(KERNELS)}")
         super().__init__(config, model, fixed)
-        self.tree = tree.TreeModel.from_model(self.mj_model)
+        self.tree = tree.TreeModel.from_model(self.mj_model, fast_math=fast_math)
         if kernel == "auto":
             kernel = ("pallas" if jax.default_backend() == "gpu" and self._sharding is None
                       else "xla")
@@ -134,7 +137,8 @@ class FusedSimulator(rollout.Simulator):
             d_local = tree.tmatvec(rot, tuple(-x for x in n))
             q = pair["degree"] / (pair["degree"] - 1.0)
             u = tuple(a * x for a, x in zip(pair["semi_axes"], d_local))
-            power = (lambda x, e: x if e == 1.0 else x**e)               # noqa: E731
+            fast = self.tree.fast_math
+            power = (lambda x, e: tree.power(x, e, fast))                  # noqa: E731
             h = power(sum(power(ui * ui + eps**2, 0.5 * q) for ui in u), 1.0 / q)
             hq = power(h, q - 1.0)
             p_local = tuple(a * ui * power(ui * ui + peps**2, 0.5 * (q - 2.0)) / hq

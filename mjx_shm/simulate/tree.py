@@ -139,10 +139,38 @@ def quat_to_mat(q):
             (2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z))
 
 
-def _axis_rotation(axis, angle):
+_TWO_PI = 2.0 * np.pi
+
+
+def sincos(x, fast: bool = False):
+    """(sin x, cos x). fast: range reduction to [-pi, pi], Taylor series of the half angle to
+    degree 14 (absolute error < 1e-8), plain multiply-adds; the GPU's accurate sinf/cosf are
+    large library routines with a slow path, inlined at every call (40 per step here)."""
+    xp = xp_of(x)
+    if not fast:
+        return xp.sin(x), xp.cos(x)
+    h = 0.5 * (x - _TWO_PI * xp.floor(x * (1.0 / _TWO_PI) + 0.5))
+    h2 = h * h
+    s = h * (1.0 + h2 * (-1 / 6 + h2 * (1 / 120 + h2 * (-1 / 5040 + h2 * (
+        1 / 362880 + h2 * (-1 / 39916800 + h2 * (1 / 6227020800)))))))
+    c = 1.0 + h2 * (-1 / 2 + h2 * (1 / 24 + h2 * (-1 / 720 + h2 * (1 / 40320 + h2 * (
+        -1 / 3628800 + h2 * (1 / 479001600 + h2 * (-1 / 87178291200)))))))
+    return 2.0 * s * c, 1.0 - 2.0 * s * s
+
+
+def power(x, e: float, fast: bool = False):
+    """x**e for x > 0 and a constant e; fast: exp2(e log2 x) (the GPU's exp2/log2 units)."""
+    if e == 1.0:
+        return x
+    if fast:
+        xp = xp_of(x)
+        return xp.exp2(e * xp.log2(x))
+    return x**e
+
+
+def _axis_rotation(axis, angle, fast=False):
     """Rotation matrix about a constant unit axis (Rodrigues), zeros of the axis dropped."""
-    xp = xp_of(angle)
-    c, s = xp.cos(angle), xp.sin(angle)
+    s, c = sincos(angle, fast)
     t = 1.0 - c
     x, y, z = axis
     return ((_add(c, _mul(t, x * x)), _sub(_mul(t, x * y), _mul(s, z)),
@@ -207,9 +235,10 @@ class TreeModel:
     dof_body: tuple
     armature: tuple
     damping: tuple         # model's dof_damping (replaced per row in `step`)
+    fast_math: bool = False  # `sincos`/`power` without the accurate library routines
 
     @classmethod
-    def from_model(cls, m: mujoco.MjModel) -> "TreeModel":
+    def from_model(cls, m: mujoco.MjModel, fast_math: bool = False) -> "TreeModel":
         unsupported = {
             "joint limits": bool(np.any(m.jnt_limited)),
             "friction loss": bool(np.any(m.dof_frictionloss > 0)),
@@ -259,7 +288,7 @@ class TreeModel:
             joints=joints, dof_parent=tuple(int(p) for p in m.dof_parentid),
             dof_body=tuple(int(b) for b in m.dof_bodyid),
             armature=tuple(float(a) for a in m.dof_armature),
-            damping=tuple(float(a) for a in m.dof_damping))
+            damping=tuple(float(a) for a in m.dof_damping), fast_math=fast_math)
 
     @property
     def stiffness(self) -> tuple:
@@ -307,7 +336,7 @@ def kinematics(tm: TreeModel, qpos) -> Kinematics:
                 pos = vadd(pos, scale(_sub(q, j.qpos0), axis))
             else:  # hinge
                 motion[j.dadr] = (axis, cross(anchor, axis))
-                mat = matmul(mat, _axis_rotation(j.axis, _sub(q, j.qpos0)))
+                mat = matmul(mat, _axis_rotation(j.axis, _sub(q, j.qpos0), tm.fast_math))
                 pos = vsub(anchor, matvec(mat, j.pos))
         xpos[b], xmat[b] = pos, mat
         com[b] = vadd(pos, matvec(mat, tm.com_local[b]))
@@ -473,8 +502,9 @@ def integrate(tm: TreeModel, qpos, qvel, h):
                 xp = xp_of(norm2)
                 moving = norm2 > 1e-30
                 norm = xp.sqrt(xp.where(moving, norm2, 1.0))
-                half = xp.where(moving, xp.sin(0.5 * h * norm) / norm, 0.5 * h)
-                rot = (xp.where(moving, xp.cos(0.5 * h * norm), 1.0),) + scale(half, w)
+                sin, cos = sincos(0.5 * h * norm, tm.fast_math)
+                half = xp.where(moving, sin / norm, 0.5 * h)
+                rot = (xp.where(moving, cos, 1.0),) + scale(half, w)
                 quat = _normalize4(tuple(qpos[j.qadr + 3 + i] for i in range(4)))
                 new = _quat_mul(quat, rot)
                 for i in range(4):
