@@ -148,22 +148,19 @@ def test_fused_backend_is_selectable():
 # minutes to compile on a 2-core CPU.
 @pytest.mark.heavy
 def test_kernel_interpreted_matches_mjx():
-    import jax
-
-    cfg = rollout.SimConfig(chunk_size=4, settle_time=0.2)
+    cfg = rollout.SimConfig(chunk_size=4, settle_time=0.2)      # float64: tests/conftest.py
     th = np.stack([params.get_set("thesis_initial").to_array()] * 3)
     th[1] *= 1.1
     th[2] *= 0.9
     sigs = [signal.random_vibration(duration=0.3, axis=a, fade_in=0.1, seed=i)
             for i, a in enumerate("xyz")]
     which = np.array([2, 0, 1])
-    with jax.experimental.enable_x64():
-        ref = rollout.Simulator(cfg)
-        st, ts = ref.settle(th)
-        segs, div = ref.excite_rows(th, st, sigs, which)
-        ker = fused.FusedSimulator(cfg, kernel="interpret", block=4)
-        st2, ts2 = ker.settle(th)
-        segs2, div2 = ker.excite_rows(th, st2, sigs, which)
+    ref = rollout.Simulator(cfg)
+    st, ts = ref.settle(th)
+    segs, div = ref.excite_rows(th, st, sigs, which)
+    ker = fused.FusedSimulator(cfg, kernel="interpret", block=4)
+    st2, ts2 = ker.settle(th)
+    segs2, div2 = ker.excite_rows(th, st2, sigs, which)
     np.testing.assert_allclose(ts2, ts)
     np.testing.assert_array_equal(div2, div)
     np.testing.assert_allclose(np.asarray(st2["qpos"]), np.asarray(st.qpos), atol=1e-10)
