@@ -1,16 +1,17 @@
 """Compile time of the fused Pallas kernel against the size of its loop body (GPU).
 
 Plain Python: `python bench/kernel_compile.py --out DIR [--pieces kin,vel,dynamics,solve,full]
-[--variants exact,fast] [--timeout 120]`.
+[--variants exact,fast] [--timeout 60]`.
 Why: on one H100 (2026-12-13) the settle kernel of `simulate/kernel.py` (one 12,199-operation
 physics step inside a loop) had not finished compiling after 185 s (bench/NOTES.md entry 7).
 Each piece below is a prefix of the step (kinematics; + velocities; + mass matrix and bias;
 + the L^T D L solve; the full step with contacts and integration) in a 10-step loop of one
-block of 32 rows, compiled in its own process under a time limit, so the scaling of Triton's
-compile time with the operation count shows where to cut; each piece is compiled with the
-GPU's library sin/cos/pow ("exact") and with `tree.sincos`/`tree.power`'s short forms ("fast":
-the accurate library routines are large and inlined at every call). Records operations per step,
-lowering and compile seconds and ms per step of the compiled loop. Writes DIR/compile.jsonl.
+block of 32 rows, compiled in its own process under a time limit (a piece that runs out is
+recorded as timed out), so the scaling of Triton's compile time with the operation count
+shows where to cut. Each piece is compiled with the GPU's library sin/cos/pow ("exact") and
+with `tree.sincos`/`tree.power`'s short forms ("fast": the accurate library routines are
+large and inlined at every call). Records operations per step, lowering and compile seconds
+and ms per step of the compiled loop. Writes DIR/compile.jsonl.
 """
 
 from __future__ import annotations
@@ -117,7 +118,7 @@ def main():
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--pieces", default=",".join(PIECES))
     ap.add_argument("--steps", type=int, default=10)
-    ap.add_argument("--timeout", type=float, default=120.0, help="seconds per piece")
+    ap.add_argument("--timeout", type=float, default=60.0, help="seconds per piece")
     ap.add_argument("--variants", default="exact,fast",
                     help="exact: library sin/cos/pow; fast: tree.sincos/power's short forms")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
