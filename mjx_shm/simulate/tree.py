@@ -169,8 +169,17 @@ def power(x, e: float, fast: bool = False):
 
 
 def _axis_rotation(axis, angle, fast=False):
-    """Rotation matrix about a constant unit axis (Rodrigues), zeros of the axis dropped."""
+    """Rotation matrix about a constant unit axis (Rodrigues), zeros of the axis dropped; a
+    coordinate axis gives the exact planar rotation (its 1 and 0 entries are constants)."""
     s, c = sincos(angle, fast)
+    nonzero = [k for k in range(3) if axis[k] != 0.0]
+    if len(nonzero) == 1 and abs(axis[nonzero[0]]) == 1.0:
+        k = nonzero[0]
+        s = s if axis[k] > 0 else -s
+        a, b = (k + 1) % 3, (k + 2) % 3
+        rot = [[0.0] * 3 for _ in range(3)]
+        rot[k][k], rot[a][a], rot[b][b], rot[a][b], rot[b][a] = 1.0, c, c, -s, s
+        return tuple(tuple(row) for row in rot)
     t = 1.0 - c
     x, y, z = axis
     return ((_add(c, _mul(t, x * x)), _sub(_mul(t, x * y), _mul(s, z)),
@@ -362,9 +371,15 @@ def _sdot(s, f):
     return _add(dot(s[0], f[0]), dot(s[1], f[1]))
 
 
+def _symmetric(entry):
+    """3x3 tuple from entry(i, j) evaluated for i <= j only (the mirror shares the value)."""
+    upper = {(i, j): entry(i, j) for i in range(3) for j in range(i, 3)}
+    return tuple(tuple(upper[min(i, j), max(i, j)] for j in range(3)) for i in range(3))
+
+
 class _Inertia:
     """Spatial inertia about the world origin: mass m, first moment h = m c, rotational
-    inertia J about the origin (symmetric 3x3)."""
+    inertia J about the origin (symmetric 3x3, each off-diagonal entry computed once)."""
 
     def __init__(self, m, h, J):
         self.m, self.h, self.J = m, h, J
@@ -374,16 +389,15 @@ class _Inertia:
         m, c = tm.mass[b], kin.com[b]
         r = matmul(kin.xmat[b], tm.inertia_frame[b])             # principal axes, world
         diag = tm.inertia[b]
-        ic = tuple(tuple(_sum(_mul(_mul(r[i][k], r[j][k]), diag[k]) for k in range(3))
-                         for j in range(3)) for i in range(3))
         cc = dot(c, c)
-        J = tuple(tuple(_add(ic[i][j], _mul(m, _sub(cc if i == j else 0.0, _mul(c[i], c[j]))))
-                        for j in range(3)) for i in range(3))
+        J = _symmetric(lambda i, j: _add(
+            _sum(_mul(_mul(r[i][k], r[j][k]), diag[k]) for k in range(3)),   # R I R^T
+            _mul(m, _sub(cc if i == j else 0.0, _mul(c[i], c[j])))))       # parallel axes
         return cls(m, scale(m, c), J)
 
     def __add__(self, other):
         return _Inertia(_add(self.m, other.m), vadd(self.h, other.h),
-                        tuple(vadd(a, b) for a, b in zip(self.J, other.J)))
+                        _symmetric(lambda i, j: _add(self.J[i][j], other.J[i][j])))
 
     def apply(self, s):
         """Spatial force (n about the origin, f) of momentum rate for motion s = (w, v0)."""
@@ -391,14 +405,6 @@ class _Inertia:
         f = vadd(scale(self.m, v0), cross(w, self.h))
         n = vadd(matvec(self.J, w), cross(self.h, v0))
         return (n, f)
-
-
-def _children(tm: TreeModel) -> dict:
-    out = {b: [] for b in tm.bodies}
-    for b in tm.bodies:
-        if tm.parent[b] in out:
-            out[tm.parent[b]].append(b)
-    return out
 
 
 def velocities(tm: TreeModel, kin: Kinematics, qvel):
