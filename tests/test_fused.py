@@ -192,3 +192,22 @@ def test_fast_math_step_close_to_mj_step(model):
     np.testing.assert_allclose(qn, d.qpos, rtol=0, atol=1e-8)
     np.testing.assert_allclose(vn, d.qvel, rtol=0, atol=1e-5)
     assert np.abs(np.asarray(vn) - d.qvel).max() > 0   # the short forms really ran
+
+
+@pytest.mark.parametrize("fast_math", [False, True])
+def test_kernel_lowers_to_triton(fast_math):
+    """Both kernels lower to Triton IR for CUDA on a CPU-only machine: every operation of the
+    step has a Pallas-Triton lowering (e.g. `jnp.round` has none; `tree.sincos` uses floor)."""
+    import jax
+    import jax.numpy as jnp
+
+    sim = fused.FusedSimulator(rollout.SimConfig(chunk_size=32, settle_time=0.1),
+                               kernel="pallas", fast_math=fast_math)
+    th = jnp.asarray(np.stack([params.get_set("thesis_initial").to_array()] * 32), jnp.float32)
+    text = sim._runner._settle.trace(th).lower(lowering_platforms=("cuda",)).as_text()
+    assert "triton" in text
+    zeros = lambda *s: jnp.zeros(s, jnp.float32)                      # noqa: E731
+    text = sim._runner._excite.trace(th, zeros(32, 27), zeros(32, 36), zeros(32, 9),
+                                     zeros(3, 200), zeros(3, 200), n_signals=3).lower(
+        lowering_platforms=("cuda",)).as_text()
+    assert "triton" in text
