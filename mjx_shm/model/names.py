@@ -19,6 +19,10 @@ DOFS: tuple[str, ...] = ("x", "y", "z", "roll", "pitch", "yaw")
 MOTIONS: tuple[str, ...] = ("fore_aft", "lateral", "vertical")
 MOTION_AXIS: dict[str, int] = {"fore_aft": 0, "lateral": 1, "vertical": 2}
 
+# Simulation backends (`simulation.backend`): auto picks; mjx: batched MJX; fused: this model's
+# dynamics as one GPU kernel per batch (simulate/fused.py); mujoco: the MuJoCo C engine.
+BACKENDS: tuple[str, ...] = ("auto", "mjx", "fused", "mujoco")
+
 # Table 3-1: gains required by each seat motion's criterion, in the order of
 # the thesis's error index n (n=1 x/fore-aft, 2 y/lateral, 3 z/vertical,
 # 4 roll/lateral, 5 pitch/fore-aft, 6 yaw/lateral).

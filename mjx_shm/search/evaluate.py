@@ -70,17 +70,13 @@ class SimSettings:
                                                          self.duration / 2))
 
 
-# fused: this model's dynamics as one GPU kernel per batch (simulate/fused.py, kernel.py).
-BACKENDS = ("auto", "mjx", "fused", "mujoco")
-
-
 def resolve_backend(name: str) -> str:
     """auto: MJX on a GPU or under `jax.distributed` (only MJX spans processes), else C."""
     multi = jax.process_count() > 1
     if name == "auto":
         return "mjx" if (multi or jax.default_backend() == "gpu") else "mujoco"
-    if name not in BACKENDS[1:]:
-        raise ValueError(f"unknown backend {name!r}: use {', '.join(BACKENDS)}")
+    if name not in names.BACKENDS[1:]:
+        raise ValueError(f"unknown backend {name!r}: use {', '.join(names.BACKENDS)}")
     if multi and name == "mujoco":
         raise ValueError("backend mujoco runs on one host; a multi-process (jax.distributed) "
                          "sweep needs backend mjx or auto")

@@ -22,6 +22,7 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=int, default=0, help="signal seed (random vibration)")
     p.add_argument("--signal-csv", type=Path, default=None,
                    help="measured platform acceleration (columns time, acceleration) instead")
+    # names.BACKENDS, spelled out: importing mjx_shm.model here would load MuJoCo for every command
     p.add_argument("--backend", default="auto", choices=("auto", "mjx", "fused", "mujoco"))
     p.add_argument("--out", type=Path, required=True)
     p.set_defaults(func=_run)

@@ -87,11 +87,7 @@ class FusedSimulator(rollout.Simulator):
     def excite_rows(self, thetas, settled, signals, which):
         if self._runner is None:
             return super().excite_rows(thetas, settled, signals, which)
-        if len({s.n_samples for s in signals}) != 1:
-            raise ValueError("excite_rows: the signals must have the same length")
-        which = np.asarray(which, dtype=np.int32).reshape(-1)
-        if which.size and (which.min() < 0 or which.max() >= len(signals)):
-            raise ValueError(f"excite_rows: signal index out of range 0..{len(signals) - 1}")
+        which = rollout.check_rows(signals, which)
         dtype = jnp.result_type(float)
         disp = jnp.asarray(np.stack([s.displacement for s in signals]), dtype)
         vel = jnp.asarray(np.stack([s.velocity for s in signals]), dtype)

@@ -319,11 +319,7 @@ class Simulator(ModelSetup):
           segments (B, n_samples, 3, 6) and diverged (B,), as in `Responses`; the platform
           record and time axis of signal s are `signal_record(signals[s])`.
         """
-        if len({s.n_samples for s in signals}) != 1:
-            raise ValueError("excite_rows: the signals must have the same length")
-        which = np.asarray(which, dtype=np.int32).reshape(-1)
-        if which.size and (which.min() < 0 or which.max() >= len(signals)):
-            raise ValueError(f"excite_rows: signal index out of range 0..{len(signals) - 1}")
+        which = check_rows(signals, which)
         axes = np.zeros((len(signals), 3))
         for j, sig in enumerate(signals):
             axes[j, "xyz".index(sig.axis)] = 1.0
@@ -354,6 +350,17 @@ class Simulator(ModelSetup):
         """Settles once per parameter set, then runs each motion's signal from that state."""
         settled, t = self.settle(thetas)
         return {motion: self.excite(thetas, settled, t, sig) for motion, sig in signals.items()}
+
+
+def check_rows(signals, which) -> np.ndarray:
+    """`which` as an int32 row vector, after checking that the signals have one length and
+    that every row names one of them (`excite_rows`' arguments)."""
+    if len({s.n_samples for s in signals}) != 1:
+        raise ValueError("excite_rows: the signals must have the same length")
+    which = np.asarray(which, dtype=np.int32).reshape(-1)
+    if which.size and (which.min() < 0 or which.max() >= len(signals)):
+        raise ValueError(f"excite_rows: signal index out of range 0..{len(signals) - 1}")
+    return which
 
 
 def platform_reader(axis, which=None):

@@ -117,12 +117,6 @@ def matmul(a, b):
                  for i in range(3))
 
 
-def tmatmul(a, b):
-    """a^T b."""
-    return tuple(tuple(_sum(_mul(a[k][i], b[k][j]) for k in range(3)) for j in range(3))
-                 for i in range(3))
-
-
 def const(x) -> tuple:
     """NumPy array -> nested tuples of Python floats (trace-time constants)."""
     x = np.asarray(x, dtype=float)
@@ -208,7 +202,6 @@ def _normalize4(q):
 @dataclasses.dataclass(frozen=True)
 class Joint:
     kind: int            # mjtJoint
-    body: int
     qadr: int
     dadr: int
     pos: tuple           # anchor in the body frame
@@ -272,7 +265,7 @@ class TreeModel:
             js = []
             for j in range(m.body_jntadr[b], m.body_jntadr[b] + m.body_jntnum[b]):
                 qa = int(m.jnt_qposadr[j])
-                js.append(Joint(kind=int(m.jnt_type[j]), body=b, qadr=qa,
+                js.append(Joint(kind=int(m.jnt_type[j]), qadr=qa,
                                 dadr=int(m.jnt_dofadr[j]), pos=const(m.jnt_pos[j]),
                                 axis=const(m.jnt_axis[j]), qpos0=float(m.qpos0[qa]),
                                 qpos_spring=float(m.qpos_spring[qa]),

@@ -22,7 +22,6 @@ from mjx_shm.search.grid import Axis, GridError, PairGrid
 from mjx_shm.search.loop import SCHEDULES, SearchSettings, check_concurrent
 
 CRITERIA = ("new", "original")            # Eqs 6.1-6.4 / Eqs 3.2-3.7
-BACKENDS = ("auto", "mjx", "fused", "mujoco")  # mujoco: MuJoCo C; fused: one GPU kernel per batch
 _BAND_HZ = 8.0                            # criterion band (0, 8] Hz: sampling must resolve it
 
 # Stiffness -> its damping, for the same joint (Table 2-4) or contact (Table 2-5).
@@ -397,7 +396,7 @@ def _simulation(ctx: _Ctx, value) -> SimulationSpec:
         settle_time=ctx.number(d.get("settle_time", base.settle_time), p("settle_time")),
         signal_seed=ctx.number(d.get("signal_seed", base.signal_seed), p("signal_seed"),
                                integer=True),
-        backend=ctx.string(d.get("backend", base.backend), p("backend"), BACKENDS))
+        backend=ctx.string(d.get("backend", base.backend), p("backend"), names.BACKENDS))
     per_sample = 1.0 / (spec.timestep * spec.sample_rate)
     if per_sample < 1 - 1e-9 or abs(per_sample - round(per_sample)) > 1e-9 * per_sample:
         raise ctx.error(p("sample_rate"), f"{spec.sample_rate:g} Hz is not the simulation rate "
