@@ -3,10 +3,11 @@
 Plain Python: `python bench/kernel_compile.py --out DIR [--pieces kin,vel,dynamics,solve,full]
 [--variants exact,fast] [--timeout 60]`.
 Why: on one H100 (2026-12-13) the settle kernel of `simulate/kernel.py` (one 12,199-operation
-physics step inside a loop) had not finished compiling after 185 s (bench/NOTES.md entry 7).
+physics step inside a loop, one load or store per state entry) had not finished compiling
+after 185 s (bench/NOTES.md entry 7); the kernels now read and write packed rows (entry 8).
 Each piece below is a prefix of the step (kinematics; + velocities; + mass matrix and bias;
 + the L^T D L solve; the full step with contacts and integration) in a 10-step loop of one
-block of 32 rows, compiled in its own process under a time limit (a piece that runs out is
+block of 32 rows, in the kernels' packed layout (one load, one store), compiled in its own process under a time limit (a piece that runs out is
 recorded as timed out), so the scaling of Triton's compile time with the operation count
 shows where to cut. Each piece is compiled with the GPU's library sin/cos/pow ("exact") and
 with `tree.sincos`/`tree.power`'s short forms ("fast": the accurate library routines are
@@ -75,39 +76,35 @@ def _worker(piece, steps, out, fast_math):
                                                tuple(v[i] for i in range(nv))))(
         jnp.zeros(nq), jnp.zeros(nv)).eqns)
 
-    def kern(q_ref, v_ref, qo_ref, vo_ref):
-        q = tuple(q_ref[i, :] for i in range(nq))
-        v = tuple(v_ref[i, :] for i in range(nv))
-        q, v = jax.lax.fori_loop(0, steps, lambda _, c: fn(*c), (q, v))
-        for i in range(nq):
-            qo_ref[i, :] = q[i]
-        for i in range(nv):
-            vo_ref[i, :] = v[i]
+    def kern(in_ref, out_ref):          # the kernels' packed layout: one load, one store
+        cols = kernel._unpack(in_ref)
+        q, v = jax.lax.fori_loop(0, steps, lambda _, c: fn(*c),
+                                 (cols[:nq], cols[32:32 + nv]))
+        out_ref[...] = kernel._pack(q + v, 64)
 
     block = 32
-    shapes = [jax.ShapeDtypeStruct((32, block), jnp.float32)] * 2
-    spec = pl.BlockSpec((32, block), lambda b: (0, b))
-    call = jax.jit(lambda q, v: pl.pallas_call(
-        kern, grid=(1,), in_specs=[spec, spec], out_specs=[spec, spec], out_shape=shapes,
-        compiler_params=kernel._compiler_params(1))(q, v))
-    q0 = jnp.zeros((32, block), jnp.float32).at[:nq].set(
-        jnp.asarray(sim.mj_model.qpos0, jnp.float32)[:, None])
-    v0 = jnp.zeros((32, block), jnp.float32)
+    spec = pl.BlockSpec((block, 64), lambda b: (b, 0))
+    call = jax.jit(lambda x: pl.pallas_call(
+        kern, grid=(1,), in_specs=[spec], out_specs=spec,
+        out_shape=jax.ShapeDtypeStruct((block, 64), jnp.float32),
+        compiler_params=kernel._compiler_params(1))(x))
+    x0 = jnp.zeros((block, 64), jnp.float32).at[:, :nq].set(
+        jnp.asarray(sim.mj_model.qpos0, jnp.float32)[None, :])
     t0 = time.perf_counter()
-    lowered = call.lower(q0, v0)
+    lowered = call.lower(x0)
     t1 = time.perf_counter()
     compiled = lowered.compile()
     t2 = time.perf_counter()
-    jax.block_until_ready(compiled(q0, v0))
+    jax.block_until_ready(compiled(x0))
     t3 = time.perf_counter()
-    jax.block_until_ready(compiled(q0, v0))
+    jax.block_until_ready(compiled(x0))
     t4 = time.perf_counter()
     dev = jax.devices()[0]
     row = dict(piece=piece, fast_math=fast_math, ops_per_step=n_ops, steps=steps,
                lower_s=t1 - t0,
                compile_s=t2 - t1, first_run_s=t3 - t2, ms_per_step=1e3 * (t4 - t3) / steps,
                device=getattr(dev, "device_kind", str(dev)), jax=jax.__version__,
-               finite=bool(np.all(np.isfinite(np.asarray(compiled(q0, v0)[1])))))
+               finite=bool(np.all(np.isfinite(np.asarray(compiled(x0))))))
     with open(out, "a") as f:
         f.write(json.dumps(row) + "\n")
     print(json.dumps(row), flush=True)

@@ -197,17 +197,44 @@ def test_fast_math_step_close_to_mj_step(model):
 @pytest.mark.parametrize("fast_math", [False, True])
 def test_kernel_lowers_to_triton(fast_math):
     """Both kernels lower to Triton IR for CUDA on a CPU-only machine: every operation of the
-    step has a Pallas-Triton lowering (e.g. `jnp.round` has none; `tree.sincos` uses floor)."""
-    import jax
+    step has a Pallas-Triton lowering (e.g. `jnp.round` has none; `tree.sincos` uses floor).
+    Each kernel has one packed input load and one packed store: Triton's coalescing pass costs
+    ~(tensor loads + stores) x (kernel size)^2, and one access per state entry made the
+    compilation take minutes (bench/NOTES.md entry 8)."""
+    import re
+
     import jax.numpy as jnp
+
+    from mjx_shm.simulate import kernel
 
     sim = fused.FusedSimulator(rollout.SimConfig(chunk_size=32, settle_time=0.1),
                                kernel="pallas", fast_math=fast_math)
     th = jnp.asarray(np.stack([params.get_set("thesis_initial").to_array()] * 32), jnp.float32)
-    text = sim._runner._settle.trace(th).lower(lowering_platforms=("cuda",)).as_text()
-    assert "triton" in text
     zeros = lambda *s: jnp.zeros(s, jnp.float32)                      # noqa: E731
-    text = sim._runner._excite.trace(th, zeros(32, 27), zeros(32, 36), zeros(32, 9),
-                                     zeros(3, 200), zeros(3, 200), n_signals=3).lower(
-        lowering_platforms=("cuda",)).as_text()
-    assert "triton" in text
+    settle = kernel.triton_modules(sim._runner._settle, th)
+    excite = kernel.triton_modules(sim._runner._excite, th, zeros(32, 27), zeros(32, 36),
+                                   zeros(32, 9), zeros(3, 200), zeros(3, 200), n_signals=3)
+    for [text] in (settle, excite):
+        assert "tt.func" in text
+        # the input, and the read that Pallas's `ref[...] = x` (a swap) emits before a store
+        assert len(re.findall(r"tt\.load .*tensor<", text)) == 2
+        assert len(re.findall(r"tt\.store .*tensor<", text)) == 1
+
+
+def test_pack_unpack_columns():
+    """The kernels' packed rows: `_pack` (pairwise joins) puts column j at j, `_unpack`
+    (power-of-two splits) reads them back; width 1 and a zero-padded tail included."""
+    import jax.numpy as jnp
+
+    from mjx_shm.simulate import kernel
+
+    rng = np.random.default_rng(0)
+    for n_cols, width in ((1, 1), (5, 8), (27, 32), (120, 128)):
+        cols = tuple(jnp.asarray(rng.standard_normal(4)) for _ in range(n_cols))
+        packed = np.asarray(kernel._pack(cols, width))
+        want = np.zeros((4, width))
+        want[:, :n_cols] = np.stack(cols, axis=1)
+        np.testing.assert_array_equal(packed, want)
+        back = kernel._unpack(packed)
+        assert len(back) == width
+        np.testing.assert_array_equal(np.stack(back, axis=1), want)

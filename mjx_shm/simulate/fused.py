@@ -89,15 +89,19 @@ class FusedSimulator(rollout.Simulator):
             return super().excite_rows(thetas, settled, signals, which)
         which = rollout.check_rows(signals, which)
         dtype = jnp.result_type(float)
-        disp = jnp.asarray(np.stack([s.displacement for s in signals]), dtype)
-        vel = jnp.asarray(np.stack([s.velocity for s in signals]), dtype)
+        # at least 3 signal rows (zeros after the real ones; no row follows them), so runs
+        # with one, two or three motions share one compiled kernel
+        n_sig = max(3, len(signals))
+        pad = lambda x: np.pad(x, ((0, n_sig - len(signals)), (0, 0)))      # noqa: E731
+        disp = jnp.asarray(pad(np.stack([s.displacement for s in signals])), dtype)
+        vel = jnp.asarray(pad(np.stack([s.velocity for s in signals])), dtype)
         segs, div = [], []
         for start, block, keep in self._chunks(thetas):
             rows = block.shape[0]
             part = jax.tree_util.tree_map(lambda x: rollout._pad_rows(x[start:start + keep],
                                                                       rows), settled)
             idx = np.pad(which[start:start + keep], (0, rows - keep), mode="edge")
-            amp = np.zeros((rows, len(signals), 3))
+            amp = np.zeros((rows, n_sig, 3))
             for j, sig in enumerate(signals):   # row r follows signal idx[r] along its axis
                 amp[idx == j, j, "xyz".index(sig.axis)] = 1.0
             pose = jnp.concatenate([part["xpos"], part["xmat"].reshape(rows, -1, 9)], axis=-1)

@@ -6,11 +6,16 @@ physics step (bench/NOTES.md entries 5 and 7). The step is `simulate.tree`'s sca
 unchanged; the loops, the decimation, the rest checks and the divergence rule are those of
 `rollout.Simulator` (see `_settle_kernel`, `_excite_kernel`).
 
-Layout: batch is the last (contiguous) axis of every array, so a block's loads and stores
-are coalesced; leading axes are padded to powers of two (Triton tensor shapes).
+Layout: one row per parameter set; each kernel reads its inputs as ONE (block, 128) load and
+writes ONE (block, 32) store per recorded sample. Why: Triton's coalescing pass walks the whole
+kernel for every tensor load and store, so its time is ~(loads + stores) x (kernel size)^2; the
+first layout (one load or store per state entry, ~130 of them) had not compiled after 185 s on
+an H100, the packed one compiles a full step in ~25 s (bench/NOTES.md entry 8).
+Input columns: theta 0-31, contact k 32-38, c 40-46, settled qpos 48-74, and for the excitation
+the settled pose 75-110 and the axis amplitudes 111-119.
 Outputs per recorded sample: for each response body its position relative to the settled one
 (3) and the five entries of R_settled^T R that the Cardan angles need (r00, r10, r20, r21,
-r22); the angles are taken afterwards in plain JAX.
+r22), then the divergence flag (column 24); the angles are taken afterwards in plain JAX.
 """
 
 from __future__ import annotations
@@ -27,18 +32,40 @@ from mjx_shm.simulate import tree
 N_CHANNELS = 8          # per response body: dx, dy, dz, r00, r10, r20, r21, r22
 
 
-def _pow2(n: int) -> int:
-    return 1 << max(0, int(n - 1).bit_length())
-
-
 def _compiler_params(num_warps: int):
     from jax.experimental.pallas import triton as pltr
 
     return pltr.CompilerParams(num_warps=num_warps, num_stages=1)
 
 
-def _rows(ref, n):
-    return tuple(ref[i, :] for i in range(n))
+IN_WIDTH, OUT_WIDTH = 128, 32
+TH, K, C, Q, POSE, AMP = 0, 32, 40, 48, 75, 111      # first input column of each field
+DIV = 24                                              # output column of the divergence flag
+
+
+def _unpack(ref):
+    """A (block, W) ref as W (block,) columns, from one load (`lax.split` halves it
+    log2(W) times: Pallas-Triton splits only in powers of two)."""
+    x = ref[...]
+    return tuple(col.reshape(x.shape[0]) for col in jnp.split(x, x.shape[1], axis=1))
+
+
+def _pack(cols, width):
+    """(block,) columns -> one (block, width) array (zeros after the last column), for one
+    store. Pallas-Triton concatenates only pairs of [..., 1] arrays into [..., 2] (`tt.join`),
+    so columns are paired level by level, each level interleaving its two halves; feeding
+    them in bit-reversed order makes the result's columns come out in their natural order."""
+    zero = jnp.zeros_like(cols[0])
+    cols = list(cols) + [zero] * (width - len(cols))
+    bits = width.bit_length() - 1
+    parts = [cols[int(format(j, f"0{bits}b")[::-1], 2)][:, None] if bits else cols[j][:, None]
+             for j in range(width)]
+    n = parts[0].shape[0]
+    while len(parts) > 1:
+        w = parts[0].shape[1]
+        parts = [jnp.concatenate([a.reshape(n, w, 1), b.reshape(n, w, 1)], axis=2)
+                 .reshape(n, 2 * w) for a, b in zip(parts[0::2], parts[1::2])]
+    return parts[0]
 
 
 def _response(sim, kin, ref):
@@ -74,12 +101,12 @@ def _finite(xs):
     return ok
 
 
-def _settle_kernel(theta_ref, kc_ref, q0_ref, qo_ref, vo_ref, t_ref, *, sim, n_chunks):
+def _settle_kernel(in_ref, out_ref, *, sim, n_chunks):
     cfg, tm = sim.config, sim.tree
-    theta = _rows(theta_ref, 32)
-    stiff, damp = sim._joint_params(theta, sim._settle_damping)
-    k, c = _rows(kc_ref, 7), tuple(kc_ref[8 + i, :] for i in range(7))
-    q = _rows(q0_ref, tm.nq)
+    cols = _unpack(in_ref)
+    stiff, damp = sim._joint_params(cols[TH:TH + 32], sim._settle_damping)
+    k, c = cols[K:K + 7], cols[C:C + 7]
+    q = cols[Q:Q + tm.nq]
     v = tuple(jnp.zeros_like(q[0]) for _ in range(tm.nv))
     zero = (0.0, 0.0, 0.0)
 
@@ -99,23 +126,18 @@ def _settle_kernel(theta_ref, kc_ref, q0_ref, qo_ref, vo_ref, t_ref, *, sim, n_c
 
     init = q + v + (jnp.zeros(q[0].shape, bool), jnp.zeros_like(q[0]))
     out = jax.lax.fori_loop(0, n_chunks, chunk, init)
-    for i in range(tm.nq):
-        qo_ref[i, :] = out[i]
-    for i in range(tm.nv):
-        vo_ref[i, :] = out[tm.nq + i]
-    t_ref[0, :] = out[-1]
+    out_ref[...] = _pack(out[:tm.nq] + (out[-1],), OUT_WIDTH)    # qpos, then settling time
 
 
-def _excite_kernel(theta_ref, kc_ref, q0_ref, pose_ref, amp_ref, disp_ref, vel_ref,
-                   out_ref, div_ref, *, sim, n_samples, n_signals):
+def _excite_kernel(in_ref, disp_ref, vel_ref, out_ref, *, sim, n_samples, n_signals):
     cfg, tm = sim.config, sim.tree
-    theta = _rows(theta_ref, 32)
-    stiff, damp = sim._joint_params(theta)
-    k, c = _rows(kc_ref, 7), tuple(kc_ref[8 + i, :] for i in range(7))
-    q_set = _rows(q0_ref, tm.nq)
+    cols = _unpack(in_ref)
+    stiff, damp = sim._joint_params(cols[TH:TH + 32])
+    k, c = cols[K:K + 7], cols[C:C + 7]
+    q_set = cols[Q:Q + tm.nq]
     v_set = tuple(jnp.zeros_like(q_set[0]) for _ in range(tm.nv))
-    ref = _rows(pose_ref, 36)
-    amp = [[amp_ref[3 * s + d, :] for d in range(3)] for s in range(n_signals)]
+    ref = cols[POSE:POSE + 36]
+    amp = [cols[AMP + 3 * s:AMP + 3 * s + 3] for s in range(n_signals)]
     sub = cfg.substeps
 
     def platform(x_ref, i):
@@ -143,20 +165,34 @@ def _excite_kernel(theta_ref, kc_ref, q0_ref, pose_ref, amp_ref, disp_ref, vel_r
         excursion = jnp.sqrt(tree.dot(pelvis, pelvis))
         bad = ~_finite(qn + vn) | (excursion > cfg.max_excursion)
         div = div | bad
-        for ch in range(n_resp):
-            out_ref[s, ch, :] = resp[ch]
+        out_ref[s, :, :] = _pack(tuple(resp) + (div.astype(q[0].dtype),), OUT_WIDTH)
         q = tuple(jnp.where(div, a, b) for a, b in zip(q_set, qn))
         v = tuple(jnp.where(div, a, b) for a, b in zip(v_set, vn))
         return q + v + (div,)
 
     init = q_set + v_set + (jnp.zeros(q_set[0].shape, bool),)
-    out = jax.lax.fori_loop(0, n_samples, sample, init)
-    div_ref[0, :] = out[-1].astype(div_ref.dtype)
+    jax.lax.fori_loop(0, n_samples, sample, init)
 
 
-def _pad(x, rows, cols):
-    x = jnp.asarray(x)
-    return jnp.pad(x, ((0, rows - x.shape[0]), (0, cols - x.shape[1])))
+def triton_modules(jitted, *args, **kwargs) -> list[str]:
+    """Texts of the Triton modules of the Pallas kernels in `jitted(*args, **kwargs)`, lowered
+    for CUDA; works without a GPU. For checks of what Triton will be asked to compile (tests,
+    bench/triton_compile_cpu.py). Uses JAX's private Pallas-Triton lowering hook."""
+    from jax._src.pallas.triton import pallas_call_registration as registration
+
+    modules, original = [], registration.lowering.lower_jaxpr_to_triton_module
+
+    def capture(*a, **k):
+        result = original(*a, **k)
+        modules.append(result.module.operation.get_asm(enable_debug_info=False))
+        return result
+
+    registration.lowering.lower_jaxpr_to_triton_module = capture
+    try:
+        jitted.trace(*args, **kwargs).lower(lowering_platforms=("cuda",))
+    finally:
+        registration.lowering.lower_jaxpr_to_triton_module = original
+    return modules
 
 
 class KernelRunner:
@@ -169,61 +205,54 @@ class KernelRunner:
         self._settle = jax.jit(self._settle_impl)
         self._excite = jax.jit(self._excite_impl, static_argnames=("n_signals",))
 
-    def _call(self, kernel, inputs, outputs):
-        """inputs: (array, batched) pairs; batched arrays are split into blocks of rows along
-        their last axis, the others (the signals) are read whole by every block."""
-        n = outputs[0].shape[-1]
-        spec = lambda shape: pl.BlockSpec((*shape[:-1], self.block),        # noqa: E731
-                                          lambda b: (0,) * (len(shape) - 1) + (b,))
-        full = lambda shape: pl.BlockSpec(shape, lambda b: (0,) * len(shape))  # noqa: E731
-        in_specs = [spec(x.shape) if batched else full(x.shape) for x, batched in inputs]
+    def _call(self, kernel, packed, signals, out_shape):
+        """packed: (n, 128), split into blocks of rows; signals: read whole by every block;
+        out_shape: the output's shape with the row axis second to last."""
+        n = packed.shape[0]
+        lead = out_shape[:-2]
         return pl.pallas_call(
-            kernel, grid=(n // self.block,), in_specs=in_specs,
-            out_specs=[spec(o.shape) for o in outputs], out_shape=outputs,
+            kernel, grid=(n // self.block,),
+            in_specs=[pl.BlockSpec((self.block, IN_WIDTH), lambda b: (b, 0))]
+            + [pl.BlockSpec(x.shape, lambda b: (0,) * x.ndim) for x in signals],
+            out_specs=pl.BlockSpec((*lead, self.block, OUT_WIDTH),
+                                   lambda b: (0,) * len(lead) + (b, 0)),
+            out_shape=jax.ShapeDtypeStruct(out_shape, packed.dtype),
             compiler_params=None if self.interpret else _compiler_params(self.num_warps),
-            interpret=self.interpret)(*[x for x, _ in inputs])
+            interpret=self.interpret)(packed, *signals)
 
-    def _inputs(self, thetas):
-        """theta (32, B) and the contact coefficients (16, B; k rows 0-6, c rows 8-14)."""
+    def _packed(self, thetas, qpos, extra=()):
+        """One (n, 128) input: theta, the contact coefficients k and c, qpos, extras."""
         k, c = self.sim._contact_coeffs(thetas)
-        kc = jnp.concatenate([_pad(k.T, 8, k.shape[0]), _pad(c.T, 8, c.shape[0])])
-        return thetas.T, kc
+        pad = lambda x, w: jnp.pad(x, ((0, 0), (0, w - x.shape[1])))          # noqa: E731
+        x = jnp.concatenate([thetas, pad(k, C - K), pad(c, Q - C), qpos, *extra], axis=1)
+        if x.shape[1] > IN_WIDTH:       # e.g. more than 5 signals in one batch
+            raise ValueError(f"kernel input needs {x.shape[1]} columns, more than {IN_WIDTH}")
+        return pad(x.astype(thetas.dtype), IN_WIDTH)
 
     def _settle_impl(self, thetas):
         sim, cfg, tm = self.sim, self.sim.config, self.sim.tree
-        th, kc = self._inputs(thetas)
-        n = th.shape[1]
-        q0 = jnp.broadcast_to(jnp.asarray(sim.mj_model.qpos0, th.dtype)[:, None], (tm.nq, n))
+        n = thetas.shape[0]
+        q0 = jnp.broadcast_to(jnp.asarray(sim.mj_model.qpos0, thetas.dtype), (n, tm.nq))
         n_chunks = max(1, int(round(cfg.settle_time / (cfg.settle_chunk * cfg.timestep))))
         kern = functools.partial(_settle_kernel, sim=sim, n_chunks=n_chunks)
-        outs = [jax.ShapeDtypeStruct((_pow2(tm.nq), n), th.dtype),
-                jax.ShapeDtypeStruct((_pow2(tm.nv), n), th.dtype),
-                jax.ShapeDtypeStruct((1, n), th.dtype)]
-        rows = lambda x: _pad(x, _pow2(x.shape[0]), n)                     # noqa: E731
-        qo, _, t = self._call(kern, [(rows(th), True), (rows(kc), True), (rows(q0), True)],
-                              outs)
-        return qo[:tm.nq].T, t[0]
+        out = self._call(kern, self._packed(thetas, q0), (), (n, OUT_WIDTH))
+        return out[:, :tm.nq], out[:, tm.nq]
 
     def _excite_impl(self, thetas, qpos, pose, amp, disp, vel, n_signals):
-        sim, cfg, tm = self.sim, self.sim.config, self.sim.tree
-        th, kc = self._inputs(thetas)
-        n = th.shape[1]
+        sim, cfg = self.sim, self.sim.config
+        n = thetas.shape[0]
         n_samples = disp.shape[-1] // cfg.substeps
-        rows = lambda x: _pad(x, _pow2(x.shape[0]), n)                     # noqa: E731
         n_resp = N_CHANNELS * len(sim._resp_bodies)
         kern = functools.partial(_excite_kernel, sim=sim, n_samples=n_samples,
                                  n_signals=n_signals)
-        outs = [jax.ShapeDtypeStruct((n_samples, _pow2(n_resp), n), th.dtype),
-                jax.ShapeDtypeStruct((1, n), th.dtype)]
-        inputs = [(rows(th), True), (rows(kc), True), (rows(qpos.T), True), (rows(pose.T), True),
-                  (rows(amp.T), True), (disp, False), (vel, False)]
-        out, div = self._call(kern, inputs, outs)
-        out = jnp.moveaxis(out[:, :n_resp], -1, 0).reshape(n, n_samples, -1, N_CHANNELS)
+        out = self._call(kern, self._packed(thetas, qpos, (pose, amp)), (disp, vel),
+                         (n_samples, n, OUT_WIDTH))
+        diverged = out[-1, :, DIV] > 0.5
+        out = jnp.moveaxis(out[..., :n_resp], 1, 0).reshape(n, n_samples, -1, N_CHANNELS)
         r00, r10, r20, r21, r22 = (out[..., 3 + i] for i in range(5))
         angles = jnp.stack([jnp.arctan2(r21, r22), -jnp.arcsin(jnp.clip(r20, -1.0, 1.0)),
                             jnp.arctan2(r10, r00)], axis=-1)
         segs = jnp.concatenate([out[..., :3], angles], axis=-1)
-        diverged = div[0] > 0.5
         return jnp.where(diverged[:, None, None, None], 0.0, segs), diverged
 
     # ---- host API ------------------------------------------------------------------------
