@@ -10,7 +10,7 @@ Layout: one row per parameter set; each kernel reads its inputs as ONE (block, 1
 writes ONE (block, 32) store per recorded sample. Why: Triton's coalescing pass walks the whole
 kernel for every tensor load and store, so its time is ~(loads + stores) x (kernel size)^2; the
 first layout (one load or store per state entry, ~130 of them) had not compiled after 185 s on
-an H100, the packed one compiles a full step in ~25 s (bench/NOTES.md entry 8).
+an H100, the packed kernels compile in ~20 s each (bench/NOTES.md entry 8).
 Input columns: theta 0-31, contact k 32-38, c 40-46, settled qpos 48-74, and for the excitation
 the settled pose 75-110 and the axis amplitudes 111-119.
 Outputs per recorded sample: for each response body its position relative to the settled one
@@ -27,9 +27,10 @@ import jax.numpy as jnp
 import numpy as np
 from jax.experimental import pallas as pl
 
-from mjx_shm.simulate import tree
+from mjx_shm.simulate import rollout, tree
 
 N_CHANNELS = 8          # per response body: dx, dy, dz, r00, r10, r20, r21, r22
+R_ENTRIES = ((0, 0), (1, 0), (2, 0), (2, 1), (2, 2))   # what `rollout.cardan_xyz` reads
 
 
 def _compiler_params(num_warps: int):
@@ -58,8 +59,7 @@ def _pack(cols, width):
     zero = jnp.zeros_like(cols[0])
     cols = list(cols) + [zero] * (width - len(cols))
     bits = width.bit_length() - 1
-    parts = [cols[int(format(j, f"0{bits}b")[::-1], 2)][:, None] if bits else cols[j][:, None]
-             for j in range(width)]
+    parts = [cols[int(format(j, f"0{bits}b")[::-1], 2)][:, None] for j in range(width)]
     n = parts[0].shape[0]
     while len(parts) > 1:
         w = parts[0].shape[1]
@@ -78,8 +78,8 @@ def _response(sim, kin, ref):
         rmat = tuple(ref[12 * r + 3 + 3 * i:12 * r + 6 + 3 * i] for i in range(3))
         rel = lambda i, j: tree.dot(tuple(rmat[k][i] for k in range(3)),   # noqa: E731
                                     tuple(mat[k][j] for k in range(3)))
-        out += [pos[0] - rpos[0], pos[1] - rpos[1], pos[2] - rpos[2],
-                rel(0, 0), rel(1, 0), rel(2, 0), rel(2, 1), rel(2, 2)]
+        out += [pos[0] - rpos[0], pos[1] - rpos[1], pos[2] - rpos[2]]
+        out += [rel(i, j) for i, j in R_ENTRIES]
         if b == sim._pelvis:
             pelvis = tuple(p - q for p, q in zip(pos, rpos))
     return tuple(out), pelvis
@@ -249,10 +249,10 @@ class KernelRunner:
                          (n_samples, n, OUT_WIDTH))
         diverged = out[-1, :, DIV] > 0.5
         out = jnp.moveaxis(out[..., :n_resp], 1, 0).reshape(n, n_samples, -1, N_CHANNELS)
-        r00, r10, r20, r21, r22 = (out[..., 3 + i] for i in range(5))
-        angles = jnp.stack([jnp.arctan2(r21, r22), -jnp.arcsin(jnp.clip(r20, -1.0, 1.0)),
-                            jnp.arctan2(r10, r00)], axis=-1)
-        segs = jnp.concatenate([out[..., :3], angles], axis=-1)
+        rot = jnp.zeros(out.shape[:-1] + (3, 3), out.dtype)    # the entries the angles need
+        for ch, (i, j) in enumerate(R_ENTRIES):
+            rot = rot.at[..., i, j].set(out[..., 3 + ch])
+        segs = jnp.concatenate([out[..., :3], rollout.cardan_xyz(rot)], axis=-1)
         return jnp.where(diverged[:, None, None, None], 0.0, segs), diverged
 
     # ---- host API ------------------------------------------------------------------------
@@ -261,14 +261,12 @@ class KernelRunner:
 
     def settle(self, thetas: np.ndarray):
         n = thetas.shape[0]
-        th = np.concatenate([thetas, np.repeat(thetas[-1:], self.padded(n) - n, axis=0)])
-        q, t = self._settle(jnp.asarray(th))
+        q, t = self._settle(rollout._pad_rows(jnp.asarray(thetas), self.padded(n)))
         return q[:n], t[:n]
 
     def excite(self, thetas, qpos, pose, amp, disp, vel):
         n = thetas.shape[0]
-        pad = self.padded(n) - n
-        rep = lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)])  # noqa: E731
-        segs, div = self._excite(rep(jnp.asarray(thetas)), rep(qpos), rep(pose), rep(amp),
+        rows = lambda x: rollout._pad_rows(jnp.asarray(x), self.padded(n))    # noqa: E731
+        segs, div = self._excite(rows(thetas), rows(qpos), rows(pose), rows(amp),
                                  jnp.asarray(disp), jnp.asarray(vel), n_signals=disp.shape[0])
         return segs[:n], div[:n]
