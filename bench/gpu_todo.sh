@@ -2,7 +2,8 @@
 # The GPU measurements still owed to issue #6, in priority order, for one 10-minute call on
 # one H100/H200 (bench/RESULTS.md, docs/STATUS.md). Usage: bench/gpu_todo.sh OUTDIR
 # Expects mjx_shm importable (PYTHONPATH) and writes each script's results under OUTDIR.
-# Each step has its own time limit so a slow one cannot starve the next.
+# Each step has its own time limit so a slow one cannot starve the next; at most 8 files are
+# written (the device tool returns no more).
 set -u
 out=${1:?usage: bench/gpu_todo.sh OUTDIR}
 mkdir -p "$out"
@@ -19,7 +20,7 @@ timeout 230 python3 bench/fused_bench.py --out "$out/fb" --batches 128,16384 2>&
 # 2. A thesis pass on the fused backend, only if step 1 produced a fused row.
 if grep -q '"backend": "fused", "batch": 128' "$out/fb/fused.jsonl" 2>/dev/null; then
     timeout 250 python3 bench/thesis_pass.py --out "$out/tp" --backend fused \
-        --schedules concurrent --tag _fused 2>&1 | tee "$out/tp.log" | tail -30
+        --schedules concurrent --tag _fused 2>&1 | grep -v Warning | tail -30
 fi
 # 3. MJX's per-step latency under XLA command buffers.
 timeout 100 python3 bench/latency.py --out "$out/lat" --batches 128,1024 2>&1 | tail -15
