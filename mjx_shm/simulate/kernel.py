@@ -20,6 +20,7 @@ r22), then the divergence flag (column 24); the angles are taken afterwards in p
 
 from __future__ import annotations
 
+import contextlib
 import functools
 
 import jax
@@ -174,6 +175,16 @@ def _excite_kernel(in_ref, disp_ref, vel_ref, out_ref, *, sim, n_samples, n_sign
     jax.lax.fori_loop(0, n_samples, sample, init)
 
 
+def _target_gpu():
+    """Where no GPU is present, an abstract H100 to lower for: from jax 0.11 the Pallas-Triton
+    lowering asks the device for its compute capability and refuses a CPU."""
+    if jax.default_backend() == "gpu":
+        return contextlib.nullcontext()
+    from jax.sharding import AbstractDevice, AbstractMesh, use_abstract_mesh
+    h100 = AbstractDevice(device_kind="NVIDIA H100 80GB HBM3", num_cores=132, platform="gpu")
+    return use_abstract_mesh(AbstractMesh((1,), ("rows",), abstract_device=h100))
+
+
 def triton_modules(jitted, *args, **kwargs) -> list[str]:
     """Texts of the Triton modules of the Pallas kernels in `jitted(*args, **kwargs)`, lowered
     for CUDA; works without a GPU. For checks of what Triton will be asked to compile (tests,
@@ -189,7 +200,8 @@ def triton_modules(jitted, *args, **kwargs) -> list[str]:
 
     registration.lowering.lower_jaxpr_to_triton_module = capture
     try:
-        jitted.trace(*args, **kwargs).lower(lowering_platforms=("cuda",))
+        with _target_gpu():
+            jitted.trace(*args, **kwargs).lower(lowering_platforms=("cuda",))
     finally:
         registration.lowering.lower_jaxpr_to_triton_module = original
     return modules
