@@ -31,22 +31,13 @@ def lower_kernels(kernels, batch, settle_time, excite_steps, fast_math):
     import numpy as np
 
     from mjx_shm.model import params
-    from mjx_shm.simulate import fused, kernel, rollout
+    from mjx_shm.simulate import fused, rollout
 
     sim = fused.FusedSimulator(rollout.SimConfig(chunk_size=batch, settle_time=settle_time),
                                kernel="pallas", fast_math=fast_math)
     th = jnp.asarray(np.stack([params.get_set("thesis_initial").to_array()] * batch),
                      jnp.float32)
-    zeros = lambda *s: jnp.zeros(s, jnp.float32)                           # noqa: E731
-    modules = {}
-    if "settle" in kernels:
-        [modules["settle"]] = kernel.triton_modules(sim._runner._settle, th)
-    if "excite" in kernels:
-        n = excite_steps
-        [modules["excite"]] = kernel.triton_modules(
-            sim._runner._excite, th, zeros(batch, sim.tree.nq), zeros(batch, 36),
-            zeros(batch, 9), zeros(3, n), zeros(3, n), n_signals=3)
-    return modules
+    return sim._runner.triton_texts(th, excite_steps, kernels)
 
 
 def compile_module(path: Path, num_warps: int):

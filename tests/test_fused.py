@@ -205,16 +205,12 @@ def test_kernel_lowers_to_triton(fast_math):
 
     import jax.numpy as jnp
 
-    from mjx_shm.simulate import kernel
-
     sim = fused.FusedSimulator(rollout.SimConfig(chunk_size=32, settle_time=0.1),
                                kernel="pallas", fast_math=fast_math)
     th = jnp.asarray(np.stack([params.get_set("thesis_initial").to_array()] * 32), jnp.float32)
-    zeros = lambda *s: jnp.zeros(s, jnp.float32)                      # noqa: E731
-    settle = kernel.triton_modules(sim._runner._settle, th)
-    excite = kernel.triton_modules(sim._runner._excite, th, zeros(32, 27), zeros(32, 36),
-                                   zeros(32, 9), zeros(3, 200), zeros(3, 200), n_signals=3)
-    for [text] in (settle, excite):
+    texts = sim._runner.triton_texts(th, excite_steps=200)
+    assert sorted(texts) == ["excite", "settle"]
+    for text in texts.values():
         assert "tt.func" in text
         # the input, and the read that Pallas's `ref[...] = x` (a swap) emits before a store
         assert len(re.findall(r"tt\.load .*tensor<", text)) == 2
@@ -238,3 +234,26 @@ def test_pack_unpack_columns():
         back = kernel._unpack(packed)
         assert len(back) == width
         np.testing.assert_array_equal(np.stack(back, axis=1), want)
+
+
+def test_packed_input_columns():
+    """`KernelRunner._packed` puts each field at the column the kernels read it from
+    (kernel.TH, K, C, Q, POSE, AMP) and refuses more signals than the 128 columns hold."""
+    import jax.numpy as jnp
+
+    from mjx_shm.simulate import kernel
+
+    sim = fused.FusedSimulator(rollout.SimConfig(chunk_size=32), kernel="pallas")
+    runner = sim._runner
+    th = jnp.asarray(np.stack([params.get_set("thesis_initial").to_array()] * 4))
+    k, c = sim._contact_coeffs(th)
+    rng = np.random.default_rng(1)
+    qpos, pose, amp = (jnp.asarray(rng.standard_normal((4, w))) for w in (27, 36, 9))
+    x = np.asarray(runner._packed(th, qpos, (pose, amp)))
+    assert x.shape == (4, kernel.IN_WIDTH)
+    for start, field in ((kernel.TH, th), (kernel.K, k), (kernel.C, c), (kernel.Q, qpos),
+                         (kernel.POSE, pose), (kernel.AMP, amp)):
+        np.testing.assert_array_equal(x[:, start:start + field.shape[1]], field)
+    assert np.all(x[:, kernel.AMP + 9:] == 0)
+    with pytest.raises(ValueError, match="overruns column 128"):
+        runner._packed(th, qpos, (pose, jnp.zeros((4, 18))))     # 6 signals

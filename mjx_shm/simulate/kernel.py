@@ -233,13 +233,19 @@ class KernelRunner:
             interpret=self.interpret)(packed, *signals)
 
     def _packed(self, thetas, qpos, extra=()):
-        """One (n, 128) input: theta, the contact coefficients k and c, qpos, extras."""
+        """One (n, 128) input: theta, the contact coefficients k and c, qpos, then the
+        excitation's pose and amplitudes, each field at the column the kernels read it from."""
         k, c = self.sim._contact_coeffs(thetas)
-        pad = lambda x, w: jnp.pad(x, ((0, 0), (0, w - x.shape[1])))          # noqa: E731
-        x = jnp.concatenate([thetas, pad(k, C - K), pad(c, Q - C), qpos, *extra], axis=1)
-        if x.shape[1] > IN_WIDTH:       # e.g. more than 5 signals in one batch
-            raise ValueError(f"kernel input needs {x.shape[1]} columns, more than {IN_WIDTH}")
-        return pad(x.astype(thetas.dtype), IN_WIDTH)
+        fields = [thetas, k, c, qpos, *extra]
+        starts = (TH, K, C, Q, POSE, AMP)[:len(fields)]
+        ends = starts[1:] + (IN_WIDTH,)
+        x = jnp.zeros((thetas.shape[0], IN_WIDTH), thetas.dtype)
+        for f, start, end in zip(fields, starts, ends):
+            if start + f.shape[1] > end:    # e.g. more than 5 signals in one batch
+                raise ValueError(f"kernel input field of {f.shape[1]} columns at column "
+                                 f"{start} overruns column {end} (of {IN_WIDTH})")
+            x = x.at[:, start:start + f.shape[1]].set(f.astype(thetas.dtype))
+        return x
 
     def _settle_impl(self, thetas):
         sim, cfg, tm = self.sim, self.sim.config, self.sim.tree
@@ -266,6 +272,22 @@ class KernelRunner:
             rot = rot.at[..., i, j].set(out[..., 3 + ch])
         segs = jnp.concatenate([out[..., :3], rollout.cardan_xyz(rot)], axis=-1)
         return jnp.where(diverged[:, None, None, None], 0.0, segs), diverged
+
+    def triton_texts(self, thetas, excite_steps: int = 200,
+                     kernels=("settle", "excite")) -> dict[str, str]:
+        """{kernel: Triton module text} for `thetas` (rows a multiple of the block) and an
+        excitation of `excite_steps` physics steps with three (zero) signals; see
+        `triton_modules`."""
+        n, zeros = thetas.shape[0], lambda *s: jnp.zeros(s, thetas.dtype)  # noqa: E731
+        texts = {}
+        if "settle" in kernels:
+            [texts["settle"]] = triton_modules(self._settle, thetas)
+        if "excite" in kernels:
+            pose_width = 12 * len(self.sim._resp_bodies)      # xpos 3 + xmat 9 per body
+            [texts["excite"]] = triton_modules(
+                self._excite, thetas, zeros(n, self.sim.tree.nq), zeros(n, pose_width),
+                zeros(n, 3 * 3), zeros(3, excite_steps), zeros(3, excite_steps), n_signals=3)
+        return texts
 
     # ---- host API ------------------------------------------------------------------------
     def padded(self, n: int) -> int:
