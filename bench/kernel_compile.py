@@ -9,8 +9,9 @@ Each piece below is a prefix of the step (kinematics; + velocities; + mass matri
 + the L^T D L solve; the full step with contacts and integration) in a 10-step loop of one
 block of 32 rows, in the kernels' packed layout (one load, one store), compiled in its own
 process under a time limit (a piece that runs out is recorded as timed out), so the scaling
-of Triton's compile time with the operation count shows where to cut. Each piece is compiled with the GPU's library sin/cos/pow ("exact") and
-with `tree.sincos`/`tree.power`'s short forms ("fast": the accurate library routines are
+of Triton's compile time with the operation count shows where to cut. Each piece is
+compiled with the GPU's library sin/cos/pow ("exact") and with `tree.sincos`/`tree.power`'s
+short forms ("fast": the accurate library routines are
 large and inlined at every call). Records operations per step, lowering and compile seconds
 and ms per step of the compiled loop. Writes DIR/compile.jsonl.
 """
