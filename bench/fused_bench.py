@@ -2,7 +2,8 @@
 
 Plain Python: `python bench/fused_bench.py --out DIR [--batches 128,1024,16384]`.
 For each batch: compile and run times of the fused settle and excitation kernels, steps per
-second; at the first batch also MJX on the same parameters and signal (the baseline, and the
+second (`--kernel xla`: the same fused step inside XLA's scans instead of one Triton kernel);
+at the first batch also MJX on the same parameters and signal (the baseline, and the
 check that both give the same responses: max |difference| of the recorded segments against
 their range). Writes DIR/fused.jsonl (one row per measurement, appended as it goes, so a run
 cut off keeps what it finished) and DIR/fused.md.
@@ -32,10 +33,11 @@ def _timed(fn):
     return out, time.perf_counter() - t0
 
 
-def run_backend(name, batch, duration, settle_time, block, num_warps, fast_math=False):
+def run_backend(name, batch, duration, settle_time, block, num_warps, fast_math=False,
+                kernel="pallas"):
     cfg = rollout.SimConfig(chunk_size=batch, settle_time=settle_time)
     sim = (rollout.Simulator(cfg) if name == "mjx" else
-           fused.FusedSimulator(cfg, kernel="pallas", block=block, num_warps=num_warps,
+           fused.FusedSimulator(cfg, kernel=kernel, block=block, num_warps=num_warps,
                                 fast_math=fast_math))
     th = gpu_bench._thetas(batch)
     sig = signal.random_vibration(duration=duration, axis="x", fade_in=0.2)
@@ -46,7 +48,7 @@ def run_backend(name, batch, duration, settle_time, block, num_warps, fast_math=
     t_run = float(np.median(runs))
     steps = sig.n_samples // cfg.substeps * cfg.substeps
     settle_steps = int(round(settle_time / cfg.timestep))
-    row = dict(backend=name, batch=batch, block=block, num_warps=num_warps, fast_math=fast_math,
+    row = dict(backend=name, kernel=kernel if name == "fused" else "", batch=batch, block=block, num_warps=num_warps, fast_math=fast_math,
                duration_s=duration, steps=steps, settle_compile_s=t_settle_first - t_settle,
                settle_s=t_settle, settle_ms_per_step=1e3 * t_settle / settle_steps,
                excite_compile_s=t_first - t_run, excite_s=t_run,
@@ -64,6 +66,8 @@ def main():
     ap.add_argument("--block", type=int, default=32)
     ap.add_argument("--num-warps", type=int, default=1)
     ap.add_argument("--mjx-baseline", type=int, default=1, help="0: skip MJX")
+    ap.add_argument("--kernel", default="pallas", choices=("pallas", "xla"),
+                    help="xla: the fused step inside XLA's scans (no Triton)")
     ap.add_argument("--fast-math", action="store_true", help="tree.sincos/power short forms")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
@@ -81,7 +85,7 @@ def main():
 
     for i, batch in enumerate(int(b) for b in args.batches.split(",")):
         row, segs, ts = run_backend("fused", batch, args.duration, args.settle_time,
-                                    args.block, args.num_warps, args.fast_math)
+                                    args.block, args.num_warps, args.fast_math, args.kernel)
         if i == 0 and args.mjx_baseline:
             mrow, msegs, mts = run_backend("mjx", batch, args.duration, args.settle_time,
                                            args.block, args.num_warps)
@@ -92,7 +96,7 @@ def main():
                        settle_time_diff_s=float(np.abs(ts - mts).max()))
             record(mrow)
         record(row)
-    cols = ["backend", "batch", "block", "ms_per_step", "steps_per_s", "excite_compile_s",
+    cols = ["backend", "kernel", "batch", "block", "ms_per_step", "steps_per_s", "excite_compile_s",
             "settle_ms_per_step", "settle_compile_s", "max_rel_diff_vs_mjx"]
     lines = [f"Device: {info['device']}, jax {info['jax']}, {info['date']}", "",
              "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
