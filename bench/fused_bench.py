@@ -48,7 +48,8 @@ def run_backend(name, batch, duration, settle_time, block, num_warps, fast_math=
     t_run = float(np.median(runs))
     steps = sig.n_samples // cfg.substeps * cfg.substeps
     settle_steps = int(round(settle_time / cfg.timestep))
-    row = dict(backend=name, kernel=kernel if name == "fused" else "", batch=batch, block=block, num_warps=num_warps, fast_math=fast_math,
+    row = dict(backend=name, kernel=kernel if name == "fused" else "", batch=batch,
+               block=block, num_warps=num_warps, fast_math=fast_math,
                duration_s=duration, steps=steps, settle_compile_s=t_settle_first - t_settle,
                settle_s=t_settle, settle_ms_per_step=1e3 * t_settle / settle_steps,
                excite_compile_s=t_first - t_run, excite_s=t_run,
@@ -96,8 +97,8 @@ def main():
                        settle_time_diff_s=float(np.abs(ts - mts).max()))
             record(mrow)
         record(row)
-    cols = ["backend", "kernel", "batch", "block", "ms_per_step", "steps_per_s", "excite_compile_s",
-            "settle_ms_per_step", "settle_compile_s", "max_rel_diff_vs_mjx"]
+    cols = ["backend", "kernel", "batch", "block", "ms_per_step", "steps_per_s",
+            "excite_compile_s", "settle_ms_per_step", "settle_compile_s", "max_rel_diff_vs_mjx"]
     lines = [f"Device: {info['device']}, jax {info['jax']}, {info['date']}", "",
              "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     for r in rows:
