@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -31,6 +32,25 @@ def _timed(fn):
     out = fn()
     jax.block_until_ready(out)
     return out, time.perf_counter() - t0
+
+
+def _rel_diff(segs, ref):
+    """Max |difference| per segment and channel over that channel's range, the range floored at
+    1 % of the largest range of its kind (m for x, y, z; rad for roll, pitch, yaw): channels
+    that symmetry keeps at ~0 (lateral ones under fore-aft shaking) would otherwise divide
+    float32 noise by ~0 (session 8 reported 1.004 that way for an absolute 6.6e-6)."""
+    scale = np.abs(ref).max(axis=(0, 1))                     # (3 segments, 6 channels)
+    floor = np.concatenate([np.full(3, scale[:, :3].max()), np.full(3, scale[:, 3:].max())])
+    scale = np.maximum(scale, 1e-2 * floor[None, :])
+    return np.abs(segs - ref).max(axis=(0, 1)) / np.where(scale > 0, scale, 1.0)
+
+
+def _peak_bytes():
+    """The device's high-water mark of memory in use (None on CPU)."""
+    try:
+        return (jax.devices()[0].memory_stats() or {}).get("peak_bytes_in_use")
+    except Exception:  # noqa: BLE001 - CPU devices have no memory stats
+        return None
 
 
 def run_backend(name, batch, duration, settle_time, block, num_warps, fast_math=False,
@@ -54,7 +74,8 @@ def run_backend(name, batch, duration, settle_time, block, num_warps, fast_math=
                settle_s=t_settle, settle_ms_per_step=1e3 * t_settle / settle_steps,
                excite_compile_s=t_first - t_run, excite_s=t_run,
                ms_per_step=1e3 * t_run / steps, steps_per_s=batch * steps / t_run,
-               settle_time_mean=float(np.mean(ts)))
+               sims_per_s=batch / (t_settle + t_run),      # settle + excitation, compiled
+               settle_time_mean=float(np.mean(ts)), peak_bytes=_peak_bytes())
     return row, np.asarray(r), np.asarray(ts)
 
 
@@ -69,6 +90,9 @@ def main():
     ap.add_argument("--mjx-baseline", type=int, default=1, help="0: skip MJX")
     ap.add_argument("--kernel", default="pallas", choices=("pallas", "xla"),
                     help="xla: the fused step inside XLA's scans (no Triton)")
+    ap.add_argument("--c-batch", type=int, default=0,
+                    help="also MuJoCo C on this many simulations over --c-workers processes")
+    ap.add_argument("--c-workers", type=int, default=os.cpu_count())
     ap.add_argument("--fast-math", action="store_true", help="tree.sincos/power short forms")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
@@ -90,15 +114,22 @@ def main():
         if i == 0 and args.mjx_baseline:
             mrow, msegs, mts = run_backend("mjx", batch, args.duration, args.settle_time,
                                            args.block, args.num_warps)
-            scale = np.abs(msegs).max(axis=(0, 1))          # per segment and channel
-            rel = np.abs(segs - msegs).max(axis=(0, 1)) / np.where(scale > 0, scale, 1.0)
+            rel = _rel_diff(segs, msegs)
             row.update(max_rel_diff_vs_mjx=float(rel.max()),
                        max_abs_diff_vs_mjx=float(np.abs(segs - msegs).max()),
                        settle_time_diff_s=float(np.abs(ts - mts).max()))
             record(mrow)
         record(row)
+    if args.c_batch:
+        # Same model, parameters and signal on the host's cores: the user's alternative.
+        c = gpu_bench.bench_c(args.c_batch, args.duration, args.c_workers)
+        record(dict(backend="mujoco_c", kernel="", batch=args.c_batch, block=0, num_warps=0,
+                    duration_s=args.duration, steps=c["steps"], excite_s=c["wall_s"],
+                    steps_per_s=c["steps_per_s"], workers=args.c_workers,
+                    sims_per_s=args.c_batch / c["wall_s"]))
     cols = ["backend", "kernel", "batch", "block", "ms_per_step", "steps_per_s",
-            "excite_compile_s", "settle_ms_per_step", "settle_compile_s", "max_rel_diff_vs_mjx"]
+            "sims_per_s", "excite_compile_s", "settle_ms_per_step", "settle_compile_s",
+            "peak_bytes", "max_rel_diff_vs_mjx"]
     lines = [f"Device: {info['device']}, jax {info['jax']}, {info['date']}", "",
              "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     for r in rows:

@@ -35,6 +35,9 @@ def main():
     ap.add_argument("--duration", type=float, help="override simulation.duration (s)")
     ap.add_argument("--backend", help="override simulation.backend (mjx, fused, ...)")
     ap.add_argument("--tag", default="", help="suffix of the output file name")
+    ap.add_argument("--rows", default="",
+                    help="e.g. 97,128,129,256: time one compiled round of that many rows "
+                         "(simulation, then simulation + gains + criterion) before the passes")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     dev = jax.devices()[0]
@@ -61,6 +64,25 @@ def main():
     t0 = time.perf_counter()
     ev.evaluate_many([(m, config.start_theta()[None] * 1.01) for m in names.MOTIONS])
     info["one_batch_s"] = time.perf_counter() - t0   # a compiled call: one 43 s simulation
+    if args.rows:
+        # Where a round's time goes: the simulation alone against the whole evaluation.
+        rng = np.random.default_rng(0)
+        info["rows"] = []
+        for n in (int(x) for x in args.rows.split(",")):
+            th = config.start_theta()[None] * rng.uniform(0.9, 1.1, (n, 1))
+            which = np.arange(n) % 3
+            t0 = time.perf_counter()
+            ev.sim._run_batched(th, which)
+            t_sim = time.perf_counter() - t0
+            reqs = [(m, th[which == i]) for i, m in enumerate(names.MOTIONS)]
+            t0 = time.perf_counter()
+            ev.evaluate_many(reqs)
+            t_eval = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            ev.evaluate_many(reqs)
+            info["rows"].append(dict(rows=n, simulate_s=t_sim, evaluate_first_s=t_eval,
+                                     evaluate_s=time.perf_counter() - t0))
+            print(json.dumps(info["rows"][-1]), flush=True)
     runs = {}
     for schedule in args.schedules.split(","):
         settings = dataclasses.replace(config.loop, schedule=schedule)

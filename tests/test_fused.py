@@ -8,6 +8,7 @@ GPU, by bench/fused_bench.py against MJX.
 
 from __future__ import annotations
 
+import jax
 import mujoco
 import numpy as np
 import pytest
@@ -257,3 +258,61 @@ def test_packed_input_columns():
     assert np.all(x[:, kernel.AMP + 9:] == 0)
     with pytest.raises(ValueError, match="overruns column 128"):
         runner._packed(th, qpos, (pose, jnp.zeros((4, 18))))     # 6 signals
+
+
+def test_auto_picks_fused_on_one_gpu(monkeypatch):
+    from mjx_shm.search import evaluate
+
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    monkeypatch.setattr(jax, "local_device_count", lambda: 1)
+    assert evaluate.resolve_backend("auto") == "fused"
+    monkeypatch.setattr(jax, "local_device_count", lambda: 4)
+    assert evaluate.resolve_backend("auto") == "mjx"          # the kernel runs on one device
+    assert evaluate.resolve_backend("auto", devices=1) == "fused"
+    monkeypatch.setattr(jax, "default_backend", lambda: "cpu")
+    assert evaluate.resolve_backend("auto") == "mujoco"
+
+
+class _FailingKernel:
+    def __init__(self, config):
+        pass
+
+    def settle(self, thetas):
+        raise RuntimeError("triton: cannot compile")
+
+
+class _FakeMJX:
+    """Stands in for the MJX rollout (its CPU compilation takes a minute): known outputs."""
+
+    def __init__(self, config):
+        self.config = config
+
+    def settle(self, thetas):
+        return np.zeros((len(thetas), 3)), np.full(len(thetas), 0.5)
+
+    def excite_rows(self, thetas, settled, signals, which):
+        return np.full((len(thetas), 4, 3, 6), 7.0), np.zeros(len(thetas), bool)
+
+    def signal_record(self, sig):
+        return np.arange(4.0), np.zeros((4, 3))
+
+
+@pytest.mark.parametrize("backend", ["auto", "fused"])
+def test_failing_kernel_falls_back_to_mjx_only_under_auto(monkeypatch, backend):
+    from mjx_shm.search import evaluate
+
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    monkeypatch.setattr(jax, "local_device_count", lambda: 1)
+    monkeypatch.setattr(fused, "FusedSimulator", _FailingKernel)
+    monkeypatch.setattr(rollout, "Simulator", _FakeMJX)
+    sim = evaluate.Simulation(evaluate.SimSettings(backend=backend, duration=1.0))
+    assert sim.backend == "fused"
+    thetas = np.ones((2, 32))
+    if backend == "fused":                   # chosen explicitly: the error is the user's to see
+        with pytest.raises(RuntimeError, match="triton"):
+            sim.run("vertical", thetas)
+        return
+    r = sim.run("vertical", thetas)
+    assert sim.backend == "mjx"
+    np.testing.assert_array_equal(r.segments, 7.0)
+    np.testing.assert_array_equal(r.settle_time, 0.5)

@@ -4,7 +4,9 @@ Backends share the model, the contact function, the signal and the gains code:
 - "mjx": one jitted, vmapped MJX program per batch chunk (GPU, or vectorised CPU);
 - "mujoco": the MuJoCo C engine, one worker process per core (fastest on CPU-only machines,
   see bench/RESULTS.md);
-- "auto": "mjx" when JAX sees a GPU, else "mujoco".
+- "fused": this model's dynamics as one Pallas (Triton) kernel per batch chunk on one GPU;
+- "auto": "fused" on one GPU, "mjx" over several GPUs or processes, else "mujoco" (the
+  fastest of each on the machines measured, bench/RESULTS.md).
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import dataclasses
 import multiprocessing
 import hashlib
 import json
+import logging
 import os
 from pathlib import Path
 
@@ -31,6 +34,7 @@ from mjx_shm.simulate import distributed, rollout, signal as signal_lib
 # Criterion band. The thesis's criteria use (0, 8] Hz but its sums start at 0.3 Hz (Eqs 6.2-6.4)
 # and measured references start there: (0.25, 8] keeps the 0.3 ... 8.0 Hz bins of a 0.1 Hz grid.
 BAND = (0.25, 8.0)
+_log = logging.getLogger(__name__)
 _MOTION_SEED_OFFSET = {"fore_aft": 0, "lateral": 1, "vertical": 2}
 
 
@@ -70,11 +74,18 @@ class SimSettings:
                                                          self.duration / 2))
 
 
-def resolve_backend(name: str) -> str:
-    """auto: MJX on a GPU or under `jax.distributed` (only MJX spans processes), else C."""
+def resolve_backend(name: str, devices: int | None = None) -> str:
+    """auto: the fused kernel on one GPU (4.4x MJX's step at batch 128, 8x its throughput at
+    65,536 on an H100, bench/RESULTS.md); MJX over several GPUs (`devices`: None = all local
+    ones) or under `jax.distributed` (only MJX spans devices and processes); else MuJoCo C."""
     multi = jax.process_count() > 1
     if name == "auto":
-        return "mjx" if (multi or jax.default_backend() == "gpu") else "mujoco"
+        if multi:
+            return "mjx"
+        if jax.default_backend() != "gpu":
+            return "mujoco"
+        n = jax.local_device_count() if devices is None else int(devices)
+        return "fused" if n == 1 else "mjx"
     if name not in names.BACKENDS[1:]:
         raise ValueError(f"unknown backend {name!r}: use {', '.join(names.BACKENDS)}")
     if multi and name == "mujoco":
@@ -107,11 +118,14 @@ class Simulation:
 
     def __init__(self, settings: SimSettings, workers: int | None = None):
         self.settings = settings
-        self.backend = resolve_backend(settings.backend)
+        self.backend = resolve_backend(settings.backend, settings.devices)
         self.config = settings.sim_config()
         self._signals = {m: settings.signal(m) for m in names.MOTIONS}
         self._mjx = None
         self._pool = None
+        # Only an automatic choice of the fused kernel may fall back (to MJX), and only before
+        # its first batch succeeded: an explicit `backend: fused` reports its error.
+        self._fallback_ok = settings.backend == "auto" and self.backend == "fused"
         self._workers = workers or os.cpu_count() or 1
 
     def signal(self, motion: str) -> signal_lib.PlatformSignal:
@@ -133,19 +147,21 @@ class Simulation:
         bounds = np.cumsum([0] + sizes)
         thetas = np.concatenate([t for _, t in requests])
         if self.backend in ("mjx", "fused"):
-            if self._mjx is None:
-                if self.backend == "fused":
-                    from mjx_shm.simulate import fused
-
-                    self._mjx = fused.FusedSimulator(self.config)
-                else:
-                    self._mjx = rollout.Simulator(self.config)
             motions = list(names.MOTIONS)   # always all three signals: one compiled program
             which = np.concatenate([np.full(n, motions.index(m)) for (m, _), n
                                     in zip(requests, sizes)])
-            settled, t_settle = self._mjx.settle(thetas)
-            segs, div = self._mjx.excite_rows(thetas, settled,
-                                              [self._signals[m] for m in motions], which)
+            try:
+                t_settle, segs, div = self._run_batched(thetas, which)
+            except Exception as err:  # noqa: BLE001 - any compiler failure of the kernel
+                if not self._fallback_ok:
+                    raise
+                # `auto` chose the fused kernel and its first batch failed (a Triton build
+                # that cannot compile it, an unknown GPU): MJX gives the same responses.
+                _log.warning("fused kernel failed on its first batch (%s: %s); backend auto "
+                             "falls back to mjx", type(err).__name__, err)
+                self.backend, self._mjx, self._fallback_ok = "mjx", None, False
+                t_settle, segs, div = self._run_batched(thetas, which)
+            self._fallback_ok = False
             out = []
             for (m, _), lo, hi in zip(requests, bounds[:-1], bounds[1:]):
                 time, plat = self._mjx.signal_record(self._signals[m])
@@ -167,6 +183,19 @@ class Simulation:
                 diverged=np.array([o[2] for o in part]),
                 settle_time=np.array([o[3] for o in part])))
         return out
+
+    def _run_batched(self, thetas, which):
+        if self._mjx is None:
+            if self.backend == "fused":
+                from mjx_shm.simulate import fused
+
+                self._mjx = fused.FusedSimulator(self.config)
+            else:
+                self._mjx = rollout.Simulator(self.config)
+        settled, t_settle = self._mjx.settle(thetas)
+        segs, div = self._mjx.excite_rows(thetas, settled,
+                                          [self._signals[m] for m in names.MOTIONS], which)
+        return t_settle, segs, div
 
     def close(self):
         if self._pool is not None:
