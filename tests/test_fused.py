@@ -9,6 +9,7 @@ GPU, by bench/fused_bench.py against MJX.
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
@@ -316,3 +317,42 @@ def test_failing_kernel_falls_back_to_mjx_only_under_auto(monkeypatch, backend):
     assert sim.backend == "mjx"
     np.testing.assert_array_equal(r.segments, 7.0)
     np.testing.assert_array_equal(r.settle_time, 0.5)
+
+
+class _RecordingRunner:
+    """Stands in for the GPU kernels: settles to qpos0, records zeros; counts row shapes."""
+
+    def __init__(self, sim):
+        self.sim, self.shapes = sim, []
+
+    def settle(self, thetas):
+        self.shapes.append(thetas.shape[0])
+        n = thetas.shape[0]
+        return (jnp.tile(jnp.asarray(self.sim.mj_model.qpos0), (n, 1)), jnp.full(n, 0.25))
+
+    def excite(self, thetas, qpos, pose, amp, disp, vel):
+        self.shapes.append(thetas.shape[0])
+        n_rec = 5
+        return jnp.zeros((n_rec, thetas.shape[0], 3, 6)), jnp.zeros(thetas.shape[0], bool)
+
+
+def test_kernel_path_compiles_one_shape_per_chunk():
+    """Grids of different sizes reuse one compiled settled-pose program (each new size cost
+    ~2.7 s of compilation per round on an H100 before) and hand the kernels full chunks."""
+    sim = fused.FusedSimulator(rollout.SimConfig(chunk_size=32, settle_time=0.01),
+                               kernel="interpret")
+    sim._runner = _RecordingRunner(sim)
+    sig = signal.random_vibration(duration=0.5, axis="z", fade_in=0.1)
+    theta = params.get_set("thesis_grid").to_array()
+    for n in (3, 7, 40):
+        settled, t = sim.settle(np.tile(theta, (n, 1)))
+        assert settled["qpos"].shape[0] == n and t.shape == (n,)
+        sim.excite_rows(np.tile(theta, (n, 1)), settled, [sig], np.zeros(n, int))
+    assert sim._settled_jit._cache_size() == 1
+    assert set(sim._runner.shapes) == {32}
+    # the settled pose of a row at qpos0 is MuJoCo's own kinematics at qpos0
+    m = sim.mj_model
+    d = mujoco.MjData(m)
+    mujoco.mj_kinematics(m, d)
+    body = int(sim._resp_bodies[0])
+    np.testing.assert_allclose(settled["xpos"][0, 0], d.xpos[body], atol=1e-6)

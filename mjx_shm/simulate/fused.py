@@ -23,6 +23,11 @@ from mjx_shm.simulate import contact, rollout, tree
 KERNELS = ("auto", "pallas", "interpret", "xla")
 
 
+def _pad_host(x: np.ndarray, rows: int) -> np.ndarray:
+    """`x` with its last row repeated up to `rows` rows (NumPy: no device op per row count)."""
+    return np.concatenate([x, np.repeat(x[-1:], rows - x.shape[0], axis=0)])
+
+
 class FusedSimulator(rollout.Simulator):
     """`rollout.Simulator` with the fused step (backend `fused`).
 
@@ -79,9 +84,14 @@ class FusedSimulator(rollout.Simulator):
         states, times = [], []
         for _, block, keep in self._chunks(thetas):
             q, t = self._runner.settle(block)
-            states.append(self._settled_jit(q[:keep]))
+            # the whole chunk, then the real rows: one compiled shape per chunk size (sliced
+            # first, every new grid size recompiled, ~2.7 s a round on an H100, session 8)
+            # Host arrays from here: slicing and concatenating on the device would compile an
+            # eager op for every new row count too.
+            states.append(jax.tree_util.tree_map(lambda x: np.asarray(x)[:keep],
+                                                 self._settled_jit(q)))
             times.append(np.asarray(t)[:keep])
-        return (jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *states),
+        return (jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *states),
                 np.concatenate(times))
 
     def excite_rows(self, thetas, settled, signals, which):
@@ -98,13 +108,13 @@ class FusedSimulator(rollout.Simulator):
         segs, div = [], []
         for start, block, keep in self._chunks(thetas):
             rows = block.shape[0]
-            part = jax.tree_util.tree_map(lambda x: rollout._pad_rows(x[start:start + keep],
-                                                                      rows), settled)
+            part = jax.tree_util.tree_map(
+                lambda x: _pad_host(np.asarray(x)[start:start + keep], rows), settled)
             idx = np.pad(which[start:start + keep], (0, rows - keep), mode="edge")
             amp = np.zeros((rows, n_sig, 3))
             for j, sig in enumerate(signals):   # row r follows signal idx[r] along its axis
                 amp[idx == j, j, "xyz".index(sig.axis)] = 1.0
-            pose = jnp.concatenate([part["xpos"], part["xmat"].reshape(rows, -1, 9)], axis=-1)
+            pose = np.concatenate([part["xpos"], part["xmat"].reshape(rows, -1, 9)], axis=-1)
             s, dv = self._runner.excite(block, part["qpos"], pose.reshape(rows, -1),
                                         jnp.asarray(amp.reshape(rows, -1), dtype), disp, vel)
             segs.append(np.asarray(s)[:keep])
