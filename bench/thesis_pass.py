@@ -69,6 +69,9 @@ def main():
         rng = np.random.default_rng(0)
         info["rows"] = []
         for n in (int(x) for x in args.rows.split(",")):
+            if not hasattr(ev.sim, "_run_batched") or ev.sim.backend == "mujoco":
+                print("--rows needs a batched backend (mjx, fused)", flush=True)
+                break
             th = config.start_theta()[None] * rng.uniform(0.9, 1.1, (n, 1))
             which = np.arange(n) % 3
             t0 = time.perf_counter()
