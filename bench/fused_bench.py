@@ -54,16 +54,22 @@ def _peak_bytes():
 
 
 def run_backend(name, batch, duration, settle_time, block, num_warps, fast_math=False,
-                kernel="pallas"):
+                kernel="pallas", precompile=False):
     cfg = rollout.SimConfig(chunk_size=batch, settle_time=settle_time)
     sim = (rollout.Simulator(cfg) if name == "mjx" else
            fused.FusedSimulator(cfg, kernel=kernel, block=block, num_warps=num_warps,
                                 fast_math=fast_math))
     th = gpu_bench._thetas(batch)
     sig = signal.random_vibration(duration=duration, axis="x", fade_in=0.2)
+    t0 = time.perf_counter()
+    if precompile:                      # both kernels compile side by side from here
+        sim.precompile([sig])
     (settled, ts), t_settle_first = _timed(lambda: sim.settle(th))
     _, t_settle = _timed(lambda: sim.settle(th))
     r, t_first = _timed(lambda: sim.excite(th, settled, ts, sig).segments)
+    # from the first call to the first responses, compilation included, less the timed
+    # second settle call
+    first_results_s = time.perf_counter() - t0 - t_settle
     runs = [_timed(lambda: sim.excite(th, settled, ts, sig).segments)[1] for _ in range(2)]
     t_run = float(np.median(runs))
     steps = sig.n_samples // cfg.substeps * cfg.substeps
@@ -75,6 +81,7 @@ def run_backend(name, batch, duration, settle_time, block, num_warps, fast_math=
                excite_compile_s=t_first - t_run, excite_s=t_run,
                ms_per_step=1e3 * t_run / steps, steps_per_s=batch * steps / t_run,
                sims_per_s=batch / (t_settle + t_run),      # settle + excitation, compiled
+               precompile=precompile, first_results_s=first_results_s,
                settle_time_mean=float(np.mean(ts)), peak_bytes=_peak_bytes())
     return row, np.asarray(r), np.asarray(ts)
 
@@ -88,7 +95,9 @@ def main():
     ap.add_argument("--block", type=int, default=32)
     ap.add_argument("--num-warps", type=int, default=1)
     ap.add_argument("--mjx-baseline", type=int, default=1, help="0: skip MJX")
-    ap.add_argument("--kernel", default="pallas", choices=("pallas", "xla"),
+    ap.add_argument("--precompile", action="store_true",
+                    help="compile the settle and excitation kernels side by side first")
+    ap.add_argument("--kernel", default="pallas", choices=("pallas", "xla", "interpret"),
                     help="xla: the fused step inside XLA's scans (no Triton)")
     ap.add_argument("--c-batch", type=int, default=0,
                     help="also MuJoCo C on this many simulations over --c-workers processes")
@@ -110,7 +119,8 @@ def main():
 
     for i, batch in enumerate(int(b) for b in args.batches.split(",")):
         row, segs, ts = run_backend("fused", batch, args.duration, args.settle_time,
-                                    args.block, args.num_warps, args.fast_math, args.kernel)
+                                    args.block, args.num_warps, args.fast_math, args.kernel,
+                                    args.precompile)
         if i == 0 and args.mjx_baseline:
             mrow, msegs, mts = run_backend("mjx", batch, args.duration, args.settle_time,
                                            args.block, args.num_warps)
@@ -128,7 +138,7 @@ def main():
                     steps_per_s=c["steps_per_s"], workers=args.c_workers,
                     sims_per_s=args.c_batch / c["wall_s"]))
     cols = ["backend", "kernel", "batch", "block", "ms_per_step", "steps_per_s",
-            "sims_per_s", "excite_compile_s", "settle_ms_per_step", "settle_compile_s",
+            "sims_per_s", "first_results_s", "excite_compile_s", "settle_ms_per_step", "settle_compile_s",
             "peak_bytes", "max_rel_diff_vs_mjx"]
     lines = [f"Device: {info['device']}, jax {info['jax']}, {info['date']}", "",
              "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]

@@ -278,6 +278,9 @@ class _FailingKernel:
     def __init__(self, config):
         pass
 
+    def precompile(self, signals):
+        pass
+
     def settle(self, thetas):
         raise RuntimeError("triton: cannot compile")
 
@@ -348,7 +351,7 @@ def test_kernel_path_compiles_one_shape_per_chunk():
         settled, t = sim.settle(np.tile(theta, (n, 1)))
         assert settled["qpos"].shape[0] == n and t.shape == (n,)
         sim.excite_rows(np.tile(theta, (n, 1)), settled, [sig], np.zeros(n, int))
-    assert sim._settled_jit._cache_size() == 1
+    assert sim._settled_jit.jitted._cache_size() == 1
     assert set(sim._runner.shapes) == {32}
     # the settled pose of a row at qpos0 is MuJoCo's own kinematics at qpos0
     m = sim.mj_model
@@ -356,3 +359,51 @@ def test_kernel_path_compiles_one_shape_per_chunk():
     mujoco.mj_kinematics(m, d)
     body = int(sim._resp_bodies[0])
     np.testing.assert_allclose(settled["xpos"][0, 0], d.xpos[body], atol=1e-6)
+
+
+def test_ahead_of_time_runs_the_announced_shapes_and_falls_back_otherwise():
+    from mjx_shm.simulate import kernel
+
+    aot = kernel.AheadOfTime(lambda x, y, n: (x * n + y.sum(), y), static_argnames=("n",))
+    spec = jax.ShapeDtypeStruct
+    aot.start(spec((4,), jnp.float32), spec((2, 3), jnp.float32), n=3)
+    x, y = jnp.arange(4.0, dtype=jnp.float32), jnp.ones((2, 3), jnp.float32)
+    out, _ = aot(x, y, n=3)
+    np.testing.assert_allclose(out, np.arange(4.0) * 3 + 6)
+    assert aot.hits == 1 and aot.jitted._cache_size() == 0      # the background executable
+    out, _ = aot(x, y, n=2)                                        # not announced: the jit
+    np.testing.assert_allclose(out, np.arange(4.0) * 2 + 6)
+    aot(jnp.arange(5.0, dtype=jnp.float32), y, n=3)
+    assert aot.hits == 1 and aot.jitted._cache_size() == 2
+
+
+def test_precompiled_kernels_are_the_ones_the_batches_run():
+    """`FusedSimulator.precompile` must announce exactly the shapes and dtypes that settling
+    and excitation then pass (else the background compilations are wasted): cheap stand-ins
+    for the two kernels, the real call path around them."""
+    from mjx_shm.simulate import kernel
+
+    sim = fused.FusedSimulator(rollout.SimConfig(chunk_size=32, settle_time=0.01),
+                               kernel="interpret")
+    nq, qpos0 = sim.tree.nq, jnp.asarray(sim.mj_model.qpos0)
+    run = sim._runner
+
+    def settle(thetas):
+        return jnp.tile(qpos0.astype(thetas.dtype), (thetas.shape[0], 1)), thetas[:, 0] * 0
+
+    def excite(thetas, qpos, pose, amp, disp, vel, n_signals):
+        n_rec = disp.shape[-1] // sim.config.substeps
+        return jnp.zeros((thetas.shape[0], n_rec, 3, 6), thetas.dtype) + pose.sum(), \
+            thetas[:, 0] > 1e12
+
+    run._settle = kernel.AheadOfTime(settle)
+    run._excite = kernel.AheadOfTime(excite, static_argnames=("n_signals",))
+    sigs = [signal.random_vibration(duration=0.3, axis=a, fade_in=0.1) for a in "xyz"]
+    sim.precompile(sigs)
+    theta = params.get_set("thesis_grid").to_array()
+    th = np.tile(theta, (5, 1))
+    settled, _ = sim.settle(th)
+    segs, div = sim.excite_rows(th, settled, sigs, np.arange(5) % 3)
+    assert segs.shape == (5, 30, 3, 6) and not div.any()
+    for aot in (run._settle, run._excite, sim._settled_jit):
+        assert aot.hits == 1 and aot.jitted._cache_size() == 0

@@ -190,6 +190,8 @@ class Simulation:
                 from mjx_shm.simulate import fused
 
                 self._mjx = fused.FusedSimulator(self.config)
+                # both kernels compile side by side while the first batch waits for settling
+                self._mjx.precompile([self._signals[m] for m in names.MOTIONS])
             else:
                 self._mjx = rollout.Simulator(self.config)
         settled, t_settle = self._mjx.settle(thetas)

@@ -59,7 +59,7 @@ class FusedSimulator(rollout.Simulator):
 
             self._runner = kernel_lib.KernelRunner(self, block=block, num_warps=num_warps,
                                                    interpret=kernel == "interpret")
-            self._settled_jit = jax.jit(jax.vmap(self._settled_state))
+            self._settled_jit = kernel_lib.AheadOfTime(jax.vmap(self._settled_state))
         pm = self.param_map
         self._stiff_of_joint = {int(j): int(p) for j, p in zip(pm.stiff_jnt, pm.stiff_param)}
         self._damp_of_dof = {int(k): int(p) for k, p in zip(pm.damp_dof, pm.damp_param)}
@@ -93,6 +93,17 @@ class FusedSimulator(rollout.Simulator):
             times.append(np.asarray(t)[:keep])
         return (jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *states),
                 np.concatenate(times))
+
+    def precompile(self, signals) -> None:
+        """Starts compiling the settle and excitation kernels for this simulator's chunk and
+        `signals` (the excitations `excite_rows` will get) side by side, in the background;
+        without the kernel (kernel="xla") nothing to do."""
+        if self._runner is None:
+            return
+        n_steps, dtype = len(signals[0].displacement), jnp.result_type(float)
+        self._runner.precompile(self.config.chunk_size, n_steps, max(3, len(signals)), dtype)
+        self._settled_jit.start(jax.ShapeDtypeStruct((self.config.chunk_size, self.tree.nq),
+                                                     dtype))
 
     def excite_rows(self, thetas, settled, signals, which):
         if self._runner is None:

@@ -20,16 +20,20 @@ r22), then the divergence flag (column 24); the angles are taken afterwards in p
 
 from __future__ import annotations
 
+import concurrent.futures as cf
 import contextlib
 import functools
+import logging
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.experimental import pallas as pl
 
+from mjx_shm.model import names
 from mjx_shm.simulate import rollout, tree
 
+_log = logging.getLogger(__name__)
 N_CHANNELS = 8          # per response body: dx, dy, dz, r00, r10, r20, r21, r22
 R_ENTRIES = ((0, 0), (1, 0), (2, 0), (2, 1), (2, 2))   # what `rollout.cardan_xyz` reads
 
@@ -207,6 +211,51 @@ def triton_modules(jitted, *args, **kwargs) -> list[str]:
     return modules
 
 
+# XLA releases the GIL while it compiles, so the programs compile side by side.
+_COMPILER = cf.ThreadPoolExecutor(3, thread_name_prefix="mjx_shm-compile")
+
+
+class AheadOfTime:
+    """A jitted function whose compilations for announced shapes start early, in the
+    background: `start(*shape_structs)` lowers and compiles it on a worker thread, and a later
+    call with arrays of exactly those shapes and dtypes runs that executable (waiting for it
+    if need be). Any other call goes through the jit as usual.
+
+    Why: the settle and excitation kernels take 16-20 s each to compile on an H100 and were
+    compiled one after the other (settle, then the excitation only once settling had run);
+    side by side the first batch waits for the longer of the two (bench/NOTES.md entry 9)."""
+
+    def __init__(self, fn, static_argnames=()):
+        self.jitted = jax.jit(fn, static_argnames=static_argnames)
+        self._compiled = {}
+        self.hits = 0
+
+    @staticmethod
+    def _key(args, static):
+        return (tuple((tuple(a.shape), jnp.dtype(a.dtype).name) for a in args),
+                tuple(sorted(static.items())))
+
+    def start(self, *specs, **static):
+        key = self._key(specs, static)
+        if key not in self._compiled:
+            self._compiled[key] = _COMPILER.submit(
+                lambda: self.jitted.lower(*specs, **static).compile())
+
+    def __call__(self, *args, **static):
+        future = self._compiled.get(self._key(args, static))
+        if future is not None:
+            try:
+                compiled = future.result()
+                out = compiled(*args)
+                self.hits += 1
+                return out
+            except Exception as err:  # noqa: BLE001 - e.g. a type the executable rejects
+                _log.warning("ahead-of-time executable not used (%s: %s); compiling on call",
+                             type(err).__name__, err)
+                self._compiled.pop(self._key(args, static), None)
+        return self.jitted(*args, **static)
+
+
 class KernelRunner:
     """Jitted settle/excite kernels of one `FusedSimulator` (one compilation per shape)."""
 
@@ -214,8 +263,8 @@ class KernelRunner:
         if block & (block - 1):
             raise ValueError(f"kernel block {block} must be a power of two")
         self.sim, self.block, self.num_warps, self.interpret = sim, block, num_warps, interpret
-        self._settle = jax.jit(self._settle_impl)
-        self._excite = jax.jit(self._excite_impl, static_argnames=("n_signals",))
+        self._settle = AheadOfTime(self._settle_impl)
+        self._excite = AheadOfTime(self._excite_impl, static_argnames=("n_signals",))
 
     def _call(self, kernel, packed, signals, out_shape):
         """packed: (n, 128), split into blocks of rows; signals: read whole by every block;
@@ -281,17 +330,28 @@ class KernelRunner:
         n, zeros = thetas.shape[0], lambda *s: jnp.zeros(s, thetas.dtype)  # noqa: E731
         texts = {}
         if "settle" in kernels:
-            [texts["settle"]] = triton_modules(self._settle, thetas)
+            [texts["settle"]] = triton_modules(self._settle.jitted, thetas)
         if "excite" in kernels:
             pose_width = 12 * len(self.sim._resp_bodies)      # xpos 3 + xmat 9 per body
             [texts["excite"]] = triton_modules(
-                self._excite, thetas, zeros(n, self.sim.tree.nq), zeros(n, pose_width),
+                self._excite.jitted, thetas, zeros(n, self.sim.tree.nq), zeros(n, pose_width),
                 zeros(n, 3 * 3), zeros(3, excite_steps), zeros(3, excite_steps), n_signals=3)
         return texts
 
     # ---- host API ------------------------------------------------------------------------
     def padded(self, n: int) -> int:
         return -(-n // self.block) * self.block
+
+    def precompile(self, rows: int, n_steps: int, n_signals: int, dtype) -> None:
+        """Starts compiling both kernels for `rows` rows and an excitation of `n_steps`
+        physics steps with `n_signals` signals, side by side in the background."""
+        n, nq = self.padded(rows), self.sim.tree.nq
+        spec = lambda *shape: jax.ShapeDtypeStruct(shape, dtype)             # noqa: E731
+        pose_width = 12 * len(self.sim._resp_bodies)          # xpos 3 + xmat 9 per body
+        self._settle.start(spec(n, len(names.PARAM_NAMES)))
+        self._excite.start(spec(n, len(names.PARAM_NAMES)), spec(n, nq), spec(n, pose_width),
+                           spec(n, 3 * n_signals), spec(n_signals, n_steps),
+                           spec(n_signals, n_steps), n_signals=n_signals)
 
     def settle(self, thetas: np.ndarray):
         n = thetas.shape[0]
