@@ -6,7 +6,8 @@ second (`--kernel xla`: the same fused step inside XLA's scans instead of one Tr
 at the first batch also MJX on the same parameters and signal (the baseline, and the
 check that both give the same responses: max |difference| of the recorded segments against
 their range). Writes DIR/fused.jsonl (one row per measurement, appended as it goes, so a run
-cut off keeps what it finished) and DIR/fused.md.
+cut off keeps what it finished), DIR/fused.md and DIR/fused.parquet (CSV where pyarrow is
+missing).
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from pathlib import Path
 
 import jax
 import numpy as np
+import pandas as pd
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import gpu_bench  # noqa: E402
@@ -147,6 +149,7 @@ def main():
             f"{r.get(c):.4g}" if isinstance(r.get(c), float) else str(r.get(c, ""))
             for c in cols) + " |")
     (args.out / "fused.md").write_text("\n".join(lines) + "\n")
+    gpu_bench.save_table(pd.DataFrame(rows), args.out / "fused.parquet")
 
 
 if __name__ == "__main__":
