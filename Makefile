@@ -1,17 +1,20 @@
 # Two commands do everything: `make sweep` and `make test`. Both create .venv
-# and install the package (with its test extras) on first use.
+# and install the package (with its test extras; EXTRAS=test,gpu adds CUDA JAX) on first use.
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 SWEEP  ?= sweeps/demo.yaml
-STAMP  := $(VENV)/.installed
+# Optional dependency groups of pyproject.toml; on a CUDA machine: EXTRAS=test,gpu
+EXTRAS ?= test
+comma  := ,
+STAMP  := $(VENV)/.installed-$(subst $(comma),-,$(EXTRAS))
 
 .PHONY: sweep test venv clean bench
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q -e ".[test]"
+	$(BIN)/python -m pip install -q -e ".[$(EXTRAS)]"
 	touch $(STAMP)
 
 venv: $(STAMP)
