@@ -140,8 +140,8 @@ def main():
                     steps_per_s=c["steps_per_s"], workers=args.c_workers,
                     sims_per_s=args.c_batch / c["wall_s"]))
     cols = ["backend", "kernel", "batch", "block", "ms_per_step", "steps_per_s",
-            "sims_per_s", "first_results_s", "excite_compile_s", "settle_ms_per_step", "settle_compile_s",
-            "peak_bytes", "max_rel_diff_vs_mjx"]
+            "sims_per_s", "first_results_s", "excite_compile_s", "settle_ms_per_step",
+            "settle_compile_s", "peak_bytes", "max_rel_diff_vs_mjx"]
     lines = [f"Device: {info['device']}, jax {info['jax']}, {info['date']}", "",
              "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     for r in rows:

@@ -64,14 +64,13 @@ def main():
     t0 = time.perf_counter()
     ev.evaluate_many([(m, config.start_theta()[None] * 1.01) for m in names.MOTIONS])
     info["one_batch_s"] = time.perf_counter() - t0   # a compiled call: one 43 s simulation
-    if args.rows:
+    if args.rows and ev.sim.backend == "mujoco":
+        print("--rows needs a batched backend (mjx, fused)", flush=True)
+    elif args.rows:
         # Where a round's time goes: the simulation alone against the whole evaluation.
         rng = np.random.default_rng(0)
         info["rows"] = []
         for n in (int(x) for x in args.rows.split(",")):
-            if not hasattr(ev.sim, "_run_batched") or ev.sim.backend == "mujoco":
-                print("--rows needs a batched backend (mjx, fused)", flush=True)
-                break
             th = config.start_theta()[None] * rng.uniform(0.9, 1.1, (n, 1))
             which = np.arange(n) % 3
             t0 = time.perf_counter()

@@ -185,18 +185,18 @@ class Simulation:
         return out
 
     def _run_batched(self, thetas, which):
+        signals = [self._signals[m] for m in names.MOTIONS]
         if self._mjx is None:
             if self.backend == "fused":
                 from mjx_shm.simulate import fused
 
                 self._mjx = fused.FusedSimulator(self.config)
                 # both kernels compile side by side while the first batch waits for settling
-                self._mjx.precompile([self._signals[m] for m in names.MOTIONS])
+                self._mjx.precompile(signals)
             else:
                 self._mjx = rollout.Simulator(self.config)
         settled, t_settle = self._mjx.settle(thetas)
-        segs, div = self._mjx.excite_rows(thetas, settled,
-                                          [self._signals[m] for m in names.MOTIONS], which)
+        segs, div = self._mjx.excite_rows(thetas, settled, signals, which)
         return t_settle, segs, div
 
     def close(self):

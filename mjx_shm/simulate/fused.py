@@ -23,11 +23,6 @@ from mjx_shm.simulate import contact, rollout, tree
 KERNELS = ("auto", "pallas", "interpret", "xla")
 
 
-def _pad_host(x: np.ndarray, rows: int) -> np.ndarray:
-    """`x` with its last row repeated up to `rows` rows (NumPy: no device op per row count)."""
-    return np.concatenate([x, np.repeat(x[-1:], rows - x.shape[0], axis=0)])
-
-
 class FusedSimulator(rollout.Simulator):
     """`rollout.Simulator` with the fused step (backend `fused`).
 
@@ -84,10 +79,8 @@ class FusedSimulator(rollout.Simulator):
         states, times = [], []
         for _, block, keep in self._chunks(thetas):
             q, t = self._runner.settle(block)
-            # the whole chunk, then the real rows: one compiled shape per chunk size (sliced
-            # first, every new grid size recompiled, ~2.7 s a round on an H100, session 8)
-            # Host arrays from here: slicing and concatenating on the device would compile an
-            # eager op for every new row count too.
+            # The whole chunk, then the real rows, on the host: one compiled shape per chunk
+            # size (slicing first recompiled for every grid size, ~2.7 s a round on an H100).
             states.append(jax.tree_util.tree_map(lambda x: np.asarray(x)[:keep],
                                                  self._settled_jit(q)))
             times.append(np.asarray(t)[:keep])
@@ -120,7 +113,7 @@ class FusedSimulator(rollout.Simulator):
         for start, block, keep in self._chunks(thetas):
             rows = block.shape[0]
             part = jax.tree_util.tree_map(
-                lambda x: _pad_host(np.asarray(x)[start:start + keep], rows), settled)
+                lambda x: rollout._pad_rows(np.asarray(x)[start:start + keep], rows), settled)
             idx = np.pad(which[start:start + keep], (0, rows - keep), mode="edge")
             amp = np.zeros((rows, n_sig, 3))
             for j, sig in enumerate(signals):   # row r follows signal idx[r] along its axis

@@ -332,9 +332,8 @@ class KernelRunner:
         if "settle" in kernels:
             [texts["settle"]] = triton_modules(self._settle.jitted, thetas)
         if "excite" in kernels:
-            pose_width = 12 * len(self.sim._resp_bodies)      # xpos 3 + xmat 9 per body
             [texts["excite"]] = triton_modules(
-                self._excite.jitted, thetas, zeros(n, self.sim.tree.nq), zeros(n, pose_width),
+                self._excite.jitted, thetas, zeros(n, self.sim.tree.nq), zeros(n, self.pose_width),
                 zeros(n, 3 * 3), zeros(3, excite_steps), zeros(3, excite_steps), n_signals=3)
         return texts
 
@@ -342,14 +341,18 @@ class KernelRunner:
     def padded(self, n: int) -> int:
         return -(-n // self.block) * self.block
 
+    @property
+    def pose_width(self) -> int:
+        """Columns of the excitation's settled-pose input: xpos 3 + xmat 9 per response body."""
+        return 12 * len(self.sim._resp_bodies)
+
     def precompile(self, rows: int, n_steps: int, n_signals: int, dtype) -> None:
         """Starts compiling both kernels for `rows` rows and an excitation of `n_steps`
         physics steps with `n_signals` signals, side by side in the background."""
         n, nq = self.padded(rows), self.sim.tree.nq
         spec = lambda *shape: jax.ShapeDtypeStruct(shape, dtype)             # noqa: E731
-        pose_width = 12 * len(self.sim._resp_bodies)          # xpos 3 + xmat 9 per body
         self._settle.start(spec(n, len(names.PARAM_NAMES)))
-        self._excite.start(spec(n, len(names.PARAM_NAMES)), spec(n, nq), spec(n, pose_width),
+        self._excite.start(spec(n, len(names.PARAM_NAMES)), spec(n, nq), spec(n, self.pose_width),
                            spec(n, 3 * n_signals), spec(n_signals, n_steps),
                            spec(n_signals, n_steps), n_signals=n_signals)
 

@@ -394,10 +394,13 @@ def _batch_sharding(devices: int | None):
 
 
 def _pad_rows(x, rows):
+    """`x` with its last row repeated up to `rows` rows; NumPy in, NumPy out (host-side
+    padding compiles no device op per row count)."""
     pad = rows - x.shape[0]
     if pad == 0:
         return x
-    return jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)])
+    xp = np if isinstance(x, np.ndarray) else jnp
+    return xp.concatenate([x, xp.repeat(x[-1:], pad, axis=0)])
 
 
 def _mjx_promotion():
