@@ -1,18 +1,26 @@
 #!/usr/bin/env bash
-# The GPU measurements still owed to issue #6 after session 8, in priority order, for one
-# 10-minute call on one H100/H200 (bench/RESULTS.md, docs/STATUS.md). Usage:
-# bench/gpu_todo.sh OUTDIR. Expects mjx_shm importable (PYTHONPATH); writes each script's
-# results under OUTDIR, at most 8 files (the device tool returns no more): cold/fused.jsonl,
-# fb/fused.{jsonl,md}, fm/fused.jsonl, tf/thesis_pass_fine_fix.json, lat/latency.{jsonl,md}.
-# Each step has its own time limit so a slow one cannot starve the next.
+# The GPU measurements still owed to issue #6 (bench/RESULTS.md, docs/STATUS.md), for one
+# H100/H200 in two calls of <= 10 minutes. Usage: bench/gpu_todo.sh OUTDIR [1|2] (no part:
+# both). Expects mjx_shm importable (PYTHONPATH); writes at most 8 files under OUTDIR (the
+# device tool returns no more). Each step has its own time limit so a slow one cannot starve
+# the next.
 set -u
-out=${1:?usage: bench/gpu_todo.sh OUTDIR}
+out=${1:?usage: bench/gpu_todo.sh OUTDIR [1|2]}
+part=${2:-all}
 mkdir -p "$out"
 export PYTHONUNBUFFERED=1
 F="-e Warning -e WARNING -e warp"
 nvidia-smi --query-gpu=name,driver_version --format=csv
-# 0. Cold start: the two kernels compiled side by side (--precompile) against one after the
-#    other, each in a fresh process with an empty compilation cache (bench/NOTES.md entry 9).
+if [ "$part" != 2 ]; then
+# 0a. The latency target as a user meets it: one pass of sweeps/thesis.yaml through the CLI
+#     from empty caches (no compilation cache, no cached synthetic reference), whole process.
+t0=$(date +%s.%N)
+MJX_SHM_JAX_CACHE=off timeout 170 python3 -m mjx_shm sweep sweeps/thesis.yaml --max-passes 1 \
+    --schedule concurrent --no-progress --no-report --out /tmp/cli_cold 2>&1 | grep -v $F | tail -6
+t1=$(date +%s.%N)
+echo "{\"what\": \"cli_cold_thesis_pass\", \"wall_s\": $(python3 -c "import sys; print(round(float(sys.argv[2]) - float(sys.argv[1]), 1))" $t0 $t1)}" | tee "$out/cli_cold.json"
+# 0b. Cold start: the two kernels compiled side by side (--precompile) against one after the
+#     other, each in a fresh process with an empty compilation cache (bench/NOTES.md entry 9).
 for pc in "" "--precompile"; do
     MJX_SHM_JAX_CACHE=off timeout 80 python3 bench/fused_bench.py --out "$out/cold" \
         --batches 256 --mjx-baseline 0 $pc 2>&1 | grep -v $F | cut -c1-300
@@ -23,10 +31,13 @@ timeout 120 python3 bench/fused_bench.py --out "$out/fb" --batches 1024,65536 \
 # 2. `fast_math` (short sin/cos/pow, ~25 % fewer spills): its effect on the step time.
 timeout 60 python3 bench/fused_bench.py --out "$out/fm" --batches 256 --mjx-baseline 0 \
     --fast-math 2>&1 | grep -v $F
+fi
+if [ "$part" != 1 ]; then
 # 3. The 10x pass after the settled-pose fix (144 s before it).
 timeout 240 python3 bench/thesis_pass.py --out "$out/tf" --sweep sweeps/thesis_fine.yaml \
     --schedules concurrent --tag _fine_fix 2>&1 | grep -v $F | tail -3
 # 4. MJX's per-step latency under XLA command buffers (only the default variant ran so far).
 timeout 150 python3 bench/latency.py --out "$out/lat" --batches 128 2>&1 | tail -15
-rm -f "$out"/cold/fused.md "$out"/fm/fused.md
+fi
+rm -f "$out"/cold/fused.md "$out"/fm/fused.md "$out"/cold/fused.parquet "$out"/fm/fused.parquet
 ls -R "$out"
