@@ -131,6 +131,14 @@ class Simulation:
     def signal(self, motion: str) -> signal_lib.PlatformSignal:
         return self._signals[motion]
 
+    @property
+    def segments_dtype(self) -> np.dtype:
+        """dtype of the `Responses.segments` this backend returns (JAX's float for the
+        batched backends, float64 from MuJoCo C): what the gains programs compile for."""
+        if self.backend == "mujoco":
+            return np.dtype(np.float64)
+        return np.dtype(jax.numpy.result_type(float))
+
     def run(self, motion: str, thetas: np.ndarray) -> rollout.Responses:
         return self.run_many([(motion, thetas)])[0]
 
@@ -205,6 +213,11 @@ class Simulation:
             self._pool = None
 
 
+def bucket_size(n: int, smallest: int = 64) -> int:
+    """Rows of `bucket_rows`' result for `n` rows."""
+    return max(smallest, 1 << max(n - 1, 0).bit_length())
+
+
 def bucket_rows(x: np.ndarray, smallest: int = 64) -> np.ndarray:
     """`x` with its first axis padded (last row repeated) to the next power of two
     >= `smallest`.
@@ -214,7 +227,7 @@ def bucket_rows(x: np.ndarray, smallest: int = 64) -> np.ndarray:
     took up to 12 s longer than a compiled batch (~2 s per new shape and motion, bench/
     RESULTS.md). Buckets bound that to three shapes (64, 128, 256) for the thesis sweep."""
     n = x.shape[0]
-    size = max(smallest, 1 << max(n - 1, 0).bit_length())
+    size = bucket_size(n, smallest)
     return x if size == n else np.concatenate([x, np.repeat(x[-1:], size - n, axis=0)])
 
 
@@ -230,22 +243,85 @@ def responses_to_gains(resp: rollout.Responses, welch: spectra.WelchConfig) -> s
                                np.asarray(g.coherence)[:n] * nan)
 
 
+def criterion_function(name: str, freqs, band=BAND, g_ref: float | None = None):
+    """(gains (B, S, D, F), reference (S, D, F), motion) -> (B,) criteria of the named
+    criterion on `freqs` and `band` (g_ref: Eq 3.2's weight, original criterion only)."""
+    fn = criteria_lib.get_criterion(name)
+    kwargs = {"g_ref": g_ref} if (name == "original" and g_ref is not None) else {}
+    band = tuple(band)
+    return lambda gain, ref, motion: fn(gain, ref, freqs, motion, band=band, **kwargs)
+
+
+def _criteria(criterion, resp: rollout.Responses, ref: np.ndarray, motion: str,
+              welch: spectra.WelchConfig) -> EvalResult:
+    """Gains and criteria of one request's responses (+inf where diverged)."""
+    g = responses_to_gains(resp, welch)
+    diverged = np.asarray(resp.diverged)
+    n = g.gain.shape[0]
+    crit = np.asarray(criterion(bucket_rows(g.gain), ref, motion), dtype=float)[:n]
+    crit = np.where(diverged | ~np.isfinite(crit), np.inf, crit)
+    return EvalResult(criterion=crit, diverged=diverged | ~np.isfinite(crit))
+
+
+_WARM = cf.ThreadPoolExecutor(1, thread_name_prefix="mjx_shm-warm-up")
+
+
+def warm_up(sim: Simulation, criterion: str, rows, band=BAND, g_ref: float | None = None,
+            largest: int = 1024) -> cf.Future:
+    """Compiles the gains and criterion programs for every row bucket that requests of
+    `rows` rows will use (`bucket_rows`, each motion; buckets above `largest` rows are left
+    to their first use), on a background thread, by running them on zero responses of the
+    dtypes `sim` returns. Returns the thread's future (its result: the buckets warmed).
+
+    Why: from empty caches these programs compiled on the critical path, after each new
+    bucket's simulation (~8 s of a thesis pass on an H100, bench/RESULTS.md); here they
+    compile while the simulation kernels compile."""
+    welch = sim.settings.welch()
+    crit = criterion_function(criterion, welch.freqs(), band, g_ref)
+    buckets = sorted({bucket_size(max(int(n), 1)) for n in rows})
+    buckets = [b for b in buckets if b <= largest]
+
+    def run():
+        for b in buckets:
+            for motion in names.MOTIONS:
+                time, plat = rollout.signal_record(sim.signal(motion), sim.config.substeps)
+                resp = rollout.Responses(
+                    time=time, platform=plat,
+                    segments=np.zeros((b, len(time), len(names.RESPONSE_SEGMENTS),
+                                       len(names.DOFS)), sim.segments_dtype),
+                    diverged=np.zeros(b, bool), settle_time=np.zeros(b))
+                ref = np.ones((len(names.RESPONSE_SEGMENTS), len(names.DOFS), len(welch.freqs())))
+                _criteria(crit, resp, ref, motion, welch)
+        return buckets
+
+    def logged():
+        try:
+            return run()
+        except Exception as err:  # noqa: BLE001 - a warm-up failure must not stop a sweep
+            _log.warning("warm-up of the gains programs failed (%s: %s); they compile on first "
+                         "use", type(err).__name__, err)
+            return []
+
+    return _WARM.submit(logged)
+
+
 class SimEvaluator:
-    """`search.loop.Evaluator` backed by the simulation (see module docstring)."""
+    """`search.loop.Evaluator` backed by the simulation (see module docstring).
+
+    simulation: a `Simulation` of `settings` to use (e.g. the one that simulated the
+    synthetic reference, whose compiled programs it then reuses); default: a new one."""
 
     def __init__(self, settings: SimSettings, reference: reference_lib.Reference,
-                 criterion: str = "new", g_ref: float | None = None, band=BAND):
+                 criterion: str = "new", g_ref: float | None = None, band=BAND,
+                 simulation: Simulation | None = None):
         self.settings = settings
-        self.sim = Simulation(settings)
+        self.sim = simulation if simulation is not None else Simulation(settings)
         self.welch = settings.welch()
         self.freqs = self.welch.freqs()
         self.reference = reference
         self.criterion_name = criterion
         self.band = tuple(band)
-        fn = criteria_lib.get_criterion(criterion)
-        kwargs = {"g_ref": g_ref} if (criterion == "original" and g_ref is not None) else {}
-        self._criterion = lambda gain, ref, motion: fn(gain, ref, self.freqs, motion,
-                                                       band=self.band, **kwargs)
+        self._criterion = criterion_function(criterion, self.freqs, self.band, g_ref)
         self._ref = {}
 
     def reference_gains(self, motion: str) -> np.ndarray:
@@ -267,14 +343,8 @@ class SimEvaluator:
 
     def evaluate_many(self, requests) -> list[EvalResult]:
         """`evaluate` of several (motion, thetas) requests in one simulation batch."""
-        out = []
-        for (motion, _), (g, diverged) in zip(requests, self.gains_many(requests)):
-            ref = self.reference_gains(motion)
-            n = g.gain.shape[0]
-            crit = np.asarray(self._criterion(bucket_rows(g.gain), ref, motion), dtype=float)[:n]
-            crit = np.where(diverged | ~np.isfinite(crit), np.inf, crit)
-            out.append(EvalResult(criterion=crit, diverged=diverged | ~np.isfinite(crit)))
-        return out
+        return [_criteria(self._criterion, resp, self.reference_gains(motion), motion, self.welch)
+                for (motion, _), resp in zip(requests, self.sim.run_many(requests))]
 
     def gains_table(self, thetas: np.ndarray, node_ids) -> pd.DataFrame:
         """Tidy gains of `thetas` in all three motions plus the reference (for gains.parquet)."""
@@ -334,15 +404,18 @@ def noisy_gains_table(simulate, motions, welch: spectra.WelchConfig, seed: int, 
 
 
 def synthesize_table(theta: np.ndarray, settings: SimSettings, seed: int, noise: float,
-                     label: str) -> tuple[pd.DataFrame, dict]:
-    """Gains of the model at `theta` with multiplicative noise: a SYNTHETIC reference."""
-    sim = Simulation(settings)
+                     label: str, simulation: Simulation | None = None
+                     ) -> tuple[pd.DataFrame, dict]:
+    """Gains of the model at `theta` with multiplicative noise: a SYNTHETIC reference.
+    simulation: a `Simulation` of `settings` to run it (kept open); default: a new one."""
+    sim = simulation if simulation is not None else Simulation(settings)
     try:
         resp = dict(zip(names.MOTIONS, sim.run_many([(m, theta[None]) for m in names.MOTIONS])))
         df = noisy_gains_table(resp.__getitem__, names.MOTIONS,
                                settings.welch(), seed, noise, label)
     finally:
-        sim.close()
+        if simulation is None:
+            sim.close()
     meta = {"params": label, "seed": str(seed), "noise": str(noise),
             "settings": json.dumps(dataclasses.asdict(settings)),
             "note": "SYNTHETIC reference generated by mjx_shm from its own model; not measured data"}
@@ -360,26 +433,40 @@ def synthesize_reference(params_name: str, seed: int, noise: float, out: Path, s
     return out
 
 
-def build_evaluator(config) -> SimEvaluator:
-    """The evaluator of a sweep definition (`sweep.config.SweepConfig`)."""
+def build_evaluator(config, warm: bool | None = None) -> SimEvaluator:
+    """The evaluator of a sweep definition (`sweep.config.SweepConfig`). One `Simulation`
+    serves the synthetic reference and the search, so its programs compile once.
+
+    warm: compile the gains and criterion programs of the sweep's grid sizes in the
+    background (`warm_up`); default: on a GPU with a batched backend, where compilation,
+    not simulation, decides a short sweep's start (CPU cores are busy simulating)."""
     settings = SimSettings.from_spec(config.simulation, chunk_size=config.batch.chunk_size,
                                      devices=config.batch.devices)
+    sim = Simulation(settings)
+    if warm is None:
+        warm = sim.backend in ("fused", "mjx") and jax.default_backend() == "gpu"
+    if warm:
+        warm_up(sim, config.criterion.name, [1] + [g.size + 1 for g in config.pairs],
+                g_ref=config.criterion.g_ref)
     # Each process of a jax.distributed run caches a synthetic one in its own folder.
-    ref = sweep_reference(config, settings, distributed.output_folder(Path(config.output)))
+    ref = sweep_reference(config, settings, distributed.output_folder(Path(config.output)),
+                          simulation=sim)
     return SimEvaluator(settings, ref, criterion=config.criterion.name,
-                        g_ref=config.criterion.g_ref)
+                        g_ref=config.criterion.g_ref, simulation=sim)
 
 
-def sweep_reference(config, settings: SimSettings, folder: Path) -> reference_lib.Reference:
+def sweep_reference(config, settings: SimSettings, folder: Path,
+                    simulation: Simulation | None = None) -> reference_lib.Reference:
     """The reference of a sweep definition: its file, or its synthetic spec simulated once
-    and cached in `folder` (reference_synthetic.parquet)."""
+    (by `simulation` if given) and cached in `folder` (reference_synthetic.parquet)."""
     if config.reference.file is not None:
         return reference_lib.load_reference(config.reference.file)
     return _cached_synthetic(config.reference.synthetic, settings,
-                             Path(folder) / "reference_synthetic.parquet")
+                             Path(folder) / "reference_synthetic.parquet", simulation)
 
 
-def _cached_synthetic(spec, settings: SimSettings, path: Path) -> reference_lib.Reference:
+def _cached_synthetic(spec, settings: SimSettings, path: Path,
+                      simulation: Simulation | None = None) -> reference_lib.Reference:
     """A synthetic reference is simulated once per output folder and reused on resume."""
     key = json.dumps({"spec": dataclasses.asdict(spec), "settings": {
         k: v for k, v in dataclasses.asdict(settings).items()
@@ -390,7 +477,8 @@ def _cached_synthetic(spec, settings: SimSettings, path: Path) -> reference_lib.
         if ref.meta.get("key") == key:
             return ref
     theta = params_lib.get_set(spec.params).to_array()
-    df, meta = synthesize_table(theta, settings, spec.seed, spec.noise, spec.params)
+    df, meta = synthesize_table(theta, settings, spec.seed, spec.noise, spec.params,
+                                simulation)
     meta["key"] = key
     path.parent.mkdir(parents=True, exist_ok=True)
     reference_lib.write_reference(df, path, synthetic=True, meta=meta)

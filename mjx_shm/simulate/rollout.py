@@ -341,15 +341,20 @@ class Simulator(ModelSetup):
 
     def signal_record(self, signal) -> tuple[np.ndarray, np.ndarray]:
         """(time, platform displacement) at the recorded samples, as `excite` returns them."""
-        step = self.config.substeps
-        n = signal.n_samples // step
-        return (np.asarray(signal.time)[step - 1:n * step:step],
-                np.asarray(signal.displacement)[step - 1:n * step:step])
+        return signal_record(signal, self.config.substeps)
 
     def simulate(self, thetas, signals: dict) -> dict[str, Responses]:
         """Settles once per parameter set, then runs each motion's signal from that state."""
         settled, t = self.settle(thetas)
         return {motion: self.excite(thetas, settled, t, sig) for motion, sig in signals.items()}
+
+
+def signal_record(signal, substeps: int) -> tuple[np.ndarray, np.ndarray]:
+    """(time, platform displacement) of `signal` at the samples recorded every `substeps`
+    physics steps (the last step of each)."""
+    n = signal.n_samples // substeps
+    return (np.asarray(signal.time)[substeps - 1:n * substeps:substeps],
+            np.asarray(signal.displacement)[substeps - 1:n * substeps:substeps])
 
 
 def check_rows(signals, which) -> np.ndarray:

@@ -1,0 +1,94 @@
+"""The evaluator's start-up: one Simulation for the synthetic reference and the search, and
+the background warm-up of the gains and criterion programs (bench/NOTES.md entry 10).
+
+Real MuJoCo C backend (one worker) at tiny settings; an unusual duration (1.3 s) gives the
+gains and criterion programs shapes no other test compiles, so their jit cache sizes count
+exactly the compilations of this file.
+"""
+
+import numpy as np
+import yaml
+
+from mjx_shm.criterion import criteria, reference as reference_lib
+from mjx_shm.model import names, params
+from mjx_shm.response import spectra
+from mjx_shm.search import evaluate
+from mjx_shm.sweep.config import load_config
+
+SETTINGS = evaluate.SimSettings(duration=1.3, settle_time=0.2, sample_rate=50.0,
+                                backend="mujoco")
+THETA = params.get_set("thesis_grid").to_array()
+
+
+def _compiled():
+    return (spectra.gains_for_responses._cache_size(), criteria._original._cache_size())
+
+
+def test_warm_up_compiles_what_the_evaluation_then_uses(tmp_path):
+    sim = evaluate.Simulation(SETTINGS, workers=1)
+    try:
+        before = _compiled()
+        warmed = evaluate.warm_up(sim, "original", [1, 21, 70, 5000], largest=1024).result()
+        assert warmed == [64, 128]                       # 5000 rows: bucket above `largest`
+        after_warm = _compiled()
+        # one gains program per bucket (the platform's shape is the same for all motions),
+        # one criterion program per bucket and motion (the motion is static)
+        assert after_warm[0] - before[0] == 2
+        assert after_warm[1] - before[1] == 2 * len(names.MOTIONS)
+        df, _ = evaluate.synthesize_table(THETA, SETTINGS, 0, 0.05, "thesis_grid", sim)
+        path = tmp_path / "ref.parquet"
+        reference_lib.write_reference(df, path, synthetic=True, meta={})
+        ev = evaluate.SimEvaluator(SETTINGS, reference_lib.load_reference(path),
+                                   criterion="original", simulation=sim)
+        thetas = THETA * np.linspace(0.9, 1.1, 65)[:, None]          # bucket 128
+        res = ev.evaluate_many([("vertical", THETA[None]), ("lateral", thetas)])
+        assert res[1].criterion.shape == (65,) and np.all(np.isfinite(res[1].criterion))
+        # the reference's gains, the 1-row and the 65-row evaluation compiled nothing new
+        assert _compiled() == after_warm
+    finally:
+        sim.close()
+
+
+def test_a_failing_warm_up_only_logs(caplog, monkeypatch):
+    sim = evaluate.Simulation(SETTINGS, workers=1)
+
+    def broken(*a, **k):
+        raise RuntimeError("no compiler")
+
+    monkeypatch.setattr(evaluate, "responses_to_gains", broken)
+    assert evaluate.warm_up(sim, "new", [1]).result() == []
+    assert "warm-up of the gains programs failed" in caplog.text
+
+
+def test_reference_and_search_share_one_simulation(tmp_path, monkeypatch):
+    made = []
+
+    class Counting(evaluate.Simulation):
+        def __init__(self, *a, **k):
+            super().__init__(*a, **k)
+            made.append(self)
+
+    monkeypatch.setattr(evaluate, "Simulation", Counting)
+    sweep = {
+        "name": "shared",
+        "reference": {"synthetic": {"params": "thesis_grid", "seed": 0, "noise": 0.05}},
+        "start": {"set": "thesis_grid"},
+        "simulation": {"timestep": 0.001, "duration": 1.3, "sample_rate": 50.0,
+                       "settle_time": 0.2, "signal_seed": 0, "backend": "mujoco"},
+        "criterion": "new",
+        "pairs": [{"motion": "vertical", "params": ["Sp", "Ds"],
+                   "grid": {"Sp": {"lower": 65000, "upper": 95000, "resolution": 15000},
+                            "Ds": {"lower": 0, "upper": 1500, "resolution": 750}}}],
+        "output": str(tmp_path / "out"),
+    }
+    path = tmp_path / "s.yaml"
+    path.write_text(yaml.safe_dump(sweep))
+    ev = evaluate.build_evaluator(load_config(path), warm=False)
+    try:
+        assert made == [ev.sim]                  # the reference ran on the search's simulation
+        assert ev.reference.synthetic
+        assert (tmp_path / "out" / "reference_synthetic.parquet").is_file()
+        # its worker pool is still open for the search
+        assert np.isfinite(ev.evaluate("vertical", THETA[None]).criterion[0])
+    finally:
+        ev.sim.close()
