@@ -1,5 +1,6 @@
 """The evaluator's start-up: one Simulation for the synthetic reference and the search, and
-the background warm-up of the gains and criterion programs (bench/NOTES.md entry 10).
+the background warm-up of the gains and criterion programs, and the start point simulated
+with the reference (`Simulation.prefetch`) (bench/NOTES.md entry 10).
 
 Real MuJoCo C backend (one worker) at tiny settings; an unusual duration (1.3 s) gives the
 gains and criterion programs shapes no other test compiles, so their jit cache sizes count
@@ -90,5 +91,51 @@ def test_reference_and_search_share_one_simulation(tmp_path, monkeypatch):
         assert (tmp_path / "out" / "reference_synthetic.parquet").is_file()
         # its worker pool is still open for the search
         assert np.isfinite(ev.evaluate("vertical", THETA[None]).criterion[0])
+        # the start point was simulated with the reference: kept, and equal to a fresh run
+        start = load_config(path).start_theta()
+        kept = ev.sim.run("lateral", start[None])
+        fresh = ev.sim._simulate([("lateral", start[None])])[0]
+        np.testing.assert_array_equal(kept.segments, fresh.segments)
+        assert len(ev.sim._kept) == len(names.MOTIONS)
     finally:
         ev.sim.close()
+
+
+def _fake_simulate(calls):
+    """Stands in for the backends: a row's responses are its theta's sum (and its motion)."""
+    def simulate(requests):
+        calls.append([(m, t.shape[0]) for m, t in requests])
+        out = []
+        for m, t in requests:
+            val = t.sum(axis=1) + names.MOTIONS.index(m)
+            out.append(evaluate.rollout.Responses(
+                time=np.arange(3.0), platform=np.zeros(3),
+                segments=np.broadcast_to(val[:, None, None, None], (len(t), 3, 3, 6)).copy(),
+                diverged=val > 1e9, settle_time=val))
+        return out
+    return simulate
+
+
+def test_prefetched_rows_join_the_next_batch_and_are_then_served_from_memory():
+    sim = evaluate.Simulation(SETTINGS, workers=1)
+    calls = []
+    sim._simulate = _fake_simulate(calls)
+    a, b, c = THETA, THETA * 1.1, THETA * 0.9
+    val = lambda m, x: x.sum() + names.MOTIONS.index(m)                # noqa: E731
+    sim.prefetch([("vertical", a[None]), ("lateral", a[None])])
+    [rb] = sim.run_many([("fore_aft", b[None])])
+    assert calls == [[("fore_aft", 1), ("vertical", 1), ("lateral", 1)]]   # one batch
+    assert rb.settle_time[0] == val("fore_aft", b)
+    ra, rl = sim.run_many([("vertical", a[None]), ("lateral", a[None])])
+    assert len(calls) == 1                                # both from memory
+    assert (ra.settle_time[0], rl.settle_time[0]) == (val("vertical", a), val("lateral", a))
+    [mixed] = sim.run_many([("vertical", np.stack([c, a, b]))])
+    assert calls[-1] == [("vertical", 2)]                 # only the rows not kept
+    np.testing.assert_array_equal(mixed.settle_time, [val("vertical", x) for x in (c, a, b)])
+    np.testing.assert_array_equal(mixed.segments[:, 0, 0, 0], mixed.settle_time)
+    # a pending row that the batch itself asks for is simulated once, and kept
+    sim.prefetch([("fore_aft", c[None])])
+    sim.run_many([("fore_aft", c[None])])
+    assert calls[-1] == [("fore_aft", 1)]
+    sim.run_many([("fore_aft", c[None])])
+    assert len(calls) == 3                                # and kept

@@ -74,6 +74,17 @@ class SimSettings:
                                                          self.duration / 2))
 
 
+def _row(resp: rollout.Responses, i: int) -> rollout.Responses:
+    return dataclasses.replace(resp, segments=resp.segments[i:i + 1],
+                               diverged=resp.diverged[i:i + 1],
+                               settle_time=resp.settle_time[i:i + 1])
+
+
+def _stack(rows: list[rollout.Responses]) -> rollout.Responses:
+    return dataclasses.replace(rows[0], **{f: np.concatenate([getattr(r, f) for r in rows])
+                                           for f in ("segments", "diverged", "settle_time")})
+
+
 def resolve_backend(name: str, devices: int | None = None) -> str:
     """auto: the fused kernel on one GPU (4.4x MJX's step at batch 128, 8x its throughput at
     65,536 on an H100, bench/RESULTS.md); MJX over several GPUs (`devices`: None = all local
@@ -123,6 +134,7 @@ class Simulation:
         self._signals = {m: settings.signal(m) for m in names.MOTIONS}
         self._mjx = None
         self._pool = None
+        self._pending, self._kept = [], {}       # `prefetch`: rows to add, rows simulated
         # Only an automatic choice of the fused kernel may fall back (to MJX), and only before
         # its first batch succeeded: an explicit `backend: fused` reports its error.
         self._fallback_ok = settings.backend == "auto" and self.backend == "fused"
@@ -142,13 +154,45 @@ class Simulation:
     def run(self, motion: str, thetas: np.ndarray) -> rollout.Responses:
         return self.run_many([(motion, thetas)])[0]
 
-    def run_many(self, requests) -> list[rollout.Responses]:
-        """Responses of several (motion, thetas (N, 32)) requests, simulated together: one
-        batch for MJX (each row with its motion's signal), one pool map for MuJoCo C."""
+    def _checked(self, requests):
         requests = [(m, np.atleast_2d(np.asarray(t, dtype=float))) for m, t in requests]
         for m, _ in requests:
             if m not in self._signals:
                 raise ValueError(f"unknown motion {m!r} (known: {', '.join(names.MOTIONS)})")
+        return requests
+
+    def prefetch(self, requests) -> None:
+        """(motion, thetas) rows to simulate along with the next batch, whatever it is, and
+        keep: a later `run_many` takes them from memory. Why: a sweep's synthetic reference
+        (3 rows) and its start point (3 rows) then share one batch, saving a whole 43 s
+        simulation round (~2.9 s on an H100) from a sweep's start; on a GPU a batch of 6
+        rows costs what one of 3 does."""
+        for m, t in self._checked(requests):
+            self._pending += [(m, row) for row in t]
+
+    def run_many(self, requests) -> list[rollout.Responses]:
+        """Responses of several (motion, thetas (N, 32)) requests, simulated together: one
+        batch for MJX (each row with its motion's signal), one pool map for MuJoCo C; rows
+        kept by `prefetch` come from memory, pending ones join the batch."""
+        requests = self._checked(requests)
+        if not self._pending and not self._kept:
+            return self._simulate(requests)
+        key = lambda m, row: (m, row.tobytes())                           # noqa: E731
+        todo = [(m, t[[key(m, r) not in self._kept for r in t]]) for m, t in requests]
+        asked = {key(m, r) for m, t in todo for r in t}
+        pending = {key(m, r): (m, r) for m, r in self._pending if key(m, r) not in self._kept}
+        self._pending = []
+        batch = ([(m, t) for m, t in todo if len(t)]
+                 + [(m, r[None]) for k, (m, r) in pending.items() if k not in asked])
+        fresh = {}
+        for (m, t), resp in zip(batch, self._simulate(batch) if batch else []):
+            for i, r in enumerate(t):
+                fresh[key(m, r)] = _row(resp, i)
+        self._kept.update({k: fresh[k] for k in pending})
+        return [_stack([self._kept.get(key(m, r)) or fresh[key(m, r)] for r in t])
+                for m, t in requests]
+
+    def _simulate(self, requests) -> list[rollout.Responses]:
         if not requests:
             return []
         sizes = [t.shape[0] for _, t in requests]
@@ -443,6 +487,8 @@ def build_evaluator(config, warm: bool | None = None) -> SimEvaluator:
     settings = SimSettings.from_spec(config.simulation, chunk_size=config.batch.chunk_size,
                                      devices=config.batch.devices)
     sim = Simulation(settings)
+    # the search starts by evaluating its start point: simulated with the reference's batch
+    sim.prefetch([(m, config.start_theta()[None]) for m in names.MOTIONS])
     if warm is None:
         warm = sim.backend in ("fused", "mjx") and jax.default_backend() == "gpu"
     if warm:
