@@ -25,6 +25,7 @@ for pc in "" "--precompile"; do
     MJX_SHM_JAX_CACHE=off timeout 80 python3 bench/fused_bench.py --out "$out/cold" \
         --batches 256 --mjx-baseline 0 $pc 2>&1 | grep -v $F | cut -c1-300
 done
+if [ "$part" != 0 ]; then
 # 1. Fused steps/s and peak device memory at the batches the table lacks (1,024; 65,536).
 timeout 120 python3 bench/fused_bench.py --out "$out/fb" --batches 1024,65536 \
     --mjx-baseline 0 2>&1 | grep -v $F
@@ -32,7 +33,8 @@ timeout 120 python3 bench/fused_bench.py --out "$out/fb" --batches 1024,65536 \
 timeout 60 python3 bench/fused_bench.py --out "$out/fm" --batches 256 --mjx-baseline 0 \
     --fast-math 2>&1 | grep -v $F
 fi
-if [ "$part" != 1 ]; then
+fi
+if [ "$part" = 2 ] || [ "$part" = all ]; then
 # 3. The 10x pass after the settled-pose fix (144 s before it).
 timeout 240 python3 bench/thesis_pass.py --out "$out/tf" --sweep sweeps/thesis_fine.yaml \
     --schedules concurrent --tag _fine_fix 2>&1 | grep -v $F | tail -3
