@@ -1,11 +1,11 @@
 #!/usr/bin/env bash
 # The GPU measurements still owed to issue #6 (bench/RESULTS.md, docs/STATUS.md), for one
-# H100/H200 in two calls of <= 10 minutes. Usage: bench/gpu_todo.sh OUTDIR [1|2] (no part:
-# both). Expects mjx_shm importable (PYTHONPATH); writes at most 8 files under OUTDIR (the
+# H100/H200 in two calls of <= 10 minutes. Usage: bench/gpu_todo.sh OUTDIR [0|1|2] (no part:
+# all; 0: only step 0, the cold start, ~5 min). Expects mjx_shm importable (PYTHONPATH); writes at most 8 files under OUTDIR (the
 # device tool returns no more). Each step has its own time limit so a slow one cannot starve
 # the next.
 set -u
-out=${1:?usage: bench/gpu_todo.sh OUTDIR [1|2]}
+out=${1:?usage: bench/gpu_todo.sh OUTDIR [0|1|2]}
 part=${2:-all}
 mkdir -p "$out"
 export PYTHONUNBUFFERED=1
