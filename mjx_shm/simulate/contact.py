@@ -122,6 +122,15 @@ class ContactGeometry:
         return cls(names=tuple(pair_names), nbody=int(m.nbody), **arrays)
 
 
+def _cross(a, b, xp):
+    """a x b over the last axis (3). Written out: np.cross spends ~40 us per call on axis
+    handling for these (P, 3) arrays, a third of a MuJoCo C step (bench/NOTES.md entry 11);
+    under jit both forms compile to the same products."""
+    return xp.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
+                     a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
+
+
 def superellipsoid_support(semi_axes, degree, direction, xp=np, point_eps=_SUPPORT_EPS):
     """Surface point of a superellipsoid farthest along `direction` (body-local frame).
 
@@ -139,7 +148,7 @@ def superellipsoid_support(semi_axes, degree, direction, xp=np, point_eps=_SUPPO
     q = degree / (degree - 1.0)
     u = semi_axes * direction
     u2 = u * u + _SUPPORT_EPS**2
-    h = xp.sum(u2 ** (0.5 * q[..., None]), axis=-1) ** (1.0 / q)
+    h = (u2 ** (0.5 * q[..., None])).sum(axis=-1) ** (1.0 / q)
     # sign(u)|u|^(q-1) written as u (u^2+eps^2)^((q-2)/2): odd, continuous through u = 0, so
     # round-off in a direction component cannot flip the point across a flat face.
     u2p = u * u + point_eps**2
@@ -184,19 +193,19 @@ def contact_forces(geom: ContactGeometry, xpos, xmat, cvel, subtree_com_root,
     point = centre + xp.einsum("pij,pj->pi", rot, p_local)
     surface = xp.asarray(geom.plane_point) + platform_pos[None, :]
     # Depth from the exact support distance h, not from the (smoothed) point.
-    delta = xp.sum(n * (surface - centre), axis=-1) + h        # > 0: penetrating
+    delta = (n * (surface - centre)).sum(axis=-1) + h           # > 0: penetrating
 
     omega, v_lin = cvel[bid, :3], cvel[bid, 3:]
-    v_point = v_lin + xp.cross(omega, point - subtree_com_root[bid])
+    v_point = v_lin + _cross(omega, point - subtree_com_root[bid], xp)
     v_rel = v_point - platform_vel[None, :]
-    v_n = xp.sum(v_rel * n, axis=-1)
+    v_n = (v_rel * n).sum(axis=-1)   # .sum: np.sum's wrapper costs ~3 us a call here
     # Damping phased in over the first `damping_onset` of penetration: the force is then
     # continuous at touch-down (a bare c*v jumps by c*v when a barely touching segment, like
     # the torso on the backrest, crosses delta = 0, and round-off decides the step it happens).
     onset = xp.clip(delta / damping_onset, 0.0, 1.0) if damping_onset > 0 else 1.0
     f_n = xp.where(delta > 0, xp.maximum(stiffness * delta - onset * damping * v_n, 0.0), 0.0)
     v_t = v_rel - v_n[:, None] * n
-    slip = xp.sqrt(xp.sum(v_t * v_t, axis=-1) + friction_velocity**2)
+    slip = xp.sqrt((v_t * v_t).sum(axis=-1) + friction_velocity**2)
     f_t = -(xp.asarray(geom.friction) * f_n / slip)[:, None] * v_t
     force = f_n[:, None] * n + f_t
     return {"force": force, "point": point, "penetration": delta, "normal_force": f_n}
@@ -205,7 +214,7 @@ def contact_forces(geom: ContactGeometry, xpos, xmat, cvel, subtree_com_root,
 def to_xfrc(geom: ContactGeometry, force, point, xipos, xp=np):
     """Sums per-pair forces into MuJoCo `xfrc_applied` rows (force, torque about xipos)."""
     bid = geom.body_id
-    torque = xp.cross(point - xipos[bid], force)
+    torque = _cross(point - xipos[bid], force, xp)
     rows = xp.concatenate([force, torque], axis=-1)             # (P, 6)
     onehot = (np.arange(geom.nbody)[:, None] == bid[None, :]).astype(float)  # (nbody, P)
     return xp.asarray(onehot) @ rows
