@@ -321,20 +321,22 @@ def warm_up(sim: Simulation, criterion: str, rows, band=BAND, g_ref: float | Non
     bucket's simulation (~8 s of a thesis pass on an H100, bench/RESULTS.md); here they
     compile while the simulation kernels compile."""
     welch = sim.settings.welch()
-    crit = criterion_function(criterion, welch.freqs(), band, g_ref)
+    freqs = welch.freqs()
+    crit = criterion_function(criterion, freqs, band, g_ref)
     buckets = sorted({bucket_size(max(int(n), 1)) for n in rows})
     buckets = [b for b in buckets if b <= largest]
+    shape = (len(names.RESPONSE_SEGMENTS), len(names.DOFS))
+    ref = np.ones(shape + (len(freqs),))          # only its shape and dtype matter
+    records = {m: rollout.signal_record(sim.signal(m), sim.config.substeps)
+               for m in names.MOTIONS}
 
     def run():
         for b in buckets:
-            for motion in names.MOTIONS:
-                time, plat = rollout.signal_record(sim.signal(motion), sim.config.substeps)
+            for motion, (time, plat) in records.items():
                 resp = rollout.Responses(
                     time=time, platform=plat,
-                    segments=np.zeros((b, len(time), len(names.RESPONSE_SEGMENTS),
-                                       len(names.DOFS)), sim.segments_dtype),
+                    segments=np.zeros((b, len(time)) + shape, sim.segments_dtype),
                     diverged=np.zeros(b, bool), settle_time=np.zeros(b))
-                ref = np.ones((len(names.RESPONSE_SEGMENTS), len(names.DOFS), len(welch.freqs())))
                 _criteria(crit, resp, ref, motion, welch)
         return buckets
 

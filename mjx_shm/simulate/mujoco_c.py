@@ -11,7 +11,8 @@ import numpy as np
 
 from mjx_shm.model import params as params_lib
 from mjx_shm.simulate import contact
-from mjx_shm.simulate.rollout import ModelSetup, Responses, SimConfig, cardan_xyz
+from mjx_shm.simulate.rollout import (ModelSetup, Responses, SimConfig, cardan_xyz,
+                                      signal_record)
 
 
 class CSimulator(ModelSetup):
@@ -90,8 +91,7 @@ class CSimulator(ModelSetup):
             rel = np.einsum("bji,bjk->bik", rot0, d.xmat[bodies].reshape(-1, 3, 3))
             segs[i, :, :3] = d.xpos[bodies] - pos0
             segs[i, :, 3:] = cardan_xyz(rel, xp=np)
-        step = cfg.substeps
-        time = np.asarray(signal.time)[step - 1:n_samples * step:step]
+        time, _ = signal_record(signal, cfg.substeps)
         return Responses(time=time, platform=plat, segments=segs[None],
                          diverged=np.array([diverged]), settle_time=np.array([t_settle]))
 
