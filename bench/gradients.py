@@ -36,7 +36,7 @@ import numpy as np  # noqa: E402
 
 from mjx_shm.model import names, params  # noqa: E402
 from mjx_shm.search import refine  # noqa: E402
-from mjx_shm.search.evaluate import SimSettings  # noqa: E402
+from mjx_shm.search.simulation import SimSettings  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 TRUTH_C = dict(Sp=88000.0, Ds=1150.0, Sto=52000.0, Dsb=1100.0, Swx=3200.0, Dwx=35.0)

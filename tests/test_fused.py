@@ -137,11 +137,11 @@ def test_fused_steps_follow_mujoco_c_with_contacts(sim):
 
 
 def test_fused_backend_is_selectable():
-    from mjx_shm.search import evaluate
+    from mjx_shm.search import simulation
 
-    assert evaluate.resolve_backend("fused") == "fused"
+    assert simulation.resolve_backend("fused") == "fused"
     with pytest.raises(ValueError, match="fused"):
-        evaluate.resolve_backend("fast")
+        simulation.resolve_backend("fast")
     with pytest.raises(ValueError, match="kernel"):
         fused.FusedSimulator(rollout.SimConfig(), kernel="cuda")
 
@@ -262,16 +262,16 @@ def test_packed_input_columns():
 
 
 def test_auto_picks_fused_on_one_gpu(monkeypatch):
-    from mjx_shm.search import evaluate
+    from mjx_shm.search import simulation
 
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     monkeypatch.setattr(jax, "local_device_count", lambda: 1)
-    assert evaluate.resolve_backend("auto") == "fused"
+    assert simulation.resolve_backend("auto") == "fused"
     monkeypatch.setattr(jax, "local_device_count", lambda: 4)
-    assert evaluate.resolve_backend("auto") == "mjx"          # the kernel runs on one device
-    assert evaluate.resolve_backend("auto", devices=1) == "fused"
+    assert simulation.resolve_backend("auto") == "mjx"          # the kernel runs on one device
+    assert simulation.resolve_backend("auto", devices=1) == "fused"
     monkeypatch.setattr(jax, "default_backend", lambda: "cpu")
-    assert evaluate.resolve_backend("auto") == "mujoco"
+    assert simulation.resolve_backend("auto") == "mujoco"
 
 
 class _FailingKernel:
@@ -303,13 +303,13 @@ class _FakeMJX:
 
 @pytest.mark.parametrize("backend", ["auto", "fused"])
 def test_failing_kernel_falls_back_to_mjx_only_under_auto(monkeypatch, backend):
-    from mjx_shm.search import evaluate
+    from mjx_shm.search import simulation
 
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     monkeypatch.setattr(jax, "local_device_count", lambda: 1)
     monkeypatch.setattr(fused, "FusedSimulator", _FailingKernel)
     monkeypatch.setattr(rollout, "Simulator", _FakeMJX)
-    sim = evaluate.Simulation(evaluate.SimSettings(backend=backend, duration=1.0))
+    sim = simulation.Simulation(simulation.SimSettings(backend=backend, duration=1.0))
     assert sim.backend == "fused"
     thetas = np.ones((2, 32))
     if backend == "fused":                   # chosen explicitly: the error is the user's to see

@@ -46,7 +46,8 @@ from mjx_shm.criterion import criteria as criteria_lib
 from mjx_shm.criterion import reference as reference_lib
 from mjx_shm.model import names, params as params_lib
 from mjx_shm.response import spectra
-from mjx_shm.search.evaluate import BAND, SimSettings
+from mjx_shm.search.evaluate import BAND
+from mjx_shm.search.simulation import SimSettings
 from mjx_shm.simulate import rollout
 
 log = logging.getLogger(__name__)

@@ -42,7 +42,7 @@ def load_params(spec: str):
 
 def _run(args: argparse.Namespace) -> int:
     from mjx_shm.model import names
-    from mjx_shm.search.evaluate import SimSettings, Simulation
+    from mjx_shm.search.simulation import SimSettings, Simulation
     from mjx_shm.simulate import signal as signal_lib, timeseries
 
     theta = load_params(args.params).to_array()

@@ -1,0 +1,246 @@
+"""Running parameter vectors through a backend: `SimSettings` (the sweep YAML's `simulation`
+block) and `Simulation`, which batches (motion, thetas) requests for the chosen backend:
+- "mjx": one jitted, vmapped MJX program per batch chunk (GPU, or vectorised CPU);
+- "mujoco": the MuJoCo C engine, one worker process per core (fastest on CPU-only machines,
+  see bench/RESULTS.md);
+- "fused": this model's dynamics as one Pallas (Triton) kernel per batch chunk on one GPU;
+- "auto": "fused" on one GPU, "mjx" over several GPUs or processes, else "mujoco" (the
+  fastest of each on the machines measured, bench/RESULTS.md).
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import dataclasses
+import logging
+import multiprocessing
+import os
+
+import jax
+import numpy as np
+
+from mjx_shm.model import names
+from mjx_shm.response import spectra
+from mjx_shm.simulate import rollout, signal as signal_lib
+
+_log = logging.getLogger(__name__)
+_MOTION_SEED_OFFSET = {"fore_aft": 0, "lateral": 1, "vertical": 2}
+
+
+@dataclasses.dataclass(frozen=True)
+class SimSettings:
+    """What the evaluator simulates (the sweep YAML's `simulation` block)."""
+
+    timestep: float = 1e-3
+    duration: float = 40.0
+    sample_rate: float = 100.0
+    settle_time: float = 3.0
+    signal_seed: int = 0
+    backend: str = "auto"
+    chunk_size: int = 64
+    devices: int | None = None
+
+    @classmethod
+    def from_spec(cls, spec, chunk_size: int = 64, devices: int | None = None) -> "SimSettings":
+        return cls(**{f.name: getattr(spec, f.name) for f in dataclasses.fields(spec)},
+                   chunk_size=chunk_size, devices=devices)
+
+    def sim_config(self) -> rollout.SimConfig:
+        return rollout.SimConfig(timestep=self.timestep, sample_rate=self.sample_rate,
+                                 settle_time=self.settle_time, chunk_size=self.chunk_size,
+                                 devices=self.devices)
+
+    def signal(self, motion: str) -> signal_lib.PlatformSignal:
+        """Each motion gets its own random vibration (seed + 0/1/2 for x/y/z)."""
+        axis = "xyz"[names.MOTION_AXIS[motion]]
+        return signal_lib.random_vibration(
+            duration=self.duration, dt=self.timestep,
+            seed=self.signal_seed + _MOTION_SEED_OFFSET[motion], axis=axis)
+
+    def welch(self) -> spectra.WelchConfig:
+        return spectra.WelchConfig.default(fs=self.sample_rate,
+                                           segment_s=min(spectra.DEFAULT_SEGMENT_S,
+                                                         self.duration / 2))
+
+
+def _row(resp: rollout.Responses, i: int) -> rollout.Responses:
+    return dataclasses.replace(resp, segments=resp.segments[i:i + 1],
+                               diverged=resp.diverged[i:i + 1],
+                               settle_time=resp.settle_time[i:i + 1])
+
+
+def _stack(rows: list[rollout.Responses]) -> rollout.Responses:
+    return dataclasses.replace(rows[0], **{f: np.concatenate([getattr(r, f) for r in rows])
+                                           for f in ("segments", "diverged", "settle_time")})
+
+
+def resolve_backend(name: str, devices: int | None = None) -> str:
+    """auto: the fused kernel on one GPU (4.4x MJX's step at batch 128, 8x its throughput at
+    65,536 on an H100, bench/RESULTS.md); MJX over several GPUs (`devices`: None = all local
+    ones) or under `jax.distributed` (only MJX spans devices and processes); else MuJoCo C."""
+    multi = jax.process_count() > 1
+    if name == "auto":
+        if multi:
+            return "mjx"
+        if jax.default_backend() != "gpu":
+            return "mujoco"
+        n = jax.local_device_count() if devices is None else int(devices)
+        return "fused" if n == 1 else "mjx"
+    if name not in names.BACKENDS[1:]:
+        raise ValueError(f"unknown backend {name!r}: use {', '.join(names.BACKENDS)}")
+    if multi and name == "mujoco":
+        raise ValueError("backend mujoco runs on one host; a multi-process (jax.distributed) "
+                         "sweep needs backend mjx or auto")
+    return name
+
+
+# ---- MuJoCo C worker pool ------------------------------------------------------------------
+_WORKER = {}
+
+
+def _worker_init(config: rollout.SimConfig):
+    # MuJoCo C workers use JAX only for small host-side helpers: keep them off the GPU (each
+    # would otherwise preallocate most of its memory).
+    jax.config.update("jax_platforms", "cpu")
+    from mjx_shm.simulate import mujoco_c
+
+    _WORKER["sim"] = mujoco_c.CSimulator(config)
+
+
+def _worker_run(args):
+    theta, sig = args
+    r = _WORKER["sim"].simulate(theta, sig)
+    return r.segments[0], r.platform, bool(r.diverged[0]), float(r.settle_time[0]), r.time
+
+
+class Simulation:
+    """Runs batches of parameter vectors with the chosen backend; returns `Responses`."""
+
+    def __init__(self, settings: SimSettings, workers: int | None = None):
+        self.settings = settings
+        self.backend = resolve_backend(settings.backend, settings.devices)
+        self.config = settings.sim_config()
+        self._signals = {m: settings.signal(m) for m in names.MOTIONS}
+        self._mjx = None
+        self._pool = None
+        self._pending, self._kept = [], {}       # `prefetch`: rows to add, rows simulated
+        # Only an automatic choice of the fused kernel may fall back (to MJX), and only before
+        # its first batch succeeded: an explicit `backend: fused` reports its error.
+        self._fallback_ok = settings.backend == "auto" and self.backend == "fused"
+        self._workers = workers or os.cpu_count() or 1
+
+    def signal(self, motion: str) -> signal_lib.PlatformSignal:
+        return self._signals[motion]
+
+    @property
+    def segments_dtype(self) -> np.dtype:
+        """dtype of the `Responses.segments` this backend returns (JAX's float for the
+        batched backends, float64 from MuJoCo C): what the gains programs compile for."""
+        if self.backend == "mujoco":
+            return np.dtype(np.float64)
+        return np.dtype(jax.numpy.result_type(float))
+
+    def run(self, motion: str, thetas: np.ndarray) -> rollout.Responses:
+        return self.run_many([(motion, thetas)])[0]
+
+    def _checked(self, requests):
+        requests = [(m, np.atleast_2d(np.asarray(t, dtype=float))) for m, t in requests]
+        for m, _ in requests:
+            if m not in self._signals:
+                raise ValueError(f"unknown motion {m!r} (known: {', '.join(names.MOTIONS)})")
+        return requests
+
+    def prefetch(self, requests) -> None:
+        """(motion, thetas) rows to simulate along with the next batch, whatever it is, and
+        keep: a later `run_many` takes them from memory. Why: a sweep's synthetic reference
+        (3 rows) and its start point (3 rows) then share one batch, saving a whole 43 s
+        simulation round (~2.9 s on an H100) from a sweep's start; on a GPU a batch of 6
+        rows costs what one of 3 does."""
+        for m, t in self._checked(requests):
+            self._pending += [(m, row) for row in t]
+
+    def run_many(self, requests) -> list[rollout.Responses]:
+        """Responses of several (motion, thetas (N, 32)) requests, simulated together: one
+        batch for MJX (each row with its motion's signal), one pool map for MuJoCo C; rows
+        kept by `prefetch` come from memory, pending ones join the batch."""
+        requests = self._checked(requests)
+        if not self._pending and not self._kept:
+            return self._simulate(requests)
+        key = lambda m, row: (m, row.tobytes())                           # noqa: E731
+        todo = [(m, t[[key(m, r) not in self._kept for r in t]]) for m, t in requests]
+        asked = {key(m, r) for m, t in todo for r in t}
+        pending = {key(m, r): (m, r) for m, r in self._pending if key(m, r) not in self._kept}
+        self._pending = []
+        batch = ([(m, t) for m, t in todo if len(t)]
+                 + [(m, r[None]) for k, (m, r) in pending.items() if k not in asked])
+        fresh = {}
+        for (m, t), resp in zip(batch, self._simulate(batch) if batch else []):
+            for i, r in enumerate(t):
+                fresh[key(m, r)] = _row(resp, i)
+        self._kept.update({k: fresh[k] for k in pending})
+        return [_stack([self._kept.get(key(m, r)) or fresh[key(m, r)] for r in t])
+                for m, t in requests]
+
+    def _simulate(self, requests) -> list[rollout.Responses]:
+        if not requests:
+            return []
+        sizes = [t.shape[0] for _, t in requests]
+        bounds = np.cumsum([0] + sizes)
+        thetas = np.concatenate([t for _, t in requests])
+        if self.backend in ("mjx", "fused"):
+            motions = list(names.MOTIONS)   # always all three signals: one compiled program
+            which = np.concatenate([np.full(n, motions.index(m)) for (m, _), n
+                                    in zip(requests, sizes)])
+            try:
+                t_settle, segs, div = self._run_batched(thetas, which)
+            except Exception as err:  # noqa: BLE001 - any compiler failure of the kernel
+                if not self._fallback_ok:
+                    raise
+                # `auto` chose the fused kernel and its first batch failed (a Triton build
+                # that cannot compile it, an unknown GPU): MJX gives the same responses.
+                _log.warning("fused kernel failed on its first batch (%s: %s); backend auto "
+                             "falls back to mjx", type(err).__name__, err)
+                self.backend, self._mjx, self._fallback_ok = "mjx", None, False
+                t_settle, segs, div = self._run_batched(thetas, which)
+            self._fallback_ok = False
+            out = []
+            for (m, _), lo, hi in zip(requests, bounds[:-1], bounds[1:]):
+                time, plat = self._mjx.signal_record(self._signals[m])
+                out.append(rollout.Responses(time=time, platform=plat, segments=segs[lo:hi],
+                                             diverged=div[lo:hi], settle_time=t_settle[lo:hi]))
+            return out
+        if self._pool is None:
+            # "spawn": forking a process that runs JAX threads can deadlock.
+            self._pool = cf.ProcessPoolExecutor(
+                self._workers, mp_context=multiprocessing.get_context("spawn"),
+                initializer=_worker_init, initargs=(self.config,))
+        jobs = [(th, self._signals[m]) for m, ts in requests for th in ts]
+        res = list(self._pool.map(_worker_run, jobs))
+        out = []
+        for lo, hi in zip(bounds[:-1], bounds[1:]):
+            part = res[lo:hi]
+            out.append(rollout.Responses(
+                time=part[0][4], platform=part[0][1], segments=np.stack([o[0] for o in part]),
+                diverged=np.array([o[2] for o in part]),
+                settle_time=np.array([o[3] for o in part])))
+        return out
+
+    def _run_batched(self, thetas, which):
+        signals = [self._signals[m] for m in names.MOTIONS]
+        if self._mjx is None:
+            if self.backend == "fused":
+                from mjx_shm.simulate import fused
+
+                self._mjx = fused.FusedSimulator(self.config)
+                # both kernels compile side by side while the first batch waits for settling
+                self._mjx.precompile(signals)
+            else:
+                self._mjx = rollout.Simulator(self.config)
+        settled, t_settle = self._mjx.settle(thetas)
+        segs, div = self._mjx.excite_rows(thetas, settled, signals, which)
+        return t_settle, segs, div
+
+    def close(self):
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
