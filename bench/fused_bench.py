@@ -105,6 +105,9 @@ def main():
                     help="also MuJoCo C on this many simulations over --c-workers processes")
     ap.add_argument("--c-workers", type=int, default=os.cpu_count())
     ap.add_argument("--fast-math", action="store_true", help="tree.sincos/power short forms")
+    ap.add_argument("--compare-fast-math", action="store_true",
+                    help="at the first batch also run the other fast_math setting and record "
+                         "the largest difference of the responses between the two")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     dev = jax.devices()[0]
@@ -131,6 +134,15 @@ def main():
                        max_abs_diff_vs_mjx=float(np.abs(segs - msegs).max()),
                        settle_time_diff_s=float(np.abs(ts - mts).max()))
             record(mrow)
+        if i == 0 and args.compare_fast_math:
+            orow, osegs, ots = run_backend("fused", batch, args.duration, args.settle_time,
+                                           args.block, args.num_warps, not args.fast_math,
+                                           args.kernel, args.precompile)
+            rel = _rel_diff(segs, osegs)
+            row.update(max_rel_diff_vs_other_fast_math=float(rel.max()),
+                       max_abs_diff_vs_other_fast_math=float(np.abs(segs - osegs).max()),
+                       settle_time_diff_vs_other_fast_math_s=float(np.abs(ts - ots).max()))
+            record(orow)
         record(row)
     if args.c_batch:
         # Same model, parameters and signal on the host's cores: the user's alternative.

@@ -407,3 +407,19 @@ def test_precompiled_kernels_are_the_ones_the_batches_run():
     assert segs.shape == (5, 30, 3, 6) and not div.any()
     for aot in (run._settle, run._excite, sim._settled_jit):
         assert aot.hits == 1 and aot.jitted._cache_size() == 0
+
+
+def test_fast_math_switch(monkeypatch):
+    """$MJX_SHM_FAST_MATH picks the kernel's default; a misspelt value names the variable."""
+    monkeypatch.delenv(fused.FAST_MATH_ENV, raising=False)
+    assert fused.default_fast_math() is fused.FAST_MATH_DEFAULT
+    for value, expected in (("1", True), ("ON", True), ("false", False), ("0", False)):
+        monkeypatch.setenv(fused.FAST_MATH_ENV, value)
+        assert fused.default_fast_math() is expected
+    monkeypatch.setenv(fused.FAST_MATH_ENV, "maybe")
+    with pytest.raises(ValueError, match="MJX_SHM_FAST_MATH='maybe'"):
+        fused.default_fast_math()
+    monkeypatch.setenv(fused.FAST_MATH_ENV, "1")
+    assert fused.FusedSimulator(rollout.SimConfig(), kernel="xla").tree.fast_math is True
+    assert fused.FusedSimulator(rollout.SimConfig(), kernel="xla",
+                                fast_math=False).tree.fast_math is False

@@ -12,6 +12,7 @@ import dataclasses
 import hashlib
 import json
 import logging
+import time
 from pathlib import Path
 
 import jax
@@ -108,17 +109,21 @@ def warm_up(sim: Simulation, criterion: str, rows, band=BAND, g_ref: float | Non
 
     def run():
         for b in buckets:
-            for motion, (time, plat) in records.items():
+            for motion, (t_rec, plat) in records.items():
                 resp = rollout.Responses(
-                    time=time, platform=plat,
-                    segments=np.zeros((b, len(time)) + shape, sim.segments_dtype),
+                    time=t_rec, platform=plat,
+                    segments=np.zeros((b, len(t_rec)) + shape, sim.segments_dtype),
                     diverged=np.zeros(b, bool), settle_time=np.zeros(b))
                 _criteria(crit, resp, ref, motion, welch)
         return buckets
 
     def logged():
+        t0 = time.perf_counter()
         try:
-            return run()
+            done = run()
+            _log.info("gains programs compiled for row buckets %s in %.1f s (background)",
+                      done, time.perf_counter() - t0)
+            return done
         except Exception as err:  # noqa: BLE001 - a warm-up failure must not stop a sweep
             _log.warning("warm-up of the gains programs failed (%s: %s); they compile on first "
                          "use", type(err).__name__, err)

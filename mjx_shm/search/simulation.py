@@ -15,6 +15,7 @@ import dataclasses
 import logging
 import multiprocessing
 import os
+import time
 
 import jax
 import numpy as np
@@ -227,7 +228,9 @@ class Simulation:
 
     def _run_batched(self, thetas, which):
         signals = [self._signals[m] for m in names.MOTIONS]
-        if self._mjx is None:
+        first = self._mjx is None
+        t0 = time.perf_counter()
+        if first:
             if self.backend == "fused":
                 from mjx_shm.simulate import fused
 
@@ -238,6 +241,9 @@ class Simulation:
                 self._mjx = rollout.Simulator(self.config)
         settled, t_settle = self._mjx.settle(thetas)
         segs, div = self._mjx.excite_rows(thetas, settled, signals, which)
+        if first:   # from empty caches this is mostly compilation: worth a line in the log
+            _log.info("%s simulator ready: first batch of %d rows in %.1f s", self.backend,
+                      len(thetas), time.perf_counter() - t0)
         return t_settle, segs, div
 
     def close(self):

@@ -13,6 +13,8 @@ response bodies (xpos (3, 3), xmat (3, 3, 3)), batch axis first.
 
 from __future__ import annotations
 
+import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -23,6 +25,24 @@ from mjx_shm.simulate import contact, rollout, tree
 KERNELS = ("auto", "pallas", "interpret", "xla")
 
 
+FAST_MATH_ENV = "MJX_SHM_FAST_MATH"
+FAST_MATH_DEFAULT = False
+
+
+def default_fast_math() -> bool:
+    """`fast_math` unless given: $MJX_SHM_FAST_MATH (1/on/true or 0/off/false), else
+    FAST_MATH_DEFAULT. An environment switch, not a sweep key: it changes the kernel's float32
+    round-off only, like the choice of backend, so it is not part of a definition's hash."""
+    value = os.environ.get(FAST_MATH_ENV, "").strip().lower()
+    if not value:
+        return FAST_MATH_DEFAULT
+    if value in ("1", "on", "true", "yes"):
+        return True
+    if value in ("0", "off", "false", "no"):
+        return False
+    raise ValueError(f"{FAST_MATH_ENV}={value!r}: use 1/on/true or 0/off/false")
+
+
 class FusedSimulator(rollout.Simulator):
     """`rollout.Simulator` with the fused step (backend `fused`).
 
@@ -31,12 +51,15 @@ class FusedSimulator(rollout.Simulator):
     its compilation takes minutes); "interpret" is the Pallas kernel run by Pallas's
     interpreter (CPU tests of the kernel's loops); "auto" is pallas on one GPU, else xla.
     fast_math: sines, cosines and powers by `tree.sincos`/`tree.power`'s short forms (error
-    < 1e-8, below float32's round-off) instead of the GPU's large library routines.
+    < 1e-8, below float32's round-off) instead of the GPU's large library routines; None:
+    `default_fast_math()`.
     """
 
     def __init__(self, config: rollout.SimConfig = rollout.SimConfig(), model=None, fixed=None,
                  kernel: str = "auto", block: int = 32, num_warps: int = 1,
-                 fast_math: bool = False):
+                 fast_math: bool | None = None):
+        if fast_math is None:
+            fast_math = default_fast_math()
         if kernel not in KERNELS:
             raise ValueError(f"kernel {kernel!r}: use one of {', '.join(KERNELS)}")
         super().__init__(config, model, fixed)

@@ -59,7 +59,9 @@ def register(subparsers) -> None:
 
 def _logging() -> None:
     if not logging.getLogger().handlers:
-        logging.basicConfig(level=logging.INFO, format="%(message)s")
+        # wall-clock stamps: a batch job's log then shows where its time went
+        logging.basicConfig(level=logging.INFO, format="%(asctime)s.%(msecs)03d %(message)s",
+                            datefmt="%H:%M:%S")
 
 
 def _distributed(args: argparse.Namespace) -> None:
