@@ -13,7 +13,7 @@ import yaml
 from mjx_shm.criterion import criteria, reference as reference_lib
 from mjx_shm.model import names, params
 from mjx_shm.response import spectra
-from mjx_shm.search import evaluate
+from mjx_shm.search import evaluate, simulation
 from mjx_shm.sweep.config import load_config
 
 SETTINGS = evaluate.SimSettings(duration=1.3, settle_time=0.2, sample_rate=50.0,
@@ -139,3 +139,27 @@ def test_prefetched_rows_join_the_next_batch_and_are_then_served_from_memory():
     assert calls[-1] == [("fore_aft", 1)]
     sim.run_many([("fore_aft", c[None])])
     assert len(calls) == 3                                # and kept
+
+
+def test_small_requests_are_remembered_as_copies_and_big_ones_are_not(monkeypatch):
+    """A pass-end check (one row per motion) asked again by the gains table comes from
+    memory; requests above SMALL_REQUEST rows are simulated again; the memory holds the last
+    RECENT_ROWS rows, each a copy that does not keep its batch's array alive."""
+    sim = evaluate.Simulation(SETTINGS, workers=1)
+    calls = []
+    sim._simulate = _fake_simulate(calls)
+    end = [(m, THETA[None]) for m in names.MOTIONS]
+    first = sim.run_many(end)
+    again = sim.run_many(end)
+    assert len(calls) == 1                                    # the repeat is from memory
+    for a, b in zip(first, again):
+        np.testing.assert_array_equal(a.segments, b.segments)
+        assert not np.shares_memory(b.segments, a.segments)
+    big = np.stack([THETA * (1.5 + 0.01 * i) for i in range(simulation.SMALL_REQUEST + 1)])
+    sim.run_many([("vertical", big)])
+    sim.run_many([("vertical", big)])
+    assert calls[-2:] == [[("vertical", len(big))]] * 2       # not remembered
+    monkeypatch.setattr(simulation, "RECENT_ROWS", 2)
+    sim.run_many([("vertical", (THETA * 2)[None])])           # evicts the oldest rows
+    sim.run_many(end[-1:])                                    # the newest of `end`: evicted
+    assert calls[-1] == [(end[-1][0], 1)]

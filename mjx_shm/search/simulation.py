@@ -10,6 +10,7 @@ block) and `Simulation`, which batches (motion, thetas) requests for the chosen 
 
 from __future__ import annotations
 
+import collections
 import concurrent.futures as cf
 import dataclasses
 import logging
@@ -62,6 +63,14 @@ class SimSettings:
         return spectra.WelchConfig.default(fs=self.sample_rate,
                                            segment_s=min(spectra.DEFAULT_SEGMENT_S,
                                                          self.duration / 2))
+
+
+SMALL_REQUEST = 3      # rows of a request small enough to remember (`Simulation._remember`)
+RECENT_ROWS = 24       # rows remembered: ~7 MB of 40 s responses at 100 Hz in float32
+
+
+def _key(motion: str, row: np.ndarray) -> tuple[str, bytes]:
+    return motion, row.tobytes()
 
 
 def _row(resp: rollout.Responses, i: int) -> rollout.Responses:
@@ -125,6 +134,7 @@ class Simulation:
         self._mjx = None
         self._pool = None
         self._pending, self._kept = [], {}       # `prefetch`: rows to add, rows simulated
+        self._recent = collections.OrderedDict()  # `_remember`: rows of small requests
         # Only an automatic choice of the fused kernel may fall back (to MJX), and only before
         # its first batch succeeded: an explicit `backend: fused` reports its error.
         self._fallback_ok = settings.backend == "auto" and self.backend == "fused"
@@ -163,24 +173,44 @@ class Simulation:
     def run_many(self, requests) -> list[rollout.Responses]:
         """Responses of several (motion, thetas (N, 32)) requests, simulated together: one
         batch for MJX (each row with its motion's signal), one pool map for MuJoCo C; rows
-        kept by `prefetch` come from memory, pending ones join the batch."""
+        kept by `prefetch` or remembered from a recent small request come from memory,
+        pending ones join the batch."""
         requests = self._checked(requests)
-        if not self._pending and not self._kept:
-            return self._simulate(requests)
-        key = lambda m, row: (m, row.tobytes())                           # noqa: E731
-        todo = [(m, t[[key(m, r) not in self._kept for r in t]]) for m, t in requests]
-        asked = {key(m, r) for m, t in todo for r in t}
-        pending = {key(m, r): (m, r) for m, r in self._pending if key(m, r) not in self._kept}
+        known = lambda k: k in self._kept or k in self._recent               # noqa: E731
+        if not self._pending and not any(known(_key(m, r)) for m, t in requests for r in t):
+            out = self._simulate(requests)
+            self._remember(requests, out)
+            return out
+        todo = [(m, t[[not known(_key(m, r)) for r in t]]) for m, t in requests]
+        asked = {_key(m, r) for m, t in todo for r in t}
+        pending = {_key(m, r): (m, r) for m, r in self._pending if not known(_key(m, r))}
         self._pending = []
         batch = ([(m, t) for m, t in todo if len(t)]
                  + [(m, r[None]) for k, (m, r) in pending.items() if k not in asked])
         fresh = {}
         for (m, t), resp in zip(batch, self._simulate(batch) if batch else []):
             for i, r in enumerate(t):
-                fresh[key(m, r)] = _row(resp, i)
+                fresh[_key(m, r)] = _row(resp, i)
         self._kept.update({k: fresh[k] for k in pending})
-        return [_stack([self._kept.get(key(m, r)) or fresh[key(m, r)] for r in t])
-                for m, t in requests]
+        get = lambda k: self._kept.get(k) or self._recent.get(k) or fresh[k]  # noqa: E731
+        out = [_stack([get(_key(m, r)) for r in t]) for m, t in requests]
+        self._remember(requests, out)
+        return out
+
+    def _remember(self, requests, responses) -> None:
+        """Keeps the rows of small requests (at most SMALL_REQUEST rows), the last
+        RECENT_ROWS of them. Why: a sweep's last pass-end check (one row per motion) is
+        asked again at once by the gains table; from memory that saves a whole simulation
+        round (~2.9 s on an H100, 3 simulations on a CPU)."""
+        for (m, t), resp in zip(requests, responses):
+            if len(t) <= SMALL_REQUEST:
+                for i, r in enumerate(t):
+                    row = _row(resp, i)     # a copy: a view would keep its whole batch alive
+                    self._recent[_key(m, r)] = dataclasses.replace(
+                        row, segments=np.array(row.segments))
+                    self._recent.move_to_end(_key(m, r))
+        while len(self._recent) > RECENT_ROWS:
+            self._recent.popitem(last=False)
 
     def _simulate(self, requests) -> list[rollout.Responses]:
         if not requests:
