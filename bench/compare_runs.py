@@ -2,7 +2,7 @@
 MJX_SHM_FAST_MATH=1 and one with 0, or two backends).
 
 Plain Python: `python bench/compare_runs.py RESULTS_A RESULTS_B`. Prints one JSON line: nodes
-in both (matched by their parameter-set key and motion), the largest relative difference of
+in both (matched by their 32 parameter values and motion), the largest relative difference of
 their criterion values, whether each pass chose the same parameter set, and both totals.
 """
 
@@ -21,7 +21,9 @@ from mjx_shm.model import names
 def compare(a: Path, b: Path) -> dict:
     na, nb = (pd.read_parquet(Path(p) / "nodes.parquet") for p in (a, b))
     pa, pb = (pd.read_parquet(Path(p) / "passes.parquet").set_index("pass") for p in (a, b))
-    cols = ["key", "motion"]
+    # by parameter values, not `key`: the key hashes the evaluator too, and a synthetic
+    # reference simulated by each run's own kernel differs between the runs
+    cols = list(names.PARAM_NAMES) + ["motion"]
     both = na.drop_duplicates(cols).merge(nb.drop_duplicates(cols), on=cols, suffixes=("_a", "_b"))
     ok = ~(both["diverged_a"] | both["diverged_b"])
     ca, cb = both.loc[ok, "criterion_a"].to_numpy(), both.loc[ok, "criterion_b"].to_numpy()

@@ -1,17 +1,18 @@
 #!/usr/bin/env bash
 # The GPU measurements still owed to issue #6 (bench/RESULTS.md, docs/STATUS.md), for one
-# H100/H200 in two calls of <= 10 minutes. Usage: bench/gpu_todo.sh OUTDIR [0|1|2|3] (no part:
-# 0-2; 0: only step 0, the cold start, ~5 min; 3: fast_math A/B, ~4 min). Expects mjx_shm importable (PYTHONPATH); writes at most 8 files under OUTDIR (the
+# H100/H200 in two calls of <= 10 minutes. Usage: bench/gpu_todo.sh OUTDIR [0|1|2|3|4] (no
+# part: 0-2; 0: only step 0, the cold start, ~5 min; 3: fast_math A/B of the cold CLI pass,
+# ~2 min; 4: fast_math A/B of the kernels' responses, ~2 min). Expects mjx_shm importable (PYTHONPATH); writes at most 8 files under OUTDIR (the
 # device tool returns no more). Each step has its own time limit so a slow one cannot starve
 # the next.
 set -u
-out=${1:?usage: bench/gpu_todo.sh OUTDIR [0|1|2]}
+out=${1:?usage: bench/gpu_todo.sh OUTDIR [0|1|2|3|4]}
 part=${2:-all}
 mkdir -p "$out"
 export PYTHONUNBUFFERED=1
 F="-e Warning -e WARNING -e warp"
 nvidia-smi --query-gpu=name,driver_version --format=csv
-if [ "$part" != 2 ] && [ "$part" != 3 ]; then
+if [ "$part" != 2 ] && [ "$part" != 3 ] && [ "$part" != 4 ]; then
 # 0a. The latency target as a user meets it: one pass of sweeps/thesis.yaml through the CLI
 #     from empty caches (no compilation cache, no cached synthetic reference), whole process.
 t0=$(date +%s.%N)
@@ -54,6 +55,8 @@ for fm in 0 1; do
     tail -2 "$out/cli_fm$fm.log"
 done
 python3 bench/compare_runs.py /tmp/cli_fm1 /tmp/cli_fm0 | tee "$out/compare_fm.json"
+fi
+if [ "$part" = 4 ]; then
 timeout 150 python3 bench/fused_bench.py --out "$out/fmc" --batches 256 --duration 10 \
     --mjx-baseline 0 --fast-math --compare-fast-math 2>&1 | grep -v $F | cut -c1-400
 rm -f "$out"/fmc/fused.md "$out"/fmc/fused.parquet

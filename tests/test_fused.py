@@ -160,7 +160,8 @@ def test_kernel_interpreted_matches_mjx():
     ref = rollout.Simulator(cfg)
     st, ts = ref.settle(th)
     segs, div = ref.excite_rows(th, st, sigs, which)
-    ker = fused.FusedSimulator(cfg, kernel="interpret", block=4)
+    # the accurate sin/cos/pow: this checks the kernel's loops against MJX to round-off
+    ker = fused.FusedSimulator(cfg, kernel="interpret", block=4, fast_math=False)
     st2, ts2 = ker.settle(th)
     segs2, div2 = ker.excite_rows(th, st2, sigs, which)
     np.testing.assert_allclose(ts2, ts)

@@ -270,6 +270,7 @@ def build_evaluator(config, warm: bool | None = None) -> SimEvaluator:
     settings = SimSettings.from_spec(config.simulation, chunk_size=config.batch.chunk_size,
                                      devices=config.batch.devices)
     sim = Simulation(settings)
+    _log.info("simulation: backend %s on %s", sim.backend, sim.device_summary())
     # the search starts by evaluating its start point: simulated with the reference's batch
     sim.prefetch([(m, config.start_theta()[None]) for m in names.MOTIONS])
     if warm is None:

@@ -151,6 +151,20 @@ class Simulation:
             return np.dtype(np.float64)
         return np.dtype(jax.numpy.result_type(float))
 
+    def device_summary(self) -> str:
+        """Where this simulation runs, for the log (e.g. "1 x NVIDIA H100 80GB HBM3, jax
+        0.11.2, fast_math on")."""
+        if self.backend == "mujoco":
+            return f"{self._workers} CPU worker process(es), MuJoCo C"
+        devices = jax.local_devices()
+        kinds = sorted({getattr(d, "device_kind", d.platform) for d in devices})
+        text = f"{len(devices)} x {', '.join(kinds)}, jax {jax.__version__}"
+        if self.backend == "fused":
+            from mjx_shm.simulate import fused
+
+            text += f", fast_math {'on' if fused.default_fast_math() else 'off'}"
+        return text
+
     def run(self, motion: str, thetas: np.ndarray) -> rollout.Responses:
         return self.run_many([(motion, thetas)])[0]
 

@@ -26,7 +26,10 @@ KERNELS = ("auto", "pallas", "interpret", "xla")
 
 
 FAST_MATH_ENV = "MJX_SHM_FAST_MATH"
-FAST_MATH_DEFAULT = False
+# On (session 10, one H100): -24 % per step (0.0687 -> 0.0524 ms at batch 256), responses within
+# 1.3e-6 m/rad of the accurate forms over 10 s (fused vs MJX in float32: 6.6e-6), the same
+# choices in a thesis pass; bench/RESULTS.md, "Session 10".
+FAST_MATH_DEFAULT = True
 
 
 def default_fast_math() -> bool:
