@@ -47,6 +47,13 @@ def _rel_diff(segs, ref):
     return np.abs(segs - ref).max(axis=(0, 1)) / np.where(scale > 0, scale, 1.0)
 
 
+def _agreement(segs, ts, other_segs, other_ts, tag: str) -> dict:
+    """How far one run's responses and settle times are from another's (`_rel_diff`)."""
+    return {f"max_rel_diff_vs_{tag}": float(_rel_diff(segs, other_segs).max()),
+            f"max_abs_diff_vs_{tag}": float(np.abs(segs - other_segs).max()),
+            f"settle_time_diff_vs_{tag}_s": float(np.abs(ts - other_ts).max())}
+
+
 def _peak_bytes():
     """The device's high-water mark of memory in use (None on CPU)."""
     try:
@@ -129,19 +136,13 @@ def main():
         if i == 0 and args.mjx_baseline:
             mrow, msegs, mts = run_backend("mjx", batch, args.duration, args.settle_time,
                                            args.block, args.num_warps)
-            rel = _rel_diff(segs, msegs)
-            row.update(max_rel_diff_vs_mjx=float(rel.max()),
-                       max_abs_diff_vs_mjx=float(np.abs(segs - msegs).max()),
-                       settle_time_diff_s=float(np.abs(ts - mts).max()))
+            row.update(_agreement(segs, ts, msegs, mts, "mjx"))
             record(mrow)
         if i == 0 and args.compare_fast_math:
             orow, osegs, ots = run_backend("fused", batch, args.duration, args.settle_time,
                                            args.block, args.num_warps, not args.fast_math,
                                            args.kernel, args.precompile)
-            rel = _rel_diff(segs, osegs)
-            row.update(max_rel_diff_vs_other_fast_math=float(rel.max()),
-                       max_abs_diff_vs_other_fast_math=float(np.abs(segs - osegs).max()),
-                       settle_time_diff_vs_other_fast_math_s=float(np.abs(ts - ots).max()))
+            row.update(_agreement(segs, ts, osegs, ots, "other_fast_math"))
             record(orow)
         record(row)
     if args.c_batch:
