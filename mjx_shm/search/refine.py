@@ -40,7 +40,6 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pandas as pd
-from mujoco import mjx
 
 from mjx_shm.criterion import criteria as criteria_lib
 from mjx_shm.criterion import reference as reference_lib
@@ -49,6 +48,7 @@ from mjx_shm.response import spectra
 from mjx_shm.search.evaluate import BAND
 from mjx_shm.search.simulation import SimSettings
 from mjx_shm.simulate import rollout
+from mjx_shm.simulate.mjx_quiet import mjx
 
 log = logging.getLogger(__name__)
 

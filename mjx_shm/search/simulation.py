@@ -250,8 +250,8 @@ class Simulation:
             self._fallback_ok = False
             out = []
             for (m, _), lo, hi in zip(requests, bounds[:-1], bounds[1:]):
-                time, plat = self._mjx.signal_record(self._signals[m])
-                out.append(rollout.Responses(time=time, platform=plat, segments=segs[lo:hi],
+                t_rec, plat = self._mjx.signal_record(self._signals[m])
+                out.append(rollout.Responses(time=t_rec, platform=plat, segments=segs[lo:hi],
                                              diverged=div[lo:hi], settle_time=t_settle[lo:hi]))
             return out
         if self._pool is None:

@@ -19,10 +19,10 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
 
 from mjx_shm.model import names, params as params_lib
 from mjx_shm.simulate import contact, distributed
+from mjx_shm.simulate.mjx_quiet import mjx
 
 
 @dataclasses.dataclass(frozen=True)
