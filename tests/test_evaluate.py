@@ -180,3 +180,17 @@ def test_importing_the_simulation_prints_no_warp_notice():
     assert "warp" not in proc.stdout.lower()
     assert mjx_quiet._WARP_NOTICE.match("Failed to import mujoco_warp: No module named 'warp'")
     assert not mjx_quiet._WARP_NOTICE.match("Failed to import warp: CUDA driver too old")
+
+
+def test_rows_kept_in_memory_own_their_data():
+    """A prefetched row simulated inside a bigger request is kept as a copy, not a view that
+    would keep the whole batch's array alive for the rest of the sweep."""
+    sim = evaluate.Simulation(SETTINGS, workers=1)
+    calls = []
+    sim._simulate = _fake_simulate(calls)
+    grid = np.stack([THETA * (1 + 0.01 * i) for i in range(8)])
+    sim.prefetch([("vertical", grid[:1])])
+    sim.run_many([("vertical", grid)])
+    assert calls == [[("vertical", 8)]]                       # the pending row was asked
+    [kept] = sim._kept.values()
+    assert kept.segments.shape[0] == 1 and kept.segments.base is None

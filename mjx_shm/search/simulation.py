@@ -79,6 +79,12 @@ def _row(resp: rollout.Responses, i: int) -> rollout.Responses:
                                settle_time=resp.settle_time[i:i + 1])
 
 
+def _own_row(resp: rollout.Responses, i: int) -> rollout.Responses:
+    """Row i as a copy, for rows kept in memory: a view would keep its whole batch alive."""
+    row = _row(resp, i)
+    return dataclasses.replace(row, segments=np.array(row.segments))
+
+
 def _stack(rows: list[rollout.Responses]) -> rollout.Responses:
     return dataclasses.replace(rows[0], **{f: np.concatenate([getattr(r, f) for r in rows])
                                            for f in ("segments", "diverged", "settle_time")})
@@ -205,7 +211,7 @@ class Simulation:
         for (m, t), resp in zip(batch, self._simulate(batch) if batch else []):
             for i, r in enumerate(t):
                 fresh[_key(m, r)] = _row(resp, i)
-        self._kept.update({k: fresh[k] for k in pending})
+        self._kept.update({k: _own_row(fresh[k], 0) for k in pending})
         get = lambda k: self._kept.get(k) or self._recent.get(k) or fresh[k]  # noqa: E731
         out = [_stack([get(_key(m, r)) for r in t]) for m, t in requests]
         self._remember(requests, out)
@@ -219,9 +225,7 @@ class Simulation:
         for (m, t), resp in zip(requests, responses):
             if len(t) <= SMALL_REQUEST:
                 for i, r in enumerate(t):
-                    row = _row(resp, i)     # a copy: a view would keep its whole batch alive
-                    self._recent[_key(m, r)] = dataclasses.replace(
-                        row, segments=np.array(row.segments))
+                    self._recent[_key(m, r)] = _own_row(resp, i)
                     self._recent.move_to_end(_key(m, r))
         while len(self._recent) > RECENT_ROWS:
             self._recent.popitem(last=False)
