@@ -291,3 +291,36 @@ def test_csv_missing_file_names_it(tmp_path):
     path = tmp_path / "nowhere.csv"
     with pytest.raises(FileNotFoundError, match="nowhere.csv"):
         from_csv(path)
+
+
+def test_translation_of_one_axis_and_combined_signals():
+    """`translation`: a one-axis signal becomes x(t) times its unit vector, the same floats
+    the simulators' per-step products gave (bitwise, signed zeros included); a (T, 3) signal
+    passes through; wrong shapes and a missing axis are refused."""
+    from mjx_shm.simulate.signal import translation
+
+    sig = random_vibration(2.0, DT, seed=5, fade_in=0.5)
+    for j, axis in enumerate("xyz"):
+        disp, vel = translation(sig.with_axis(axis))
+        unit = np.zeros(3)
+        unit[j] = 1.0
+        assert disp.shape == vel.shape == (sig.n_samples, 3)
+        for i in (0, 333, sig.n_samples - 1):      # as rollout/mujoco_c formed them per step
+            np.testing.assert_array_equal(disp[i], sig.displacement[i] * unit)
+            np.testing.assert_array_equal(np.signbit(vel[i]), np.signbit(sig.velocity[i] * unit))
+        np.testing.assert_array_equal(disp[:, j], sig.displacement)
+        assert not disp[:, [k for k in range(3) if k != j]].any()
+    both = np.stack([sig.displacement, -sig.displacement, 2 * sig.displacement], axis=1)
+    combined = PlatformSignal(time=sig.time, acceleration=both, velocity=both,
+                              displacement=both, dt=DT)
+    np.testing.assert_array_equal(translation(combined)[0], both)
+    with pytest.raises(ValueError, match="needs axis"):
+        translation(sig)
+    with pytest.raises(ValueError, match="axis must be None"):
+        PlatformSignal(time=sig.time, acceleration=both, velocity=both, displacement=both,
+                       dt=DT, axis="z")
+    with pytest.raises(ValueError, match="already moves"):
+        combined.with_axis("x")
+    with pytest.raises(ValueError, match=r"\(T,\) or \(T, 3\)"):
+        PlatformSignal(time=sig.time, acceleration=both[:, :2], velocity=both[:, :2],
+                       displacement=both[:, :2], dt=DT)

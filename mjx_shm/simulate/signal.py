@@ -1,10 +1,13 @@
-"""Seat (platform) motion along one axis: the thesis's random vibration, or a measured record.
+"""Seat (platform) motion: the thesis's random vibration, or a measured record.
 
 Section 2.7 of the thesis shakes the seat with random vibration of 0.3 m/s^2 rms over
 0.1-12 Hz, one axis at a time, shown over 0-40 s as acceleration, velocity and displacement
 (Figs 2.7-2.15). It does not say how that signal was made, so `random_vibration` builds a
 random-phase multisine with that band and rms. `from_csv` loads a measured acceleration record
-instead. Both return a `PlatformSignal` sampled at the physics time step.
+instead. Both return a `PlatformSignal` sampled at the physics time step, along one axis.
+A `PlatformSignal` may also carry (T, 3) arrays, the platform moving along x, y and z at once
+(`comfort.ride.RideSignal` is another such signal); `translation` gives every simulator the
+(T, 3) displacement and velocity of either kind.
 
 Signals are NumPy (float64) and built once: they are static inputs of the jitted simulation.
 """
@@ -26,19 +29,20 @@ _GRID_TOL = 1e-6
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class PlatformSignal:
-    """Platform motion along one axis, sampled at the physics time step.
+    """Platform motion along one axis, or along x, y and z at once, at the physics time step.
 
-    All arrays are read-only float64 NumPy arrays of the same shape (T,), with
-    `time[i] = i * dt`. Acceleration, velocity and displacement are exactly consistent:
-    they are the same sum of sinusoids differentiated term by term.
+    All arrays are read-only float64 NumPy arrays, with `time[i] = i * dt`. Acceleration,
+    velocity and displacement are exactly consistent: they are the same sum of sinusoids
+    differentiated term by term.
 
     Attributes:
       time: (T,) s, starting at 0.
-      acceleration: (T,) m/s^2.
-      velocity: (T,) m/s.
-      displacement: (T,) m, relative to the platform's rest position.
+      acceleration: (T,) m/s^2 along `axis`, or (T, 3) along x, y, z (then axis is None).
+      velocity: (T,) or (T, 3) m/s.
+      displacement: (T,) or (T, 3) m, relative to the platform's rest position.
       dt: sample spacing (s), the physics time step.
-      axis: "x", "y", "z" (world frame: forward, left, up) or None if not yet assigned.
+      axis: "x", "y", "z" (world frame: forward, left, up) or None if not yet assigned (a
+        (T,) signal) or not one axis (a (T, 3) signal).
       meta: what built the signal (generator, seed, band, scale, source file, ...).
     """
 
@@ -55,11 +59,23 @@ class PlatformSignal:
             raise ValueError(f"axis must be one of {AXES} or None, got {self.axis!r}")
         if not self.dt > 0:
             raise ValueError(f"dt must be positive, got {self.dt}")
-        shape = np.shape(self.time)
-        for name in ("time", "acceleration", "velocity", "displacement"):
-            arr = np.array(getattr(self, name), dtype=np.float64)  # a private copy
-            if arr.ndim != 1 or arr.shape != shape:
-                raise ValueError(f"{name} must have shape {shape} like time, got {arr.shape}")
+        time = np.array(self.time, dtype=np.float64)  # a private copy
+        if time.ndim != 1:
+            raise ValueError(f"time must have shape (T,), got {time.shape}")
+        shape = np.shape(self.displacement)
+        if shape not in ((time.shape[0],), (time.shape[0], 3)):
+            raise ValueError(f"displacement must have shape (T,) or (T, 3) with T = "
+                             f"{time.shape[0]}, got {shape}")
+        if len(shape) == 2 and self.axis is not None:
+            raise ValueError(f"a (T, 3) signal moves along every axis: axis must be None, "
+                             f"got {self.axis!r}")
+        time.setflags(write=False)
+        object.__setattr__(self, "time", time)
+        for name in ("acceleration", "velocity", "displacement"):
+            arr = np.array(getattr(self, name), dtype=np.float64)
+            if arr.shape != shape:
+                raise ValueError(f"{name} must have shape {shape} like displacement, got "
+                                 f"{arr.shape}")
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)
         object.__setattr__(self, "dt", float(self.dt))
@@ -71,7 +87,42 @@ class PlatformSignal:
 
     def with_axis(self, axis: str) -> PlatformSignal:
         """Returns the same motion applied along `axis` ("x", "y" or "z")."""
+        if self.displacement.ndim != 1:
+            raise ValueError("with_axis: this signal already moves along x, y and z")
         return dataclasses.replace(self, axis=axis, meta=dict(self.meta))
+
+
+def translation(sig) -> tuple[np.ndarray, np.ndarray]:
+    """The platform's displacement and velocity along x, y, z: what every simulator reads.
+
+    Args:
+      sig: a `PlatformSignal` along one axis ((T,) arrays and `axis` set), a `PlatformSignal`
+        with (T, 3) arrays, or any signal with (T, 3) `displacement` and `velocity` arrays
+        (`comfort.ride.RideSignal`).
+
+    Returns:
+      displacement (T, 3) m and velocity (T, 3) m/s, float64, columns x (forward), y (left),
+      z (up). A one-axis signal x(t) along unit vector e gives x(t) * e: the very products
+      the simulators formed per step before they took combined motion, so a one-axis run is
+      bit for bit what it was (-0.0 where x < 0 in the other columns included).
+
+    Raises:
+      ValueError: a one-axis signal without an axis, or arrays of another shape.
+    """
+    disp = np.asarray(sig.displacement, dtype=np.float64)
+    vel = np.asarray(sig.velocity, dtype=np.float64)
+    if disp.ndim == 1:
+        axis = getattr(sig, "axis", None)
+        if axis not in AXES:
+            raise ValueError(f"translation: a one-axis signal needs axis x, y or z, got "
+                             f"{axis!r} (PlatformSignal.with_axis)")
+        unit = np.zeros(3)
+        unit[AXES.index(axis)] = 1.0
+        return disp[:, None] * unit, vel[:, None] * unit
+    if disp.ndim != 2 or disp.shape[1] != 3 or vel.shape != disp.shape:
+        raise ValueError(f"translation: displacement and velocity must be (T,) or (T, 3), "
+                         f"got {disp.shape} and {vel.shape}")
+    return disp, vel
 
 
 # ---- random vibration (Sec 2.7) -------------------------------------------------------------
