@@ -39,8 +39,20 @@ import numpy as np
 # ---- scalar algebra on tuples; Python floats are trace-time constants -------------------
 
 
+class Traced:
+    """Base of stand-ins for scalars that translate these programs into another language
+    (`simulate.codegen` writes them as C): `xp_of` returns their `namespace`, the few array
+    functions the programs call (where, sqrt, sin, ...)."""
+
+    namespace = None
+
+
 def xp_of(*xs):
-    """NumPy for NumPy/Python numbers (the float64 tests run this code eagerly), else jnp."""
+    """NumPy for NumPy/Python numbers (the float64 tests run this code eagerly), a tracer's
+    namespace for `Traced` values, else jnp."""
+    for x in xs:
+        if isinstance(x, Traced):
+            return x.namespace
     return np if all(isinstance(x, (float, int, np.floating, np.ndarray)) for x in xs) else jnp
 
 
