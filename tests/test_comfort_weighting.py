@@ -1,15 +1,25 @@
 """ISO 2631-1 frequency weightings and metrics against the standard's tables and analytic answers.
 
 Reference values: ISO 2631-1:1997, Table 3 (principal weightings Wk, Wd, Wf) and Table 4
-(additional weightings, We), column "factor x 1000", at the nominal one-third-octave centre
-frequencies. They were typed into this file by hand from the standard's tables as printed
-(three significant digits); they were typed without a copy of the standard at hand
-(2026-12-15), so they have not been proof-read against the page. The tables are computed at the
-*nominal* frequencies (0.125, 0.16, 0.315, ... Hz), not at the exact 10^(x/10) Hz: at the
-exact ones Wk(0.125) would read 49.3, not the printed 48.6.
+(additional weightings Wc, We, Wj), column "factor x 1000", at the nominal one-third-octave
+centre frequencies. The tables are computed at the *nominal* frequencies (0.125, 0.16,
+0.315, ... Hz), not at the exact 10^(x/10) Hz: at the exact ones Wk(0.125) would read 49.3, not
+the printed 48.6.
+
+Source of the values (checked 2026-12-15; no copy of the standard itself was at hand): the
+table typed from ISO 2631-1 Tables 3 and 4 in an open-source Python ISO 2631 analyser on
+GitHub (class `ISO2631Analyzer`, dict `frequency_weightings`, "Exact frequency weightings from
+ISO 2631-1 Tables 3 and 4"; the code-search index that found it does not name its repository),
+0.1-80 Hz for Wk, Wd, Wc, We, Wj and 0.02-4 Hz for Wf. Every value below agrees with it except
+two where that table has an evident typing slip, both far off the smooth curve and off the
+Annex A formulae by 10 and 100 units of the last digit: Wd at 10 Hz (it prints 212; the neighbours 253 and
+161 and the formula give 202, kept here) and Wj at 4 Hz (it prints 528 between 524 and 793;
+the formula gives 628; the point is left out here). Wk from 100 to 400 Hz is not in that
+table and stays as first typed. The weighting parameters (Table A.2, docs/comfort.md) agree
+with Table 3.1 of the Larson Davis HVM200 reference manual (sourced from ISO 8041), p. 3-16.
 
 Tolerances: the printed factors have three significant digits (two below 1). The analog
-weighting equals 81 of the 83 printed values within half a unit of the last printed digit;
+weighting equals 179 of the 181 printed values within half a unit of the last printed digit;
 two sit just beyond it as if truncated, not rounded (Wk at 1.25 Hz is 484.55, printed 484; at
 16 Hz 768.70, printed 768). The test therefore allows one unit of the last printed digit
 (`ROUND_UNITS`; at most 1 % or 0.09 dB for three digits), and checks the issue's acceptance
@@ -52,7 +62,11 @@ TABLE = {
     "Wf": ("0.02", "24.2 37.7 59.7 97.1 157 267 461 695 895 1006 992 854 619 384 224 116 "
                    "53.0 23.5 9.98 3.77 1.55 0.64 0.25 0.097"),
     "We": ("0.1", "62.5 97.5 159 245 368 536 723 862 939 941 880 772 632 512 409 323 253 "
-                  "202 160 125 100"),
+                  "202 160 125 100 80.1 62.5 50.0 39.9 31.6 24.7 19.4 14.8 10.5"),
+    "Wc": ("0.1", "62.4 97.2 158 243 364 527 708 843 929 972 991 1000 1007 1012 1017 1022 "
+                  "1024 1013 974 891 776 647 512 409 325 256 199 156 118 84.4"),
+    "Wj": ("0.1", "31.0 48.3 78.5 120 181 262 351 417 458 478 484 485 483 482 489 524 - 793 "
+                  "946 1017 1030 1026 1018 1012 1007 1001 991 972 931 843"),
 }
 
 
@@ -60,7 +74,8 @@ def _table_rows():
     for name, (start, values) in TABLE.items():
         freqs = NOMINAL[NOMINAL.index(start):]
         for f, v in zip(freqs, values.split()):
-            yield name, float(f), v
+            if v != "-":          # a value the source misprints (see the docstring)
+                yield name, float(f), v
 
 
 @pytest.mark.parametrize("name,freq,printed", list(_table_rows()))
@@ -74,7 +89,7 @@ def test_weighting_matches_standard_table(name, freq, printed):
 
 def test_table_has_every_row():
     assert {n: len(v.split()) for n, (_, v) in TABLE.items()} == {
-        "Wk": 37, "Wd": 31, "Wf": 24, "We": 21}
+        "Wk": 37, "Wd": 31, "Wf": 24, "We": 30, "Wc": 30, "Wj": 30}
 
 
 def _scipy_sos(w, fs):
