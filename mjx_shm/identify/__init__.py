@@ -1,0 +1,14 @@
+"""Which parameters the gains determine (issue 23): sensitivities, Gauss-Newton information,
+confidence intervals and recovery studies of a fit.
+
+Modules, in pipeline order:
+  space.py        log coordinates of the 32 parameters (log-offset for dampings), Table 3-5 bounds
+  residuals.py    the criterion's weighted residuals per motion, segment, dof and frequency
+  jacobian.py     batched central-difference and forward-mode autodiff Jacobians, their comparison
+  information.py  J^T J, its eigen-decomposition, standard errors, 95 % intervals, labels
+  recovery.py     hidden sets -> SYNTHETIC references -> batched Levenberg-Marquardt fits -> coverage
+  figures.py      sensitivity heat map, correlation matrix, interval bars (matplotlib)
+  study.py        the whole analysis at one parameter set, written to a folder (identify.parquet)
+
+See docs/identify.md.
+"""

@@ -1,0 +1,241 @@
+"""The identifiability analysis at one parameter set, written to a folder.
+
+`identify_at` simulates the residuals and their Jacobian at theta (central differences, and
+autodiff when asked), runs the Gauss-Newton analysis and writes:
+
+  identify.parquet              one row per free parameter: value, se in u, 95 % interval, label
+  identify_eigen.parquet        eigenvalues and eigenvectors of J^T J / sigma^2
+  identify_correlation.parquet  correlation matrix (long: param, other, correlation)
+  identify_sensitivity.parquet  rms |dr/du| per parameter and channel (motion/segment/dof)
+  identify_jacobians.parquet    autodiff against central differences per parameter (if run)
+  recovery.parquet, recovery_coverage.parquet   a recovery study (if run)
+  identify_report.md            the report section; plots/identify_*.png
+
+Every table carries parquet metadata `synthetic` (true when the reference is) and a
+`reference` column saying SYNTHETIC or measured.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from mjx_shm.criterion import reference as reference_lib
+from mjx_shm.identify import figures, information, jacobian as jacobian_lib, recovery as recovery_lib
+from mjx_shm.identify import residuals as residuals_lib
+from mjx_shm.identify.space import LogSpace
+from mjx_shm.model import names
+from mjx_shm.response import table as table_lib
+from mjx_shm.search import evaluate
+from mjx_shm.search.simulation import SimSettings
+
+log = logging.getLogger(__name__)
+
+SUMMARY = "identify.parquet"
+REPORT = "identify_report.md"
+PLOTS = "plots"
+JACOBIAN_MODES = ("central", "autodiff", "both")
+SIGMA_SOURCES = ("residuals", "coherence")
+
+
+@dataclasses.dataclass(frozen=True)
+class IdentifySettings:
+    """What `identify_at` computes.
+
+    Attributes:
+      params: free parameters (thesis names).
+      motions: seat motions whose residuals enter.
+      criterion: "new" or "original" (the residual weighting, residuals.py); g_ref: Eq 3.2.
+      jacobian: "central", "autodiff" (forward mode through MJX) or "both" (and compare).
+      step: central-difference step in u.
+      sigma: "residuals" (RSS / (R - P)) or "coherence" (from the reference's coherence).
+      recovery: a `RecoverySettings`, or None for no recovery study.
+    """
+
+    params: tuple[str, ...]
+    motions: tuple[str, ...] = names.MOTIONS
+    criterion: str = "new"
+    g_ref: float | None = None
+    jacobian: str = "central"
+    step: float = jacobian_lib.STEP
+    sigma: str = "residuals"
+    recovery: recovery_lib.RecoverySettings | None = None
+
+    def __post_init__(self):
+        if self.jacobian not in JACOBIAN_MODES:
+            raise ValueError(f"jacobian must be one of {', '.join(JACOBIAN_MODES)}, "
+                             f"got {self.jacobian!r}")
+        if self.sigma not in SIGMA_SOURCES:
+            raise ValueError(f"sigma must be one of {', '.join(SIGMA_SOURCES)}, got {self.sigma!r}")
+        if not self.params:
+            raise ValueError("identify: no free parameters")
+        bad = [m for m in self.motions if m not in names.MOTIONS]
+        if bad or not self.motions:
+            raise ValueError(f"unknown motion(s) {bad}; valid: {', '.join(names.MOTIONS)}")
+
+
+def n_welch_segments(settings: SimSettings) -> int:
+    """Welch segments of one record (for the coherence-based noise level)."""
+    w = evaluate.welch_for(settings)
+    n = int(round(settings.duration * settings.sample_rate))
+    return max(1, 1 + (n - w.nperseg) // (w.nperseg - w.noverlap))
+
+
+def sensitivity_table(lay: residuals_lib.ResidualLayout, jac: np.ndarray,
+                      space: LogSpace) -> pd.DataFrame:
+    """rms over frequency of dr/du per parameter and channel motion/segment/dof."""
+    ch = lay.channels
+    key = ch["motion"] + "/" + ch["segment"] + "/" + ch["dof"]
+    rows = []
+    for name, col in zip(space.names, jac.T):
+        df = pd.DataFrame({"channel": key, "j": col})
+        agg = df.groupby("channel", sort=False)["j"].apply(lambda x: float(np.sqrt(np.mean(x**2))))
+        rows += [{"param": name, "channel": c, "rms_sensitivity": v} for c, v in agg.items()]
+    return pd.DataFrame(rows)
+
+
+def _write(df: pd.DataFrame, path: Path, synthetic: bool) -> Path:
+    df = df.copy()
+    df["reference"] = "SYNTHETIC" if synthetic else "measured"
+    table_lib.write_table(df, path, {"synthetic": str(synthetic).lower()})
+    return path
+
+
+def identify_at(settings: SimSettings, reference: reference_lib.Reference, theta,
+                ids: IdentifySettings, out: str | Path, band=evaluate.BAND,
+                base_recovery=None) -> dict:
+    """The analysis at `theta` (32,) against `reference`, written to `out` (module docstring).
+
+    base_recovery: (32,) start and fixed values of the recovery fits (default: theta).
+    Returns {"analysis": Identifiability, "summary": DataFrame, "compare": DataFrame or None,
+    "recovery": dict or None, "wall_s": {...}}.
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    theta = np.asarray(theta, dtype=float)
+    space = LogSpace.of(ids.params)
+    synthetic = bool(reference.synthetic)
+    freqs = evaluate.welch_for(settings).freqs()
+    lay = residuals_lib.layout(reference, freqs, ids.motions, ids.criterion, band, ids.g_ref)
+    u0 = space.to_u(space.free_of(theta))
+    wall, cmp = {}, None
+    t0 = time.perf_counter()
+    sim = jacobian_lib.fixed_settle_simulation(settings)
+    try:
+        fn = jacobian_lib.simulated_residuals(sim, lay, space, theta)
+        j_ad = None
+        if ids.jacobian in ("central", "both"):
+            r0, jac, div = jacobian_lib.central_difference(fn, u0, ids.step)
+            if div:
+                raise ValueError("identify: a perturbed simulation diverged at this parameter "
+                                 "set; try a smaller step")
+            wall["central_s"] = time.perf_counter() - t0
+        if ids.jacobian in ("autodiff", "both"):
+            t1 = time.perf_counter()
+            r_ad, j_ad = jacobian_lib.autodiff_jacobian(settings, lay, space, theta, u0)
+            wall["autodiff_s"] = time.perf_counter() - t1
+            if ids.jacobian == "autodiff":
+                r0, jac = r_ad, j_ad
+        if j_ad is not None and ids.jacobian == "both":
+            cmp = jacobian_lib.compare(j_ad, jac, space)
+            bad = cmp[~cmp["agree"]]
+            if len(bad):
+                log.warning("identify: autodiff and central differences disagree by more than "
+                            "%g (relative) for %s", jacobian_lib.AGREE_RTOL,
+                            ", ".join(f"{p} ({d:.2g})" for p, d in zip(bad["param"],
+                                                                        bad["rel_diff"])))
+        rec = None
+        if ids.recovery is not None:
+            base = theta if base_recovery is None else np.asarray(base_recovery, dtype=float)
+            rec = recovery_lib.recovery_study(settings, space, base, ids.recovery, ids.motions,
+                                              ids.criterion, band, ids.g_ref, simulation=sim)
+    finally:
+        sim.close()
+    sigma = (residuals_lib.coherence_sigma(lay, n_welch_segments(settings))
+             if ids.sigma == "coherence" else None)
+    if ids.sigma == "coherence" and sigma is None:
+        log.warning("identify: the reference has no coherence; noise from the residuals")
+    an = information.analyse(jac, r0, space, u0, sigma)
+    summary = an.table()
+    summary["criterion"] = ids.criterion
+    summary["sigma"] = an.sigma
+    summary["residuals"] = lay.size
+    _write(summary, out / SUMMARY, synthetic)
+    _write(an.eigen_table(), out / "identify_eigen.parquet", synthetic)
+    corr = pd.DataFrame([{"param": a, "other": b, "correlation": an.correlation[i, j]}
+                         for i, a in enumerate(space.names) for j, b in enumerate(space.names)])
+    _write(corr, out / "identify_correlation.parquet", synthetic)
+    sens = sensitivity_table(lay, jac, space)
+    _write(sens, out / "identify_sensitivity.parquet", synthetic)
+    plots = out / PLOTS
+    figures.sensitivity_map(sens, plots / "identify_sensitivity.png", synthetic)
+    figures.correlation_matrix(space.names, an.correlation, plots / "identify_correlation.png",
+                               synthetic)
+    figures.interval_bars(summary, space.lower, space.upper, plots / "identify_intervals.png",
+                          synthetic)
+    if cmp is not None:
+        _write(cmp, out / "identify_jacobians.parquet", synthetic)
+    if rec is not None:
+        _write(rec["table"], out / "recovery.parquet", True)
+        _write(rec["coverage"], out / "recovery_coverage.parquet", True)
+        figures.recovery_scatter(rec["table"], plots / "identify_recovery.png")
+        wall["recovery_s"] = rec["wall_s"]
+    wall["total_s"] = time.perf_counter() - t0
+    (out / REPORT).write_text("\n".join(report_lines(an, summary, cmp, rec, synthetic, ids,
+                                                     wall)) + "\n")
+    log.info("identify: %d parameters, %d residuals, sigma %.3g: %s -> %s", space.size, lay.size,
+             an.sigma, ", ".join(f"{lab}: {list(summary['label']).count(lab)}"
+                                 for lab in information.LABELS), out)
+    return {"analysis": an, "summary": summary, "compare": cmp, "recovery": rec, "wall_s": wall}
+
+
+def _g(x) -> str:
+    return f"{x:.4g}" if np.isfinite(x) else "inf"
+
+
+def report_lines(an, summary, cmp, rec, synthetic: bool, ids: IdentifySettings, wall) -> list[str]:
+    """The markdown section (also embedded in a sweep's report.md)."""
+    tag = " (SYNTHETIC reference)" if synthetic else ""
+    md = [f"## Identifiability{tag}", "",
+          f"Gauss-Newton analysis at the parameter set below, {ids.criterion} criterion's "
+          f"weighted residuals ({int(summary['residuals'].iloc[0])} of them over "
+          f"{', '.join(ids.motions)}), Jacobian by {ids.jacobian} in u = log(theta + offset) "
+          f"(docs/identify.md); noise sigma {an.sigma:.4g} from the {ids.sigma}. Labels: "
+          f"determined if the 95 % interval is within a factor 2 (1.96 se_u < log 2), weakly "
+          f"if within a factor 10, else not determined.", "",
+          "| parameter | value | se (log) | 95 % interval | label |", "|---|---|---|---|---|"]
+    md += [f"| {r.param} | {r.value:.4g} | {_g(r.se_u)} | {r.ci95_lower:.4g} - "
+           f"{r.ci95_upper:.4g} | {r.label} |" for r in summary.itertuples()]
+    md += ["", "Eigenvalues of the information matrix (largest first): "
+           + ", ".join(f"{v:.3g}" for v in an.eigvals) + ".", "",
+           f"![sensitivity]({PLOTS}/identify_sensitivity.png)",
+           f"![correlation]({PLOTS}/identify_correlation.png)",
+           f"![intervals]({PLOTS}/identify_intervals.png)", ""]
+    if cmp is not None:
+        md += [f"Autodiff (forward mode, MJX) against central differences (step {ids.step:g}): "
+               f"agreement within {jacobian_lib.AGREE_RTOL:g} relative for "
+               f"{int(cmp['agree'].sum())} of {len(cmp)} parameters.", "",
+               "| parameter | relative difference | agree |", "|---|---|---|"]
+        md += [f"| {r.param} | {r.rel_diff:.3g} | {'yes' if r.agree else 'NO'} |"
+               for r in cmp.itertuples()]
+        md.append("")
+    if rec is not None:
+        cov = rec["coverage"]
+        md += [f"### Recovery study (SYNTHETIC references)", "",
+               f"{ids.recovery.n} hidden sets, noise {ids.recovery.noise:g}, "
+               f"{ids.recovery.iterations} Levenberg-Marquardt iterations each, "
+               f"{rec['wall_s']:.0f} s. Coverage of the predicted 95 % intervals:", "",
+               "| parameter | coverage | fits | median abs error (grid steps) |", "|---|---|---|---|"]
+        t = rec["table"]
+        for r in cov.itertuples():
+            sub = t if r.param == "all" else t[t["param"] == r.param]
+            md.append(f"| {r.param} | {r.coverage:.2f} | {r.fits} | "
+                      f"{np.median(np.abs(sub['error_grid_steps'])):.3g} |")
+        md += ["", f"![recovery]({PLOTS}/identify_recovery.png)", ""]
+    md += ["Wall time: " + ", ".join(f"{k} {v:.0f} s" for k, v in wall.items()) + ".", ""]
+    return md
