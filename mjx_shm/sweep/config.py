@@ -213,6 +213,41 @@ class RefineSpec:
         return tuple(dict.fromkeys(n for g in pairs for n in g.names))
 
 
+IDENTIFY_JACOBIANS = ("central", "autodiff", "both")   # mjx_shm.identify.study.JACOBIAN_MODES
+IDENTIFY_SIGMAS = ("residuals", "coherence")           # mjx_shm.identify.study.SIGMA_SOURCES
+
+
+@dataclass(frozen=True)
+class IdentifySpec:
+    """Optional identifiability analysis at the sweep's result (YAML `identify:`,
+    docs/identify.md). Not part of the definition hash: it runs after the search.
+
+    Attributes:
+      params: free parameters; () means every parameter of `pairs`.
+      motions: motions whose residuals enter.
+      jacobian: "central", "autodiff" or "both"; step: central-difference step in log space.
+      sigma: noise level from the "residuals" or the reference's "coherence".
+      recovery: hidden sets of a recovery study (0: none); noise, seed, iterations: its
+        synthetic references' noise, the draws' seed, Levenberg-Marquardt iterations.
+    """
+
+    params: tuple[str, ...] = ()
+    motions: tuple[str, ...] = names.MOTIONS
+    jacobian: str = "central"
+    step: float = 1e-3
+    sigma: str = "residuals"
+    recovery: int = 0
+    noise: float = 0.05
+    seed: int = 0
+    iterations: int = 6
+
+    def free_params(self, pairs) -> tuple[str, ...]:
+        """`params`, or the parameters of `pairs` in order (each once)."""
+        if self.params:
+            return self.params
+        return tuple(dict.fromkeys(n for g in pairs for n in g.names))
+
+
 @dataclass(frozen=True)
 class SweepConfig:
     """A whole run. `pairs` are the grids in tuning order; `loop` the search settings."""
@@ -228,6 +263,7 @@ class SweepConfig:
     output: Path = Path("results")
     source: Path | None = None
     refine: RefineSpec | None = None          # gradient refinement after the search
+    identify: IdentifySpec | None = None      # identifiability analysis after the search
 
     @property
     def n_nodes(self) -> int:
@@ -633,8 +669,42 @@ def _refine(ctx: _Ctx, value) -> RefineSpec | None:
         seed=ctx.number(d.get("seed", base.seed), "refine.seed", integer=True))
 
 
+def _identify(ctx: _Ctx, value) -> IdentifySpec | None:
+    if value is None or value is False:
+        return None
+    d = ctx.mapping({} if value is True else value, "identify",
+                    ("params", "motions", "jacobian", "step", "sigma", "recovery", "noise",
+                     "seed", "iterations"))
+    base = IdentifySpec()
+    free = d.get("params", [])
+    if not isinstance(free, list):
+        raise ctx.error("identify.params", "expected a list of parameter names")
+    free = tuple(ctx.param(v, f"identify.params[{i}]") for i, v in enumerate(free))
+    if len(set(free)) != len(free):
+        raise ctx.error("identify.params", "a parameter is listed twice")
+    unbounded = [n for n in free if n not in params_lib.GRID_TABLE]
+    if unbounded:
+        raise ctx.error("identify.params", f"no Table 3-5 bounds for {unbounded}")
+    motions = d.get("motions", list(base.motions))
+    if not isinstance(motions, list) or not motions:
+        raise ctx.error("identify.motions", "expected a non-empty list of motions")
+    motions = tuple(ctx.string(v, f"identify.motions[{i}]", names.MOTIONS)
+                    for i, v in enumerate(motions))
+    return IdentifySpec(
+        params=free, motions=motions,
+        jacobian=ctx.string(d.get("jacobian", base.jacobian), "identify.jacobian",
+                            IDENTIFY_JACOBIANS),
+        step=ctx.number(d.get("step", base.step), "identify.step", strict=True),
+        sigma=ctx.string(d.get("sigma", base.sigma), "identify.sigma", IDENTIFY_SIGMAS),
+        recovery=ctx.number(d.get("recovery", base.recovery), "identify.recovery", integer=True),
+        noise=ctx.number(d.get("noise", base.noise), "identify.noise"),
+        seed=ctx.number(d.get("seed", base.seed), "identify.seed", integer=True),
+        iterations=ctx.number(d.get("iterations", base.iterations), "identify.iterations",
+                              integer=True))
+
+
 TOP_KEYS = ("name", "reference", "start", "simulation", "criterion", "pairs", "loop", "batch",
-            "output", "refine", "max_nodes")
+            "output", "refine", "identify", "max_nodes")
 
 
 def _check_size(ctx: _Ctx, pairs, limit: int) -> None:
@@ -687,7 +757,8 @@ def parse_config(data: Any, source: str | Path = "<sweep>",
                                                                 integer=True)),
         output=Path(ctx.string(d.get("output", f"results/{name}"), "output")),
         source=Path(source) if base_dir is not None else None,
-        refine=_refine(ctx, d.get("refine")))
+        refine=_refine(ctx, d.get("refine")),
+        identify=_identify(ctx, d.get("identify")))
     if config.loop.schedule == "concurrent":
         try:
             check_concurrent(config.pairs)
