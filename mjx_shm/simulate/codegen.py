@@ -106,6 +106,13 @@ class Expr(tree.Traced):
         return self
 
     def __pow__(self, e):
+        # x**2 and x**0.5 as XLA's simplifier writes them (a product, a square root: one
+        # rounding each, like a correctly rounded pow); other constants call pow.
+        if isinstance(e, (int, float)) and not isinstance(e, bool):
+            if e == 2.0:
+                return self.program.let(f"{self.code} * {self.code}")
+            if e == 0.5:
+                return self.program.let(f"sqrt({self.code})")
         return self.program.let(f"pow({self.code}, {self.program.value(e)})")
 
     def __rpow__(self, base):
