@@ -15,6 +15,7 @@ _COMMAND_MODULES = (
     "mjx_shm.simulate.commands",   # simulate
     "mjx_shm.response.commands",   # gains
     "mjx_shm.sweep.commands",      # sweep, reference
+    "mjx_shm.sweep.identify_step", # identify
     "mjx_shm.plot.commands",       # plot, reproduce
     "mjx_shm.comfort.commands",    # comfort
 )

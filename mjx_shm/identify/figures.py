@@ -30,7 +30,8 @@ def sensitivity_map(sens: pd.DataFrame, path: Path, synthetic: bool) -> Path:
     pivot = sens.pivot_table(index="param", columns="channel", values="rms_sensitivity",
                              sort=False)
     data = np.log10(np.maximum(pivot.to_numpy(), 1e-12))
-    fig, ax = plt.subplots(figsize=(1.0 + 0.45 * pivot.shape[1], 1.0 + 0.32 * pivot.shape[0]))
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.0 + 0.45 * pivot.shape[1]),
+                                    max(3.0, 1.0 + 0.32 * pivot.shape[0])))
     im = ax.imshow(data, aspect="auto", cmap="viridis")
     ax.set_xticks(range(pivot.shape[1]), pivot.columns, rotation=60, ha="right", fontsize=7)
     ax.set_yticks(range(pivot.shape[0]), pivot.index, fontsize=8)

@@ -38,6 +38,7 @@ PLOTS, REPORT = "plots", "report.md"
 _OUR_PNGS = ("gains_*.png", "surface_p*_s*_*.png", "criterion_history.png",
              "refine_history.png")
 REFINE = "refine.parquet"      # mjx_shm.search.refine.HISTORY (not imported: needs JAX)
+IDENTIFY = "identify_report.md"  # mjx_shm.identify.study.REPORT (its figures are in plots/)
 
 
 def surface_name(pass_index: int, step: int, pair: str) -> str:
@@ -304,6 +305,8 @@ def make_report(out_dir: str | Path, *, surfaces: str = "all", all_dofs: bool = 
 
     if (out / REFINE).exists():
         md += _refine_section(out, plots, crit_name)
+    if (out / IDENTIFY).exists():       # written by the sweep's identify: step (docs/identify.md)
+        md += (out / IDENTIFY).read_text().splitlines() + [""]
 
     warnings = list(manifest.get("boundary_warnings", [])) + boundary_warnings(nodes)
     md += ["## Boundary warnings", ""]

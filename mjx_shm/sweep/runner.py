@@ -204,9 +204,14 @@ def _run(config, evaluator, store, start, out, progress, refine_objective) -> Se
     if config.refine is not None:     # optional gradient refinement (docs/refine.md)
         from mjx_shm.search.refine import refine_after_search   # lazy: heavy (JAX)
 
-        refine_after_search(config, result.theta, out,
-                            reference=getattr(evaluator, "reference", None),
-                            objective=refine_objective)
+        refined = refine_after_search(config, result.theta, out,
+                                      reference=getattr(evaluator, "reference", None),
+                                      objective=refine_objective)
+    if config.identify is not None:   # optional identifiability analysis (docs/identify.md)
+        from mjx_shm.sweep.identify_step import identify_after_search   # lazy: heavy (JAX)
+
+        theta = refined.theta if config.refine is not None else result.theta
+        identify_after_search(config, theta, out, reference=getattr(evaluator, "reference", None))
     last = result.passes[-1]
     log.info("done after pass %d (%s): total criterion %.6g; %d nodes evaluated, %d skipped "
              "(already stored or repeated) -> %s", last.pass_index, result.stop_reason,

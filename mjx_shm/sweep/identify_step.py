@@ -1,0 +1,139 @@
+"""The `identify:` step of a sweep and the `mjx-shm identify` command (docs/identify.md).
+
+The analysis itself is `mjx_shm.identify` (which never reads a sweep definition); this module
+turns a sweep definition into its settings: the simulation, reference, criterion and free
+parameters (by default those of the sweep's pairs).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from mjx_shm.sweep.config import IdentifySpec
+
+log = logging.getLogger(__name__)
+
+
+def identify_after_search(config, theta, out: str | Path, reference=None,
+                          spec: IdentifySpec | None = None) -> dict:
+    """The analysis at `theta` (32,) with `config`'s settings, written into `out`
+    (identify.parquet, plots/identify_*.png, identify_report.md; `identify.study`).
+
+    Args:
+      config: the sweep definition (`SweepConfig`).
+      theta: (32,) the parameter set analysed (the sweep's result).
+      out: folder written.
+      reference: the evaluator's reference (None: the sweep's, from its file or cached).
+      spec: settings (default `config.identify`, or the defaults when it has none).
+    """
+    from mjx_shm.identify import recovery, study
+    from mjx_shm.search.evaluate import sweep_reference
+    from mjx_shm.search.simulation import SimSettings
+
+    spec = spec or config.identify or IdentifySpec()
+    out = Path(out)
+    settings = SimSettings.from_spec(config.simulation, chunk_size=config.batch.chunk_size,
+                                     devices=config.batch.devices)
+    if reference is None:
+        reference = sweep_reference(config, settings, out)
+    rs = (recovery.RecoverySettings(n=spec.recovery, noise=spec.noise, seed=spec.seed,
+                                    iterations=spec.iterations, step=spec.step)
+          if spec.recovery > 0 else None)
+    ids = study.IdentifySettings(params=spec.free_params(config.pairs), motions=spec.motions,
+                                 criterion=config.criterion.name, g_ref=config.criterion.g_ref,
+                                 jacobian=spec.jacobian, step=spec.step, sigma=spec.sigma,
+                                 recovery=rs)
+    log.info("identify: %d parameters (%s), jacobian %s%s -> %s", len(ids.params),
+             ", ".join(ids.params), ids.jacobian,
+             f", recovery study of {rs.n} hidden sets" if rs else "", out)
+    return study.identify_at(settings, reference, np.asarray(theta, dtype=float), ids, out,
+                             base_recovery=config.start_theta())
+
+
+def register(subparsers) -> None:
+    """Add the `identify` subcommand."""
+    p = subparsers.add_parser(
+        "identify", help="which parameters the gains determine: sensitivities, intervals, "
+                         "recovery study",
+        description="Gauss-Newton identifiability of a parameter set against a sweep's "
+                    "reference (docs/identify.md): Jacobian of the criterion's weighted "
+                    "residuals in log space, information matrix, standard errors, 95 %% "
+                    "intervals, correlations and labels; optionally a recovery study of N "
+                    "hidden sets with SYNTHETIC references. Settings not given here come from "
+                    "the sweep's `identify:` block, else the defaults.")
+    p.add_argument("--sweep", required=True, help="sweep definition (reference, simulation, "
+                                                  "criterion, pairs)")
+    p.add_argument("--params", help="bundled parameter set or params YAML file (default: the "
+                                    "sweep's params.yaml if it finished, else its start)")
+    p.add_argument("--out", help="output folder (default: <the sweep's output>/identify)")
+    p.add_argument("--free", help="comma-separated free parameters, or 'all' (default: the "
+                                  "sweep's pairs)")
+    p.add_argument("--motions", help="comma-separated motions (default: all three)")
+    p.add_argument("--jacobian", choices=("central", "autodiff", "both"))
+    p.add_argument("--sigma", choices=("residuals", "coherence"))
+    p.add_argument("--step", type=float, help="central-difference step in log space")
+    p.add_argument("--recovery", type=int, metavar="N", help="hidden sets of a recovery study")
+    p.add_argument("--noise", type=float, help="recovery references' relative noise")
+    p.add_argument("--iterations", type=int, help="Levenberg-Marquardt iterations per fit")
+    p.add_argument("--seed", type=int, help="recovery draws' seed")
+    p.add_argument("--duration", type=float, help="override simulation.duration (s)")
+    p.add_argument("--settle-time", type=float, help="override simulation.settle_time (s)")
+    p.set_defaults(func=_identify)
+
+
+def _theta(config, given: str | None) -> tuple[np.ndarray, str]:
+    from mjx_shm.model import params as params_lib
+    from mjx_shm.sweep.store import PARAMS
+
+    if given:
+        path = Path(given)
+        p = params_lib.Params.from_yaml(path) if path.is_file() else params_lib.get_set(given)
+        return p.to_array(), given
+    done = Path(config.output) / PARAMS
+    if done.is_file():
+        return params_lib.Params.from_yaml(done).to_array(), str(done)
+    return config.start_theta(), "the sweep's start"
+
+
+def _identify(args: argparse.Namespace) -> int:
+    from mjx_shm.model import names
+    from mjx_shm.sweep.config import load_config, simulation_spec
+
+    if not logging.getLogger().handlers:
+        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s",
+                            datefmt="%H:%M:%S")
+    config = load_config(args.sweep)
+    spec = config.identify or IdentifySpec()
+    if args.free:
+        free = tuple(names.PARAM_NAMES) if args.free == "all" else tuple(
+            n.strip() for n in args.free.split(",") if n.strip())
+        spec = replace(spec, params=free)
+    if args.motions:
+        spec = replace(spec, motions=tuple(m.strip() for m in args.motions.split(",")))
+    for key in ("jacobian", "sigma", "step", "recovery", "noise", "iterations", "seed"):
+        if getattr(args, key) is not None:
+            spec = replace(spec, **{key: getattr(args, key)})
+    sim = {k: getattr(config.simulation, k) for k in ("timestep", "duration", "sample_rate",
+                                                       "settle_time", "signal_seed", "backend")}
+    for key in ("duration", "settle_time"):
+        if getattr(args, key) is not None:
+            sim[key] = getattr(args, key)
+    config = replace(config, simulation=simulation_spec(sim, source="command line"))
+    theta, where = _theta(config, args.params)
+    out = Path(args.out) if args.out else Path(config.output) / "identify"
+    log.info("identify: parameter set from %s", where)
+    res = identify_after_search(config, theta, out, spec=spec)
+    labels = res["summary"]["label"].value_counts().to_dict()
+    print(f"wrote {out / 'identify.parquet'} and {out / 'identify_report.md'}: "
+          + ", ".join(f"{v} {k}" for k, v in labels.items()))
+    if res["recovery"] is not None:
+        cov = res["recovery"]["coverage"]
+        print(f"recovery study (SYNTHETIC references): coverage of 95 % intervals "
+              f"{float(cov['coverage'].iloc[-1]):.2f} over {int(cov['fits'].iloc[-1])} "
+              f"parameter fits")
+    return 0
