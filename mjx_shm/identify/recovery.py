@@ -22,10 +22,11 @@ import time
 import numpy as np
 import pandas as pd
 
+from mjx_shm.criterion import reference as reference_lib
 from mjx_shm.identify import information, jacobian, residuals as residuals_lib
 from mjx_shm.identify.space import LogSpace
 from mjx_shm.search import evaluate, refine
-from mjx_shm.search.simulation import SimSettings, Simulation
+from mjx_shm.search.simulation import SimSettings, Simulation, resolve_backend
 
 log = logging.getLogger(__name__)
 
@@ -69,10 +70,29 @@ def hidden_references(settings: SimSettings, space: LogSpace, base, rs: Recovery
     layouts, refs = [], []
     for k, theta in enumerate(thetas):
         s_k = dataclasses.replace(settings, signal_seed=settings.signal_seed + SEED_STRIDE * (k + 1))
-        ref = refine.synthetic_reference(s_k, theta, motions, noise=rs.noise, seed=rs.seed + k)
+        ref = synthetic_reference(s_k, theta, motions, rs.noise, rs.seed + k)
         refs.append(ref)
         layouts.append(residuals_lib.layout(ref, freqs, motions, criterion, band, g_ref))
     return u_hidden, layouts, refs
+
+
+def synthetic_reference(settings: SimSettings, theta, motions, noise: float, seed: int
+                        ) -> reference_lib.Reference:
+    """SYNTHETIC reference of one set: the model's gains at `theta` (fixed-length settle) times
+    (1 + noise N(0, 1)). MuJoCo C in this process where the backend is MuJoCo C
+    (`refine.synthetic_reference`: no worker pool per reference); else the batched backend."""
+    if resolve_backend(settings.backend, settings.devices) == "mujoco":
+        return refine.synthetic_reference(settings, theta, motions, noise=noise, seed=seed)
+    sim = jacobian.fixed_settle_simulation(settings)
+    try:
+        resp = dict(zip(motions, sim.run_many([(m, np.asarray(theta)[None]) for m in motions])))
+    finally:
+        sim.close()
+    df = evaluate.noisy_gains_table(resp.__getitem__, motions, evaluate.welch_for(settings),
+                                    seed, noise, "hidden")
+    table = reference_lib.validate_reference(df.drop(columns=["source"]))
+    return reference_lib.Reference(table=table, synthetic=True,
+                                   meta={"note": "SYNTHETIC: recovery study (mjx_shm.identify)"})
 
 
 def grouped_residuals(sim: Simulation, layouts, space: LogSpace, base):

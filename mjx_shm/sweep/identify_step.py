@@ -83,6 +83,9 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=int, help="recovery draws' seed")
     p.add_argument("--duration", type=float, help="override simulation.duration (s)")
     p.add_argument("--settle-time", type=float, help="override simulation.settle_time (s)")
+    p.add_argument("--backend", help="override simulation.backend")
+    p.add_argument("--chunk-size", type=int, help="override batch.chunk_size (rows per "
+                                                  "compiled batch call on a GPU)")
     p.set_defaults(func=_identify)
 
 
@@ -120,10 +123,12 @@ def _identify(args: argparse.Namespace) -> int:
             spec = replace(spec, **{key: getattr(args, key)})
     sim = {k: getattr(config.simulation, k) for k in ("timestep", "duration", "sample_rate",
                                                        "settle_time", "signal_seed", "backend")}
-    for key in ("duration", "settle_time"):
+    for key in ("duration", "settle_time", "backend"):
         if getattr(args, key) is not None:
             sim[key] = getattr(args, key)
     config = replace(config, simulation=simulation_spec(sim, source="command line"))
+    if args.chunk_size is not None:
+        config = replace(config, batch=replace(config.batch, chunk_size=args.chunk_size))
     theta, where = _theta(config, args.params)
     out = Path(args.out) if args.out else Path(config.output) / "identify"
     log.info("identify: parameter set from %s", where)
