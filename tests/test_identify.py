@@ -119,8 +119,9 @@ def test_recovery_coverage_on_a_linear_gaussian_model():
         return r, np.zeros(u.shape[0], bool)
 
     u_start = np.repeat(np.mean(space.u_bounds(), axis=0)[None], n_fits, 0)
-    u_fit, r, jac, hist = recovery.fit_many(fn_rows, fn_rows, space, u_start, iterations=5)
+    u_fit, r, jac, hist, failed = recovery.fit_many(fn_rows, fn_rows, space, u_start, iterations=5)
     u_ls = np.linalg.lstsq(x, y.T, rcond=None)[0].T
+    assert not failed.any()
     np.testing.assert_allclose(u_fit, u_ls, atol=1e-8)            # LM reaches least squares
     np.testing.assert_allclose(jac[0], x, atol=1e-8)
     an = [information.analyse(jac[k], r[k], space, u_fit[k]) for k in range(n_fits)]

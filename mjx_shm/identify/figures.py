@@ -80,6 +80,7 @@ def interval_bars(table: pd.DataFrame, lower, upper, path: Path, synthetic: bool
 
 def recovery_scatter(table: pd.DataFrame, path: Path) -> Path:
     """Recovered against hidden values per parameter (recovery references are SYNTHETIC)."""
+    table = table[~table["failed"].astype(bool)]
     params = list(dict.fromkeys(table["param"]))
     n = len(params)
     cols = min(n, 4)

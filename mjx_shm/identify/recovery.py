@@ -4,7 +4,8 @@ N hidden parameter sets are drawn inside the Table 3-5 bounds (uniform in the lo
 u of the free parameters, 10 % of each range inside both ends; the other parameters keep the
 start set's values). Each becomes a SYNTHETIC reference: the model's gains at the hidden set,
 simulated with its own excitation seed (signal seed + 10 (k + 1)) and its own multiplicative
-noise draw (`search.refine.synthetic_reference`). Each reference is then fitted from the same
+noise draw, all N in one simulation batch (`synthetic_references`); a hidden set whose
+simulation diverges is dropped (and logged). Each reference is then fitted from the same
 start by Levenberg-Marquardt in u on the criterion's weighted residuals (residuals.py), every
 iteration's central-difference Jacobians of all N fits in one simulation batch (on a GPU the N
 fits cost about what one does). At each fitted point the Gauss-Newton intervals (information.py)
@@ -25,8 +26,10 @@ import pandas as pd
 from mjx_shm.criterion import reference as reference_lib
 from mjx_shm.identify import information, jacobian, residuals as residuals_lib
 from mjx_shm.identify.space import LogSpace
-from mjx_shm.search import evaluate, refine
-from mjx_shm.search.simulation import SimSettings, Simulation, resolve_backend
+from mjx_shm.search import evaluate
+from mjx_shm.search.simulation import SimSettings, Simulation, judged
+from mjx_shm.simulate import rollout
+from mjx_shm.simulate.backend import make_backend
 
 log = logging.getLogger(__name__)
 
@@ -62,37 +65,66 @@ class RecoverySettings:
 
 def hidden_references(settings: SimSettings, space: LogSpace, base, rs: RecoverySettings,
                       motions, criterion: str, band=evaluate.BAND, g_ref=None):
-    """(u_hidden (N, P), layouts, references): the SYNTHETIC references of N hidden sets."""
+    """(u_hidden (N', P), layouts, references) of the hidden sets whose simulations did not
+    diverge (N' <= N; a diverged one has no reference and is dropped, and logged)."""
     rng = np.random.default_rng(rs.seed)
     u_hidden = space.draw(rng, rs.n, rs.margin)                         # (N, P)
     thetas = space.embed(u_hidden, base)                                # (N, 32)
+    seeds = [settings.signal_seed + SEED_STRIDE * (k + 1) for k in range(rs.n)]
+    refs = synthetic_references(settings, thetas, motions, rs.noise,
+                                [rs.seed + k for k in range(rs.n)], seeds)
+    keep = [k for k, r in enumerate(refs) if r is not None]
+    if len(keep) < rs.n:
+        log.warning("recovery: %d of %d hidden sets diverged and are dropped", rs.n - len(keep),
+                    rs.n)
     freqs = evaluate.welch_for(settings).freqs()
-    layouts, refs = [], []
-    for k, theta in enumerate(thetas):
-        s_k = dataclasses.replace(settings, signal_seed=settings.signal_seed + SEED_STRIDE * (k + 1))
-        ref = synthetic_reference(s_k, theta, motions, rs.noise, rs.seed + k)
-        refs.append(ref)
-        layouts.append(residuals_lib.layout(ref, freqs, motions, criterion, band, g_ref))
-    return u_hidden, layouts, refs
+    layouts = [residuals_lib.layout(refs[k], freqs, motions, criterion, band, g_ref) for k in keep]
+    return u_hidden[keep], layouts, [refs[k] for k in keep]
 
 
-def synthetic_reference(settings: SimSettings, theta, motions, noise: float, seed: int
-                        ) -> reference_lib.Reference:
-    """SYNTHETIC reference of one set: the model's gains at `theta` (fixed-length settle) times
-    (1 + noise N(0, 1)). MuJoCo C in this process where the backend is MuJoCo C
-    (`refine.synthetic_reference`: no worker pool per reference); else the batched backend."""
-    if resolve_backend(settings.backend, settings.devices) == "mujoco":
-        return refine.synthetic_reference(settings, theta, motions, noise=noise, seed=seed)
-    sim = jacobian.fixed_settle_simulation(settings)
+def synthetic_references(settings: SimSettings, thetas, motions, noise: float, noise_seeds,
+                         signal_seeds) -> list:
+    """SYNTHETIC references of N sets, all simulated in ONE backend batch: set k with the
+    random vibration of `signal_seeds[k]` (fixed-length settle), its gains times
+    (1 + noise N(0, 1)) drawn with `noise_seeds[k]` (`evaluate.noisy_gains_table`).
+    None for a set that diverged."""
+    fixed = jacobian.FixedSettleSettings(**dataclasses.asdict(settings))
+    backend = make_backend(settings.backend, fixed.sim_config())
+    signals, rows, which = [], [], []
+    for theta, seed in zip(thetas, signal_seeds):
+        s_k = dataclasses.replace(settings, signal_seed=seed)
+        for m in motions:
+            rows.append(theta)
+            which.append(len(signals))
+            signals.append(s_k.signal(m))
     try:
-        resp = dict(zip(motions, sim.run_many([(m, np.asarray(theta)[None]) for m in motions])))
+        batch = backend.simulate(np.stack(rows), signals, np.asarray(which))
     finally:
-        sim.close()
-    df = evaluate.noisy_gains_table(resp.__getitem__, motions, evaluate.welch_for(settings),
-                                    seed, noise, "hidden")
-    table = reference_lib.validate_reference(df.drop(columns=["source"]))
-    return reference_lib.Reference(table=table, synthetic=True,
-                                   meta={"note": "SYNTHETIC: recovery study (mjx_shm.identify)"})
+        backend.close()
+    substeps = fixed.sim_config().substeps
+    welch = evaluate.welch_for(settings)
+    out = []
+    for k, theta in enumerate(thetas):
+        resp = {}
+        for j, m in enumerate(motions):
+            i = k * len(motions) + j
+            t_rec, plat = rollout.signal_record(signals[i], substeps)
+            resp[m] = judged(m, theta[None], rollout.Responses(
+                time=t_rec, platform=plat, segments=batch.segments[i:i + 1],
+                diverged=batch.diverged[i:i + 1], settle_time=batch.settle_time[i:i + 1]),
+                None if batch.warnings is None else batch.warnings[i:i + 1])
+        try:
+            df = evaluate.noisy_gains_table(resp.__getitem__, motions, welch, noise_seeds[k],
+                                            noise, f"hidden set {k}")
+        except ValueError as err:
+            log.warning("recovery: %s", err)
+            out.append(None)
+            continue
+        table = reference_lib.validate_reference(df.drop(columns=["source"]))
+        out.append(reference_lib.Reference(
+            table=table, synthetic=True,
+            meta={"note": "SYNTHETIC: recovery study (mjx_shm.identify)"}))
+    return out
 
 
 def grouped_residuals(sim: Simulation, layouts, space: LogSpace, base):
@@ -125,41 +157,54 @@ def fit_many(fn_points, fn_rows, space: LogSpace, u_start, iterations: int,
       u_start: (N, P) start points.
 
     Returns:
-      (u (N, P), r (N, R), J (N, R, P) at u, history DataFrame: iteration, fit, rss, lambda).
+      (u (N, P), r (N, R), J (N, R, P) at u, history DataFrame: iteration, fit, rss, lambda,
+      failed (N,): a fit whose Jacobian simulations diverged at its point (it stops there)).
     """
     u = space.clip_u(np.asarray(u_start, dtype=float))
     lam = np.full(u.shape[0], LAMBDA0)
     rows = []
     r, jac, div = jacobian.central_difference(fn_rows, u, step)
+    bad = lambda r, jac, div: (np.asarray(div) | ~np.isfinite(r).all(1)      # noqa: E731
+                               | ~np.isfinite(jac).all((1, 2)))
+    failed = bad(r, jac, div)
     for it in range(iterations):
-        rss = np.nansum(r**2, axis=1)
+        rss = np.sum(np.where(np.isfinite(r), r, 0.0)**2, axis=1)
         rows += [{"iteration": it, "fit": i, "rss": rss[i], "lambda": lam[i]}
                  for i in range(len(u))]
-        jtj = np.einsum("nrp,nrq->npq", jac, jac)                       # (N, P, P)
-        g = np.einsum("nrp,nr->np", jac, r)                             # (N, P)
-        cand = np.empty_like(u)
-        for i in range(len(u)):
+        jtj = np.einsum("nrp,nrq->npq", np.nan_to_num(jac), np.nan_to_num(jac))   # (N, P, P)
+        g = np.einsum("nrp,nr->np", np.nan_to_num(jac), np.nan_to_num(r))          # (N, P)
+        cand = u.copy()
+        for i in np.flatnonzero(~failed):
             a = jtj[i] + lam[i] * np.diag(np.maximum(np.diag(jtj[i]), 1e-12))
             cand[i] = space.clip_u(u[i] - np.linalg.lstsq(a, g[i], rcond=None)[0])
         r_c, div_c = fn_points(cand)
-        better = ~div_c & (np.sum(r_c**2, axis=1) < rss)
+        better = ~failed & ~div_c & np.isfinite(r_c).all(1) & (np.sum(r_c**2, axis=1) < rss)
         u = np.where(better[:, None], cand, u)
         lam = np.where(better, lam / 3.0, lam * 4.0)
         log.info("recovery: iteration %d, %d of %d fits improved, median rss %.4g", it + 1,
-                 int(better.sum()), len(u), float(np.median(np.where(better, np.sum(r_c**2, 1),
-                                                                      rss))))
+                 int(better.sum()), len(u), float(np.median(np.where(better, np.sum(
+                     np.nan_to_num(r_c)**2, 1), rss))))
         if better.any():
-            r, jac, div = jacobian.central_difference(fn_rows, u, step)
-    rows += [{"iteration": iterations, "fit": i, "rss": float(np.sum(r[i]**2)),
+            r_new, jac_new, div_new = jacobian.central_difference(fn_rows, u, step)
+            moved = better[:, None]
+            r = np.where(moved, r_new, r)
+            jac = np.where(moved[:, :, None], jac_new, jac)
+            failed = failed | (better & bad(r_new, jac_new, div_new))
+    rows += [{"iteration": iterations, "fit": i, "rss": float(np.sum(np.nan_to_num(r[i])**2)),
               "lambda": lam[i]} for i in range(len(u))]
-    return u, r, jac, pd.DataFrame(rows)
+    return u, r, jac, pd.DataFrame(rows), failed
 
 
 def recovery_table(space: LogSpace, u_hidden, u_fit, analyses) -> pd.DataFrame:
-    """One row per fit and parameter: hidden, recovered, errors, predicted interval, covered."""
+    """One row per fit and parameter: hidden, recovered, errors, predicted interval, covered.
+    A failed fit (analysis None) has its rows with failed = True and no interval."""
     rows = []
     for k, (uh, uf, an) in enumerate(zip(u_hidden, u_fit, analyses)):
         th, tf = space.to_theta(uh), space.to_theta(uf)
+        if an is None:
+            rows += [{"fit": k, "param": name, "hidden": th[i], "recovered": tf[i],
+                      "failed": True, "synthetic": True} for i, name in enumerate(space.names)]
+            continue
         for i, name in enumerate(space.names):
             half = information.Z95 * an.se[i]
             rows.append({
@@ -169,12 +214,14 @@ def recovery_table(space: LogSpace, u_hidden, u_fit, analyses) -> pd.DataFrame:
                 "error_u": uf[i] - uh[i], "se_u": an.se[i],
                 "ci95_lower": an.lower[i], "ci95_upper": an.upper[i],
                 "covered": bool(abs(uf[i] - uh[i]) <= half), "label": an.label[i],
-                "synthetic": True})
+                "failed": False, "synthetic": True})
     return pd.DataFrame(rows)
 
 
 def coverage(table: pd.DataFrame) -> pd.DataFrame:
-    """Per parameter and overall: fraction of fits whose 95 % interval covers the hidden value."""
+    """Per parameter and overall: fraction of fits whose 95 % interval covers the hidden value
+    (failed fits left out)."""
+    table = table[~table["failed"].astype(bool)]
     per = table.groupby("param", sort=False)["covered"].agg(["mean", "size"]).reset_index()
     per.columns = ["param", "coverage", "fits"]
     total = pd.DataFrame({"param": ["all"], "coverage": [table["covered"].mean()],
@@ -193,15 +240,23 @@ def recovery_study(settings: SimSettings, space: LogSpace, base, rs: RecoverySet
     sim = simulation if simulation is not None else jacobian.fixed_settle_simulation(settings)
     try:
         fn = grouped_residuals(sim, layouts, space, base)
-        u_start = np.repeat(space.to_u(space.clip_theta(space.free_of(base)))[None], rs.n, 0)
-        u_fit, r, jac, history = fit_many(fn, fn, space, u_start, rs.iterations, rs.step)
+        n = len(layouts)
+        if n == 0:
+            raise ValueError("recovery: every hidden set diverged")
+        u_start = np.repeat(space.to_u(space.clip_theta(space.free_of(base)))[None], n, 0)
+        u_fit, r, jac, history, failed = fit_many(fn, fn, space, u_start, rs.iterations, rs.step)
     finally:
         if simulation is None:
             sim.close()
-    analyses = [information.analyse(jac[k], r[k], space, u_fit[k]) for k in range(rs.n)]
+    analyses = [None if failed[k] else information.analyse(jac[k], r[k], space, u_fit[k])
+                for k in range(n)]
+    if failed.any():
+        log.warning("recovery: %d of %d fits failed (a Jacobian simulation diverged)",
+                    int(failed.sum()), n)
     table = recovery_table(space, u_hidden, u_fit, analyses)
+    cov = coverage(table)
     wall = time.perf_counter() - t0
     log.info("recovery: %d fits in %.0f s (references %.0f s); coverage of 95 %% intervals %.2f",
-             rs.n, wall, t_ref, table["covered"].mean())
-    return {"table": table, "coverage": coverage(table), "history": history, "wall_s": wall,
-            "reference_s": t_ref}
+             n, wall, t_ref, float(cov["coverage"].iloc[-1]))
+    return {"table": table, "coverage": cov, "history": history, "wall_s": wall,
+            "reference_s": t_ref, "n_dropped": rs.n - n, "n_failed": int(failed.sum())}

@@ -226,16 +226,20 @@ def report_lines(an, summary, cmp, rec, synthetic: bool, ids: IdentifySettings, 
         md.append("")
     if rec is not None:
         cov = rec["coverage"]
-        md += [f"### Recovery study (SYNTHETIC references)", "",
+        md += ["### Recovery study (SYNTHETIC references)", "",
                f"{ids.recovery.n} hidden sets, noise {ids.recovery.noise:g}, "
                f"{ids.recovery.iterations} Levenberg-Marquardt iterations each, "
-               f"{rec['wall_s']:.0f} s. Coverage of the predicted 95 % intervals:", "",
+               f"{rec['wall_s']:.0f} s; {rec['n_dropped']} hidden sets dropped (their "
+               f"simulation diverged), {rec['n_failed']} fits failed (a Jacobian simulation "
+               f"diverged). Coverage of the predicted 95 % intervals (a fit's interval "
+               f"covers the hidden value):", "",
                "| parameter | coverage | fits | median abs error (grid steps) |", "|---|---|---|---|"]
         t = rec["table"]
         for r in cov.itertuples():
-            sub = t if r.param == "all" else t[t["param"] == r.param]
+            sub = t[~t["failed"].astype(bool)]
+            sub = sub if r.param == "all" else sub[sub["param"] == r.param]
             md.append(f"| {r.param} | {r.coverage:.2f} | {r.fits} | "
-                      f"{np.median(np.abs(sub['error_grid_steps'])):.3g} |")
+                      f"{np.nanmedian(np.abs(sub['error_grid_steps'])):.3g} |")
         md += ["", f"![recovery]({PLOTS}/identify_recovery.png)", ""]
     md += ["Wall time: " + ", ".join(f"{k} {v:.0f} s" for k, v in wall.items()) + ".", ""]
     return md
