@@ -36,7 +36,7 @@ import numpy as np  # noqa: E402
 
 from mjx_shm.model import names, params  # noqa: E402
 from mjx_shm.search import refine  # noqa: E402
-from mjx_shm.search.simulation import SimSettings  # noqa: E402
+from mjx_shm.simulate.settings import SimSettings  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 TRUTH_C = dict(Sp=88000.0, Ds=1150.0, Sto=52000.0, Dsb=1100.0, Swx=3200.0, Dwx=35.0)
@@ -191,7 +191,7 @@ def roughness(out: Path, duration: float, settle_time: float, with_tangent: bool
     Plus the MJX forward-mode derivative of the fixed variant at rel = 0 (the tangent).
     """
     from mjx_shm.criterion import criteria, reference as reference_lib
-    from mjx_shm.search.evaluate import BAND, synthesize_table
+    from mjx_shm.search.evaluate import BAND, synthesize_table, welch_for
     from mjx_shm.simulate import rollout
 
     settings = SimSettings(duration=duration, settle_time=settle_time, backend="mjx")
@@ -208,7 +208,7 @@ def roughness(out: Path, duration: float, settle_time: float, with_tangent: bool
     frozen_sim = rollout.Simulator(settings.sim_config())
     frozen_settle = jax.jit(frozen_sim._settle_one)
     frozen_excite = jax.jit(frozen_sim._excite_one)
-    welch = settings.welch()
+    welch = welch_for(settings)
 
     def gains(theta, motion, mode):
         th = jnp.asarray(theta)

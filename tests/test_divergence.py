@@ -12,8 +12,9 @@ import numpy as np
 import pytest
 
 from mjx_shm.model import names, params
-from mjx_shm.search.evaluate import _criteria, criterion_function
-from mjx_shm.search.simulation import SimSettings, Simulation
+from mjx_shm.search.evaluate import _criteria, criterion_function, welch_for
+from mjx_shm.simulate.settings import SimSettings
+from mjx_shm.simulate.simulation import Simulation
 from mjx_shm.simulate import divergence
 from mjx_shm.simulate.rollout import Responses
 
@@ -73,7 +74,7 @@ def test_diverged_row_scores_inf():
     flags, _ = divergence.judge([False, False], np.where(np.arange(2)[:, None, None, None],
                                                          segs * 30, segs), plat, DT)
     settings = SimSettings(duration=2.0, sample_rate=100.0)
-    welch = settings.welch()
+    welch = welch_for(settings)
     ref = np.ones((3, 6, len(welch.freqs())))
     resp = Responses(time=np.arange(T) * DT, platform=plat, segments=segs, diverged=flags,
                      settle_time=np.zeros(2))
@@ -90,7 +91,7 @@ def test_unstable_joint_in_mujoco_c_is_flagged_and_named(caplog, tmp_path, monke
     sim = Simulation(SimSettings(duration=2.0, sample_rate=100.0, settle_time=0.5,
                                  backend="mujoco"), workers=1)
     try:
-        with caplog.at_level(logging.WARNING, logger="mjx_shm.search.simulation"):
+        with caplog.at_level(logging.WARNING, logger="mjx_shm.simulate.simulation"):
             resp = sim.run("lateral", np.stack([base, unstable]))
     finally:
         sim.close()

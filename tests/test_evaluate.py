@@ -14,7 +14,8 @@ import yaml
 from mjx_shm.criterion import criteria, reference as reference_lib
 from mjx_shm.model import names, params
 from mjx_shm.response import spectra
-from mjx_shm.search import evaluate, simulation
+from mjx_shm.search import evaluate
+from mjx_shm.simulate import simulation
 from mjx_shm.sweep.config import load_config
 
 SETTINGS = evaluate.SimSettings(duration=1.3, settle_time=0.2, sample_rate=50.0,

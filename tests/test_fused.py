@@ -142,11 +142,11 @@ def test_fused_steps_follow_mujoco_c_with_contacts(sim):
 
 
 def test_fused_backend_is_selectable():
-    from mjx_shm.search import simulation
+    from mjx_shm.simulate import backend
 
-    assert simulation.resolve_backend("fused") == "fused"
+    assert backend.resolve_backend("fused") == "fused"
     with pytest.raises(ValueError, match="fused"):
-        simulation.resolve_backend("fast")
+        backend.resolve_backend("fast")
     with pytest.raises(ValueError, match="kernel"):
         fused.FusedSimulator(rollout.SimConfig(), kernel="cuda")
 
@@ -274,16 +274,16 @@ def test_packed_input_columns():
 
 
 def test_auto_picks_fused_on_one_gpu(monkeypatch):
-    from mjx_shm.search import simulation
+    from mjx_shm.simulate import backend
 
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     monkeypatch.setattr(jax, "local_device_count", lambda: 1)
-    assert simulation.resolve_backend("auto") == "fused"
+    assert backend.resolve_backend("auto") == "fused"
     monkeypatch.setattr(jax, "local_device_count", lambda: 4)
-    assert simulation.resolve_backend("auto") == "mjx"          # the kernel runs on one device
-    assert simulation.resolve_backend("auto", devices=1) == "fused"
+    assert backend.resolve_backend("auto") == "mjx"          # the kernel runs on one device
+    assert backend.resolve_backend("auto", devices=1) == "fused"
     monkeypatch.setattr(jax, "default_backend", lambda: "cpu")
-    assert simulation.resolve_backend("auto") == "mujoco"
+    assert backend.resolve_backend("auto") == "mujoco"
 
 
 class _FailingKernel:
@@ -307,21 +307,19 @@ class _FakeMJX:
         return np.zeros((len(thetas), 3)), np.full(len(thetas), 0.5)
 
     def excite_rows(self, thetas, settled, signals, which):
-        return np.full((len(thetas), 4, 3, 6), 7.0), np.zeros(len(thetas), bool)
-
-    def signal_record(self, sig):
-        return np.arange(4.0), np.zeros((4, 3))
+        n_rec = signals[0].n_samples // self.config.substeps
+        return np.full((len(thetas), n_rec, 3, 6), 7.0), np.zeros(len(thetas), bool)
 
 
 @pytest.mark.parametrize("backend", ["auto", "fused"])
 def test_failing_kernel_falls_back_to_mjx_only_under_auto(monkeypatch, backend):
-    from mjx_shm.search import simulation
+    from mjx_shm.simulate import settings, simulation
 
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     monkeypatch.setattr(jax, "local_device_count", lambda: 1)
     monkeypatch.setattr(fused, "FusedSimulator", _FailingKernel)
     monkeypatch.setattr(rollout, "Simulator", _FakeMJX)
-    sim = simulation.Simulation(simulation.SimSettings(backend=backend, duration=1.0))
+    sim = simulation.Simulation(settings.SimSettings(backend=backend, duration=1.0))
     assert sim.backend == "fused"
     thetas = np.ones((2, 32))
     if backend == "fused":                   # chosen explicitly: the error is the user's to see

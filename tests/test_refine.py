@@ -13,7 +13,7 @@ import pytest
 
 from mjx_shm.model import names, params
 from mjx_shm.search import refine
-from mjx_shm.search.simulation import SimSettings
+from mjx_shm.simulate.settings import SimSettings
 
 # Central differences in z with step H. The criterion is smooth only piecewise: at set_b the
 # Swy difference quotient reaches the exact derivative only for H <= 1e-4 (its error is 4 %

@@ -342,22 +342,23 @@ def _alive(pid: int) -> bool:
 
 @pytest.mark.skipif(not Path("/proc").is_dir(), reason="reads /proc for the worker pids")
 def test_mujoco_workers_die_with_their_parent(tmp_path):
-    # A Simulation with two MuJoCo C workers busy on 30 s runs; the parent is then SIGKILLed
+    # The MuJoCo C backend with two workers busy on 30 s runs; the parent is then SIGKILLed
     # (nothing of it runs after that: the workers must notice by themselves).
     code = textwrap.dedent("""
         import os, sys, threading
         import numpy as np
         from mjx_shm.model import params
-        from mjx_shm.search.simulation import SimSettings, Simulation
-        sim = Simulation(SimSettings(duration=30.0, sample_rate=50.0, settle_time=0.5,
-                                     backend="mujoco"), workers=2)
+        from mjx_shm.simulate import mujoco_pool
+        from mjx_shm.simulate.settings import SimSettings
+        settings = SimSettings(duration=30.0, sample_rate=50.0, settle_time=0.5)
+        pool = mujoco_pool.MujocoC(settings.sim_config(), workers=2)
         theta = params.get_set("thesis_initial").to_array()
-        threading.Thread(target=sim.run, args=("vertical", np.stack([theta] * 4)),
-                         daemon=True).start()
+        threading.Thread(target=pool.simulate, daemon=True, args=(
+            np.stack([theta] * 4), [settings.signal("vertical")], np.zeros(4, int))).start()
         import time
-        while len(getattr(sim._pool, "_processes", None) or {}) < 2:
+        while len(pool.worker_pids()) < 2:
             time.sleep(0.05)
-        print(" ".join(str(p) for p in sim._pool._processes), flush=True)
+        print(" ".join(str(p) for p in pool.worker_pids()), flush=True)
         time.sleep(120)
     """)
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True,

@@ -1,7 +1,7 @@
 """The simulator-backed evaluator: parameter vectors -> responses -> gains -> criterion.
 
-The simulation itself (backends, batching, the MuJoCo C worker pool) is in
-`mjx_shm.search.simulation`; this module turns its responses into gains and criterion values,
+The simulation itself (backends, batching, the row cache) is `mjx_shm.simulate.simulation`;
+this module turns its responses into gains and criterion values,
 warms the gains programs up, and builds the synthetic references.
 """
 
@@ -15,7 +15,6 @@ import logging
 import time
 from pathlib import Path
 
-import jax
 import numpy as np
 import pandas as pd
 
@@ -24,9 +23,9 @@ from mjx_shm.criterion import reference as reference_lib
 from mjx_shm.model import builder, names, params as params_lib
 from mjx_shm.response import spectra, table as table_lib
 from mjx_shm.search.loop import EvalResult
-from mjx_shm.search.simulation import (  # noqa: F401 - re-exported: the evaluator's inputs
-    SimSettings, Simulation, resolve_backend)
 from mjx_shm.simulate import contact, distributed, rollout
+from mjx_shm.simulate.settings import SimSettings
+from mjx_shm.simulate.simulation import Simulation
 
 # Criterion band. The thesis's criteria use (0, 8] Hz but its sums start at 0.3 Hz (Eqs 6.2-6.4)
 # and measured references start there: (0.25, 8] keeps the 0.3 ... 8.0 Hz bins of a 0.1 Hz grid.
@@ -50,6 +49,14 @@ def bucket_rows(x: np.ndarray, smallest: int = 64) -> np.ndarray:
     n = x.shape[0]
     size = bucket_size(n, smallest)
     return x if size == n else np.concatenate([x, np.repeat(x[-1:], size - n, axis=0)])
+
+
+def welch_for(settings: SimSettings) -> spectra.WelchConfig:
+    """The Welch settings of `settings`' records: 10 s segments (0.1 Hz resolution), or half
+    the record where it is shorter."""
+    return spectra.WelchConfig.default(fs=settings.sample_rate,
+                                       segment_s=min(spectra.DEFAULT_SEGMENT_S,
+                                                     settings.duration / 2))
 
 
 def responses_to_gains(resp: rollout.Responses, welch: spectra.WelchConfig) -> spectra.GainsArrays:
@@ -97,15 +104,14 @@ def warm_up(sim: Simulation, criterion: str, rows, band=BAND, g_ref: float | Non
     Why: from empty caches these programs compiled on the critical path, after each new
     bucket's simulation (~8 s of a thesis pass on an H100, bench/RESULTS.md); here they
     compile while the simulation kernels compile."""
-    welch = sim.settings.welch()
+    welch = welch_for(sim.settings)
     freqs = welch.freqs()
     crit = criterion_function(criterion, freqs, band, g_ref)
     buckets = sorted({bucket_size(max(int(n), 1)) for n in rows})
     buckets = [b for b in buckets if b <= largest]
     shape = (len(names.RESPONSE_SEGMENTS), len(names.DOFS))
     ref = np.ones(shape + (len(freqs),))          # only its shape and dtype matter
-    records = {m: rollout.signal_record(sim.signal(m), sim.config.substeps)
-               for m in names.MOTIONS}
+    records = {m: sim.record(m) for m in names.MOTIONS}
 
     def run():
         for b in buckets:
@@ -143,7 +149,7 @@ class SimEvaluator:
                  simulation: Simulation | None = None):
         self.settings = settings
         self.sim = simulation if simulation is not None else Simulation(settings)
-        self.welch = settings.welch()
+        self.welch = welch_for(settings)
         self.freqs = self.welch.freqs()
         self.reference = reference
         self.criterion_name = criterion
@@ -244,7 +250,7 @@ def synthesize_table(theta: np.ndarray, settings: SimSettings, seed: int, noise:
     try:
         resp = dict(zip(names.MOTIONS, sim.run_many([(m, theta[None]) for m in names.MOTIONS])))
         df = noisy_gains_table(resp.__getitem__, names.MOTIONS,
-                               settings.welch(), seed, noise, label)
+                               welch_for(settings), seed, noise, label)
     finally:
         if simulation is None:
             sim.close()
@@ -279,7 +285,7 @@ def check_reference(config) -> None:
     if config.reference.file is None:
         return
     ref = reference_lib.load_reference(config.reference.file)
-    freqs = SimSettings.from_spec(config.simulation).welch().freqs()
+    freqs = welch_for(SimSettings.from_spec(config.simulation)).freqs()
     for motion in sorted({g.motion for g in config.pairs}):
         reference_lib.reference_arrays(ref, motion, freqs, band=BAND)
 
@@ -298,7 +304,7 @@ def build_evaluator(config, warm: bool | None = None) -> SimEvaluator:
     # the search starts by evaluating its start point: simulated with the reference's batch
     sim.prefetch([(m, config.start_theta()[None]) for m in names.MOTIONS])
     if warm is None:
-        warm = sim.backend in ("fused", "mjx") and jax.default_backend() == "gpu"
+        warm = sim.accelerated
     if warm:
         warm_up(sim, config.criterion.name, [1] + [g.size + 1 for g in config.pairs],
                 g_ref=config.criterion.g_ref)

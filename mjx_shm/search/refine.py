@@ -45,9 +45,9 @@ from mjx_shm.criterion import criteria as criteria_lib
 from mjx_shm.criterion import reference as reference_lib
 from mjx_shm.model import names, params as params_lib
 from mjx_shm.response import spectra
-from mjx_shm.search.evaluate import BAND
-from mjx_shm.search.simulation import SimSettings
+from mjx_shm.search.evaluate import BAND, welch_for
 from mjx_shm.simulate import rollout
+from mjx_shm.simulate.settings import SimSettings
 from mjx_shm.simulate.mjx_quiet import mjx
 
 log = logging.getLogger(__name__)
@@ -268,7 +268,7 @@ class Objective:
         self.remat_chunk = remat_chunk
         config = dataclasses.replace(settings.sim_config(), settle_tol=0.0)
         self.sim = rollout.Simulator(config)
-        self.welch = settings.welch()
+        self.welch = welch_for(settings)
         self.freqs = self.welch.freqs()
         fn = criteria_lib.get_criterion(criterion)
         kw = {"g_ref": g_ref} if (criterion == "original" and g_ref is not None) else {}
@@ -480,7 +480,7 @@ def synthetic_reference(settings: SimSettings, theta, motions: Sequence[str] = n
     csim = mujoco_c.CSimulator(dataclasses.replace(settings.sim_config(), settle_tol=0.0))
     theta = np.asarray(theta, dtype=float)
     df = noisy_gains_table(lambda m: csim.simulate(theta, settings.signal(m)), motions,
-                           settings.welch(), seed, noise, "given")
+                           welch_for(settings), seed, noise, "given")
     table = reference_lib.validate_reference(df.drop(columns=["source"]))
     return reference_lib.Reference(table=table, synthetic=True,
                                    meta={"note": "SYNTHETIC: model gains (mjx_shm.search.refine)"})

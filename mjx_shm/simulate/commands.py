@@ -47,24 +47,25 @@ def load_params(spec: str):
 
 def _run(args: argparse.Namespace) -> int:
     from mjx_shm.model import names
-    from mjx_shm.search.simulation import SimSettings, Simulation
     from mjx_shm.simulate import signal as signal_lib, timeseries
+    from mjx_shm.simulate.settings import SimSettings
+    from mjx_shm.simulate.simulation import Simulation
 
     theta = load_params(args.params).to_array()
     settings = SimSettings(timestep=args.timestep, duration=args.duration,
                            sample_rate=args.sample_rate, settle_time=args.settle_time,
                            signal_seed=args.seed, backend=args.backend, chunk_size=1)
-    sim = Simulation(settings, workers=1)
-    axis = "xyz"[names.MOTION_AXIS[args.motion]]
+    axis = names.motion_axis_letter(args.motion)
+    signals = {}
     if args.signal_csv is not None:
-        sim._signals[args.motion] = signal_lib.from_csv(args.signal_csv, dt=args.timestep,
-                                                        axis=axis)
+        signals[args.motion] = signal_lib.from_csv(args.signal_csv, dt=args.timestep, axis=axis)
+    sim = Simulation(settings, workers=1, signals=signals)
     try:
         resp = sim.run(args.motion, theta[None])
     finally:
         sim.close()
     if resp.diverged[0]:
-        # the reason is in the log (search.simulation.judged); the file is kept, flagged
+        # the reason is in the log (simulate.simulation.judged); the file is kept, flagged
         print(f"warning: the simulation of {args.params!r} diverged (the reason is logged); "
               f"its responses are not a valid model output (metadata diverged=true)")
     df = timeseries.to_long_table(resp.time, resp.platform, axis, resp.segments)

@@ -1,0 +1,208 @@
+"""One interface to every simulation backend, and the one place that chooses among them.
+
+A backend settles and shakes a batch of parameter vectors, row i with its own platform signal,
+and returns the recorded responses (`Batch`). `Simulation` (simulate/simulation.py) batches
+requests, caches rows and judges divergence on top of any backend; it never asks which one it
+has. The backends (`names.BACKENDS`):
+
+- "mjx": `rollout.Simulator`, one jitted, vmapped MJX program per batch chunk (GPU, or
+  vectorised CPU);
+- "fused": `fused.FusedSimulator`, this model's dynamics as one Pallas (Triton) kernel per
+  batch chunk on one GPU;
+- "mujoco": the MuJoCo C engine, one worker process per core (`mujoco_pool`);
+- "auto": `resolve_backend`'s choice for this machine.
+
+Adding a backend: one `Backend` subclass (or a `Batched` around a simulator with
+`settle(thetas)` and `excite_rows(thetas, settled, signals, which)`), one entry in
+`_ADAPTERS` and its name in `names.BACKENDS` (docs/simulation.md, "Backends").
+"""
+
+from __future__ import annotations
+
+import abc
+import logging
+import time
+from typing import Callable, NamedTuple
+
+import jax
+import numpy as np
+
+from mjx_shm.model import names
+from mjx_shm.simulate import fused, rollout
+
+_log = logging.getLogger(__name__)
+
+
+class Batch(NamedTuple):
+    """What a backend returns for N rows of T recorded samples.
+
+    segments: (N, T, 3, 6) responses (`rollout.Responses.segments`).
+    diverged: (N,) bool, the backend's own flags (non-finite state, pelvis excursion).
+    settle_time: (N,) s taken to settle.
+    warnings: per row, the engine's warning counters ({name: count}, `divergence.
+      engine_warnings`), or None where the backend has none.
+    """
+
+    segments: np.ndarray
+    diverged: np.ndarray
+    settle_time: np.ndarray
+    warnings: list[dict] | None = None
+
+
+class Backend(abc.ABC):
+    """A simulation backend. Subclasses set `name` and implement `simulate`."""
+
+    name: str = ""
+
+    @property
+    def segments_dtype(self) -> np.dtype:
+        """dtype of `Batch.segments` (what the gains programs compile for): JAX's float."""
+        return np.dtype(jax.numpy.result_type(float))
+
+    @property
+    def accelerated(self) -> bool:
+        """Whether it runs compiled programs on a GPU, where compilation rather than
+        simulation decides a short sweep's start (so warming other programs up pays)."""
+        return jax.default_backend() == "gpu"
+
+    def describe(self) -> str:
+        """Where it runs, for the log (e.g. "1 x NVIDIA H100 80GB HBM3, jax 0.11.2")."""
+        devices = jax.local_devices()
+        kinds = sorted({getattr(d, "device_kind", d.platform) for d in devices})
+        return f"{len(devices)} x {', '.join(kinds)}, jax {jax.__version__}"
+
+    @abc.abstractmethod
+    def simulate(self, thetas: np.ndarray, signals: list, which: np.ndarray) -> Batch:
+        """Settles each row of `thetas` (N, 32) and shakes it with `signals[which[i]]`
+        (`signal.PlatformSignal`s of one length; keep their number fixed: batched backends
+        compile one program per count)."""
+
+    def close(self, kill: bool = False) -> None:
+        """Releases workers or devices: after their current job, or at once (kill)."""
+
+
+class Batched(Backend):
+    """A backend around a batched simulator (`rollout.Simulator`'s `settle` and
+    `excite_rows`), made on the first batch (model load and compilation happen there)."""
+
+    def __init__(self, name: str, make: Callable[[], object]):
+        self.name, self._make, self.simulator = name, make, None
+
+    def _start(self, signals) -> None:
+        self.simulator = self._make()
+
+    def simulate(self, thetas, signals, which) -> Batch:
+        first = self.simulator is None
+        t0 = time.perf_counter()
+        if first:
+            self._start(signals)
+        settled, t_settle = self.simulator.settle(thetas)
+        segs, div = self.simulator.excite_rows(thetas, settled, signals, which)
+        if first:   # from empty caches this is mostly compilation: worth a line in the log
+            _log.info("%s simulator ready: first batch of %d rows in %.1f s", self.name,
+                      len(thetas), time.perf_counter() - t0)
+        return Batch(segs, div, t_settle)
+
+
+class Fused(Batched):
+    """The fused kernel (`fused.FusedSimulator`): both kernels compile side by side while
+    the first batch waits for settling (`FusedSimulator.precompile`)."""
+
+    def __init__(self, config: rollout.SimConfig):
+        super().__init__("fused", lambda: fused.FusedSimulator(config))
+
+    def _start(self, signals) -> None:
+        super()._start(signals)
+        self.simulator.precompile(signals)
+
+    def describe(self) -> str:
+        return (f"{super().describe()}, fast_math "
+                f"{'on' if fused.default_fast_math() else 'off'}")
+
+
+class Fallback(Backend):
+    """`primary` until its first batch fails, then `fallback()` for good; after a first
+    success errors are the caller's. Why: `auto` picks the fused kernel on one GPU, and an
+    unknown GPU or a Triton that cannot build the kernel should cost a warning, not the run
+    (MJX gives the same responses); a backend named explicitly reports its error."""
+
+    def __init__(self, primary: Backend, fallback: Callable[[], Backend]):
+        self.current, self._fallback = primary, fallback
+
+    @property
+    def name(self) -> str:
+        return self.current.name
+
+    @property
+    def segments_dtype(self) -> np.dtype:
+        return self.current.segments_dtype
+
+    @property
+    def accelerated(self) -> bool:
+        return self.current.accelerated
+
+    def describe(self) -> str:
+        return self.current.describe()
+
+    def simulate(self, thetas, signals, which) -> Batch:
+        if self._fallback is None:
+            return self.current.simulate(thetas, signals, which)
+        try:
+            out = self.current.simulate(thetas, signals, which)
+        except Exception as err:  # noqa: BLE001 - any compiler failure of the primary
+            failed, self.current = self.current, self._fallback()
+            self._fallback = None
+            _log.warning("%s backend failed on its first batch (%s: %s); backend auto falls "
+                         "back to %s", failed.name, type(err).__name__, err, self.current.name)
+            failed.close(kill=True)
+            return self.current.simulate(thetas, signals, which)
+        self._fallback = None
+        return out
+
+    def close(self, kill: bool = False) -> None:
+        self.current.close(kill=kill)
+
+
+def resolve_backend(name: str, devices: int | None = None) -> str:
+    """The backend `name` stands for on this machine. auto: the fused kernel on one GPU
+    (bench/RESULTS.md), MJX over several GPUs (`devices`: None = all local ones) or under
+    `jax.distributed` (only MJX spans devices and processes), else MuJoCo C."""
+    multi = jax.process_count() > 1
+    if name == "auto":
+        if multi:
+            return "mjx"
+        if jax.default_backend() != "gpu":
+            return "mujoco"
+        n = jax.local_device_count() if devices is None else int(devices)
+        return "fused" if n == 1 else "mjx"
+    if name not in _ADAPTERS:
+        raise ValueError(f"unknown backend {name!r}: use {', '.join(names.BACKENDS)}")
+    if multi and name == "mujoco":
+        raise ValueError("backend mujoco runs on one host; a multi-process (jax.distributed) "
+                         "sweep needs backend mjx or auto")
+    return name
+
+
+def _mujoco(config: rollout.SimConfig, workers: int | None) -> Backend:
+    from mjx_shm.simulate import mujoco_pool
+
+    return mujoco_pool.MujocoC(config, workers)
+
+
+# name -> (SimConfig, workers) -> Backend. A new backend is one entry here.
+_ADAPTERS: dict[str, Callable[[rollout.SimConfig, int | None], Backend]] = {
+    "mjx": lambda config, workers: Batched("mjx", lambda: rollout.Simulator(config)),
+    "fused": lambda config, workers: Fused(config),
+    "mujoco": _mujoco,
+}
+
+
+def make_backend(name: str, config: rollout.SimConfig, workers: int | None = None) -> Backend:
+    """The backend `name` (`names.BACKENDS`) for `config`; `workers`: processes of a
+    process-pool backend (None: one per core). An automatic choice of the fused kernel falls
+    back to MJX if its first batch fails (`Fallback`)."""
+    chosen = resolve_backend(name, config.devices)
+    backend = _ADAPTERS[chosen](config, workers)
+    if name == "auto" and chosen == "fused":
+        return Fallback(backend, lambda: _ADAPTERS["mjx"](config, workers))
+    return backend
