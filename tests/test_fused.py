@@ -263,14 +263,38 @@ def test_packed_input_columns():
     for start, field in ((kernel.TH, th), (kernel.Q, qpos), (kernel.Z, z),
                          (kernel.POSE, pose), (kernel.AMP, amp)):
         np.testing.assert_array_equal(x[:, start:start + field.shape[1]], field)
-    assert kernel.AMP + 12 == kernel.IN_WIDTH                  # up to 4 signals
+    assert kernel.AMP + 12 == kernel.IN_WIDTH                  # up to 12 signals
     with pytest.raises(ValueError, match="overruns column 128"):
-        runner._packed(th, qpos, z, (pose, jnp.zeros((4, 15))))     # 5 signals
+        runner._packed(th, qpos, z, (pose, jnp.zeros((4, 13))))     # 13 signals
     # the kernel's scalar contact coefficients equal params.contact_coefficients
     k, c = params.contact_coefficients(th[0])
     ks, cs = sim.contact_coefficients(tuple(th[0]))
     np.testing.assert_array_equal(np.array(ks, float), np.asarray(k))
     np.testing.assert_array_equal(np.array(cs, float), np.asarray(c))
+
+
+def test_kernel_reads_each_rows_signal_along_three_axes():
+    """The kernel's platform input (`fused.kernel_signals` rows, `kernel.platform_value` with
+    one weight per signal) gives each row its own signal's x, y, z: for one-axis signals the
+    same values as `signal.translation` (x e), for a combined (T, 3) signal its columns,
+    whatever the other signals hold. Eager NumPy: the kernel's own arithmetic, no compile."""
+    from mjx_shm.simulate import kernel
+
+    one = signal.random_vibration(duration=0.2, fade_in=0.05, seed=2)
+    rng = np.random.default_rng(5)
+    three = rng.standard_normal((one.n_samples, 3))
+    combined = signal.PlatformSignal(time=one.time, acceleration=three, velocity=2 * three,
+                                     displacement=three, dt=one.dt)
+    sigs = [one.with_axis("y"), combined, one.with_axis("z")]
+    disp, vel = rollout.stacked_translation(sigs)                        # (S, T, 3)
+    rows = fused.kernel_signals(disp, 4)
+    assert rows.shape == (12, one.n_samples) and not rows[9:].any()
+    for j, sig in enumerate(sigs):
+        want, _ = signal.translation(sig)
+        amp = [float(s == j) for s in range(4)]
+        for i in (0, 57, one.n_samples - 1):
+            got = kernel.platform_value(amp, rows, i, 4)
+            np.testing.assert_array_equal(np.array(got), want[i])
 
 
 def test_auto_picks_fused_on_one_gpu(monkeypatch):
@@ -283,7 +307,7 @@ def test_auto_picks_fused_on_one_gpu(monkeypatch):
     assert backend.resolve_backend("auto") == "mjx"          # the kernel runs on one device
     assert backend.resolve_backend("auto", devices=1) == "fused"
     monkeypatch.setattr(jax, "default_backend", lambda: "cpu")
-    assert backend.resolve_backend("auto") == "mujoco"
+    assert backend.resolve_backend("auto") in ("native", "mujoco")    # tests/test_native.py
 
 
 class _FailingKernel:

@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 from mjx_shm.model import params
-from mjx_shm.simulate import codegen, mujoco_c, native, signal
+from mjx_shm.model import names
+from mjx_shm.simulate import backend, codegen, mujoco_c, native, signal
 from mjx_shm.simulate.rollout import SimConfig
 
 # Largest allowed difference of the responses (m, rad) after 1 s of shaking (issue 21: 1e-9).
@@ -173,3 +174,38 @@ def test_library_is_cached_by_source(monkeypatch, tmp_path, config):
     assert a == b and b.stat().st_mtime_ns == stamp
     other = native.NativeSimulator(SimConfig(settle_time=1.0, shear_ratio=0.4)).library_path
     assert other != a                     # another law is another program
+
+
+# ---- behind the backend protocol ---------------------------------------------------------
+
+def test_auto_picks_native_on_a_cpu_with_a_compiler(config):
+    assert backend.resolve_backend("auto") == "native"
+    chosen = backend.make_backend("auto", config, workers=2)
+    try:
+        assert chosen.name == "native" and chosen.segments_dtype == np.float64
+        assert not chosen.accelerated
+        sigs = [signal.random_vibration(duration=0.5, axis=a, seed=5, fade_in=0.2) for a in "xyz"]
+        theta = params.get_set("thesis_grid").to_array()
+        out = chosen.simulate(np.stack([theta, theta]), sigs, np.array([2, 0]))
+        ref = mujoco_c.CSimulator(config).simulate(theta, sigs[0])
+        np.testing.assert_allclose(out.segments[1], ref.segments[0], rtol=0, atol=AGREEMENT)
+        assert out.warnings is None
+    finally:
+        chosen.close()
+
+
+def test_auto_falls_back_to_mujoco_when_the_build_is_impossible(monkeypatch, tmp_path, config,
+                                                                  caplog):
+    """No compiler: auto says so in a warning and runs MuJoCo C; an explicit native fails."""
+    monkeypatch.setenv(native.CACHE_ENV, str(tmp_path / "cache"))
+    monkeypatch.setattr(native, "compiler", lambda: None)
+    assert backend.resolve_backend("auto") == "mujoco"
+    monkeypatch.setattr(backend, "resolve_backend", lambda name, devices=None: "native"
+                        if name == "auto" else name)
+    with caplog.at_level("WARNING"):
+        chosen = backend.make_backend("auto", config, workers=1)
+    assert chosen.name == "mujoco"
+    assert "native CPU backend unavailable (no C compiler" in caplog.text
+    with pytest.raises(native.NativeUnavailable, match="no C compiler"):
+        backend.make_backend("native", config)
+    assert "native" in names.BACKENDS

@@ -28,8 +28,9 @@ def motion_axis_letter(motion: str) -> str:
 
 
 # Simulation backends (`simulation.backend`): auto picks; mjx: batched MJX; fused: this model's
-# dynamics as one GPU kernel per batch (simulate/fused.py); mujoco: the MuJoCo C engine.
-BACKENDS: tuple[str, ...] = ("auto", "mjx", "fused", "mujoco")
+# dynamics as one GPU kernel per batch (simulate/fused.py); mujoco: the MuJoCo C engine;
+# native: the fused step compiled to C, rows over CPU threads (simulate/native.py).
+BACKENDS: tuple[str, ...] = ("auto", "mjx", "fused", "mujoco", "native")
 
 # Table 3-1: gains required by each seat motion's criterion, in the order of
 # the thesis's error index n (n=1 x/fore-aft, 2 y/lateral, 3 z/vertical,

@@ -16,18 +16,19 @@ def register(subparsers) -> None:
                    help="bundled set name (see `mjx-shm params`) or a YAML file of values")
     p.add_argument("--motion", required=True, choices=("fore_aft", "lateral", "vertical"),
                    help="seat motion: the platform shakes along x, y or z")
-    p.add_argument("--duration", type=float, default=40.0, help="excitation length (s)")
-    p.add_argument("--timestep", type=float, default=1e-3,
+    # Unset settings take `simulate.settings.SimSettings`' defaults (the sweep's, docs/sweeps.md).
+    p.add_argument("--duration", type=float, help="excitation length (s)")
+    p.add_argument("--timestep", type=float,
                    help="physics step (s); the thesis's 0.001 is the longest the model tolerates")
-    p.add_argument("--sample-rate", type=float, default=100.0,
+    p.add_argument("--sample-rate", type=float,
                    help="rate of the recorded responses (Hz); 1/timestep divided by an integer")
-    p.add_argument("--settle-time", type=float, default=3.0,
+    p.add_argument("--settle-time", type=float,
                    help="cap on the settling on the seat before the shaking (s)")
-    p.add_argument("--seed", type=int, default=0, help="signal seed (random vibration)")
+    p.add_argument("--seed", type=int, help="signal seed (random vibration)")
     p.add_argument("--signal-csv", type=Path, default=None,
                    help="measured platform acceleration (columns time, acceleration) instead")
-    # names.BACKENDS, spelled out: importing mjx_shm.model here would load MuJoCo for every command
-    p.add_argument("--backend", default="auto", choices=("auto", "mjx", "fused", "mujoco"))
+    p.add_argument("--backend", help="simulation backend (default: auto; the names are in "
+                                     "docs/simulation.md, \"Backends\")")
     p.add_argument("--out", type=Path, required=True,
                    help="output time series (.parquet, long format)")
     p.set_defaults(func=_run)
@@ -52,13 +53,15 @@ def _run(args: argparse.Namespace) -> int:
     from mjx_shm.simulate.simulation import Simulation
 
     theta = load_params(args.params).to_array()
-    settings = SimSettings(timestep=args.timestep, duration=args.duration,
-                           sample_rate=args.sample_rate, settle_time=args.settle_time,
-                           signal_seed=args.seed, backend=args.backend, chunk_size=1)
+    given = {"timestep": args.timestep, "duration": args.duration,
+             "sample_rate": args.sample_rate, "settle_time": args.settle_time,
+             "signal_seed": args.seed, "backend": args.backend}
+    settings = SimSettings(**{k: v for k, v in given.items() if v is not None}, chunk_size=1)
     axis = names.motion_axis_letter(args.motion)
     signals = {}
     if args.signal_csv is not None:
-        signals[args.motion] = signal_lib.from_csv(args.signal_csv, dt=args.timestep, axis=axis)
+        signals[args.motion] = signal_lib.from_csv(args.signal_csv, dt=settings.timestep,
+                                                   axis=axis)
     sim = Simulation(settings, workers=1, signals=signals)
     try:
         resp = sim.run(args.motion, theta[None])
@@ -72,9 +75,9 @@ def _run(args: argparse.Namespace) -> int:
     # Model output: labelled synthetic, so gains made from it are never mistaken for data.
     meta = {"motion": args.motion, "params": str(args.params), "synthetic": "true",
             "diverged": str(bool(resp.diverged[0])).lower(), "backend": sim.backend,
-            "timestep": str(args.timestep), "settle_time_s": str(float(resp.settle_time[0]))}
+            "timestep": str(settings.timestep), "settle_time_s": str(float(resp.settle_time[0]))}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     timeseries.write_timeseries(df, args.out, meta)
-    print(f"wrote {args.out} ({len(resp.time)} samples at {args.sample_rate:g} Hz, "
+    print(f"wrote {args.out} ({len(resp.time)} samples at {settings.sample_rate:g} Hz, "
           f"backend {sim.backend})")
     return 0

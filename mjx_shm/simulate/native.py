@@ -35,6 +35,7 @@ import numpy as np
 
 from mjx_shm.model import params as params_lib
 from mjx_shm.simulate import codegen, fused, signal as signal_lib, tree
+from mjx_shm.simulate.backend import Backend, Batch
 from mjx_shm.simulate.rollout import ModelSetup, Responses, SimConfig, cardan_xyz, signal_record
 
 _log = logging.getLogger(__name__)
@@ -268,7 +269,39 @@ class NativeSimulator(ModelSetup):
         time, plat = signal_record(signal, self.config.substeps)
         return Responses(time=time, platform=plat, segments=segs, diverged=div, settle_time=t)
 
-    def close(self) -> None:
+    def close(self, wait: bool = True) -> None:
+        """Ends the threads: after the queued rows (wait), or after the running ones."""
         pool, self._pool = self._pool, None
         if pool is not None:
-            pool.shutdown(wait=False, cancel_futures=True)
+            pool.shutdown(wait=wait, cancel_futures=not wait)
+
+
+class Native(Backend):
+    """The `native` backend: `NativeSimulator` with `workers` threads (None: one per core).
+    The library is built (or loaded from the cache) here, so an impossible build raises
+    NativeUnavailable before any work is queued."""
+
+    name = "native"
+
+    def __init__(self, config: SimConfig, workers: int | None = None):
+        self.simulator = NativeSimulator(config, threads=workers)
+
+    @property
+    def segments_dtype(self) -> np.dtype:
+        return np.dtype(np.float64)
+
+    @property
+    def accelerated(self) -> bool:
+        return False
+
+    def describe(self) -> str:
+        return self.simulator.describe()
+
+    def simulate(self, thetas, signals, which) -> Batch:
+        segs, div, t_settle = self.simulator.simulate_rows(thetas, signals, which)
+        return Batch(segments=segs, diverged=div, settle_time=t_settle)
+
+    def close(self, kill: bool = False) -> None:
+        # A row takes well under a second of native time: rows already running finish
+        # (threads cannot be stopped), queued ones are cancelled.
+        self.simulator.close(wait=not kill)
