@@ -49,28 +49,78 @@ def test_settled_state_carries_body_weight_and_is_at_rest(csim):
     assert fn["C3"] == pytest.approx(fn["C4"], rel=1e-6)
 
 
+def _as_three_columns(sig):
+    """A one-axis signal as a combined (T, 3) one: its axis's column, two zero columns."""
+    j = "xyz".index(sig.axis)
+    cols = [np.zeros((sig.n_samples, 3)) for _ in range(3)]
+    for arr, x in zip(cols, (sig.acceleration, sig.velocity, sig.displacement)):
+        arr[:, j] = x
+    return signal.PlatformSignal(time=sig.time, acceleration=cols[0], velocity=cols[1],
+                                 displacement=cols[2], dt=sig.dt)
+
+
+def _combined(duration, seeds, fade_in):
+    """Platform motion along x, y and z at once: three independent random vibrations."""
+    parts = [signal.random_vibration(duration=duration, seed=s, fade_in=fade_in)
+             for s in seeds]
+    arrays = [np.stack([getattr(p, f) for p in parts], axis=1)
+              for f in ("acceleration", "velocity", "displacement")]
+    return signal.PlatformSignal(time=parts[0].time, acceleration=arrays[0],
+                                 velocity=arrays[1], displacement=arrays[2], dt=parts[0].dt)
+
+
 def test_mjx_matches_mujoco_c():
     # One batch, each row with its own signal (excite_rows, as a sweep runs the motions):
-    # row 0 lateral ("y"), row 1 vertical; each equals MuJoCo C with that signal.
-    cfg = rollout.SimConfig(settle_time=0.5, chunk_size=2, sample_rate=100.0)
+    # row 0 lateral ("y"), row 1 vertical, row 2 along x, y and z at once; each equals
+    # MuJoCo C with that signal. Row 3 is row 1's vertical signal as a combined one with two
+    # zero columns: bit for bit row 1.
+    cfg = rollout.SimConfig(settle_time=0.5, chunk_size=4, sample_rate=100.0)
     sig = signal.random_vibration(duration=1.0, seed=3, axis="y", fade_in=0.2)
     sig_z = signal.random_vibration(duration=1.0, seed=4, axis="z", fade_in=0.2)
-    thetas = np.stack([GRID, params.get_set("thesis_initial").to_array()])
+    sig_xyz = _combined(1.0, (5, 6, 7), 0.2)
+    initial = params.get_set("thesis_initial").to_array()
+    thetas = np.stack([GRID, initial, GRID, initial])
     sim = rollout.Simulator(cfg)
     settled, t = sim.settle(thetas)
-    segs, div = sim.excite_rows(thetas, settled, [sig_z, sig], which=[1, 0])
+    segs, div = sim.excite_rows(thetas, settled, [sig_z, sig, sig_xyz, _as_three_columns(sig_z)],
+                                which=[1, 0, 2, 3])
     csim = mujoco_c.CSimulator(cfg)
-    for i, (theta, s) in enumerate(zip(thetas, (sig, sig_z))):
+    for i, (theta, s) in enumerate(zip(thetas, (sig, sig_z, sig_xyz))):
         ref = csim.simulate(theta, s)
         assert t[i] == pytest.approx(ref.settle_time[0])
         np.testing.assert_allclose(sim.signal_record(s)[1], ref.platform, atol=1e-15)
         np.testing.assert_allclose(segs[i, :, :, :3], ref.segments[0, :, :, :3], atol=_MJX_TOL_M)
         np.testing.assert_allclose(segs[i, :, :, 3:], ref.segments[0, :, :, 3:], atol=_MJX_TOL_RAD)
         assert np.abs(ref.segments[0]).max() > 1e-4     # it did move
+    assert sim.signal_record(sig_xyz)[1].shape == (100, 3)
+    np.testing.assert_array_equal(segs[3], segs[1])
     assert np.abs(segs[1, :, :, 2]).max() > 10 * np.abs(segs[0, :, :, 2]).max()   # z shaken
+    for d in range(3):                           # the combined row moves along every axis
+        assert np.abs(segs[2, :, 2, d]).max() > 3 * np.abs(segs[1, :, 2, d]).max() or d == 2
     assert not div.any()
     with pytest.raises(ValueError, match="out of range"):
         sim.excite_rows(thetas, settled, [sig], which=[0, 1])
+
+
+def test_mujoco_c_combined_signal_with_one_axis_is_the_one_axis_run(csim):
+    """MuJoCo C: a one-axis signal, the same as a (T, 3) signal with two zero columns, and a
+    hand-written loop that feeds the contact x(t) times the axis's unit vector per step (the
+    single-axis path as it was) give identical responses, bit for bit."""
+    sig = signal.random_vibration(duration=0.3, seed=8, axis="x", fade_in=0.1)
+    one = csim.simulate(GRID, sig)
+    three = csim.simulate(GRID, _as_three_columns(sig))
+    np.testing.assert_array_equal(three.segments, one.segments)
+    np.testing.assert_array_equal(three.platform[:, 0], one.platform)
+    m, d, z, _ = csim.settle(GRID)
+    k, c = (np.asarray(x, dtype=float) for x in params.contact_coefficients(GRID, csim.fixed))
+    unit, sub = np.array([1.0, 0.0, 0.0]), csim.config.substeps
+    bodies = csim._resp_bodies
+    pos0 = d.xpos[bodies].copy()
+    for s in range(sig.n_samples):
+        z = csim.step(m, d, z, k, c, sig.displacement[s] * unit, sig.velocity[s] * unit)
+        if s % sub == sub - 1:
+            np.testing.assert_array_equal(d.xpos[bodies] - pos0, one.segments[0, s // sub, :, :3])
+    assert np.abs(one.segments).max() > 1e-5
 
 
 def _stiffened(theta, factor):

@@ -46,6 +46,13 @@ def default_fast_math() -> bool:
     raise ValueError(f"{FAST_MATH_ENV}={value!r}: use 1/on/true or 0/off/false")
 
 
+def kernel_signals(x: np.ndarray, n_signals: int) -> np.ndarray:
+    """Stacked signals (S, T, 3) as the kernel reads them: (3 n_signals, T), row 3 s + d the
+    axis d of signal s, zero rows after the S real signals."""
+    rows = np.moveaxis(np.asarray(x), 2, 1).reshape(-1, x.shape[1])
+    return np.pad(rows, ((0, 3 * n_signals - rows.shape[0]), (0, 0)))
+
+
 class FusedSimulator(rollout.Simulator):
     """`rollout.Simulator` with the fused step (backend `fused`).
 
@@ -114,7 +121,7 @@ class FusedSimulator(rollout.Simulator):
         without the kernel (kernel="xla") nothing to do."""
         if self._runner is None:
             return
-        n_steps, dtype = len(signals[0].displacement), jnp.result_type(float)
+        n_steps, dtype = signals[0].n_samples, jnp.result_type(float)
         self._runner.precompile(self.config.chunk_size, n_steps, max(3, len(signals)), dtype)
         self._settled_jit.start(
             jax.ShapeDtypeStruct((self.config.chunk_size, self.tree.nq), dtype),
@@ -125,21 +132,20 @@ class FusedSimulator(rollout.Simulator):
             return super().excite_rows(thetas, settled, signals, which)
         which = rollout.check_rows(signals, which)
         dtype = jnp.result_type(float)
-        # at least 3 signal rows (zeros after the real ones; no row follows them), so runs
-        # with one, two or three motions share one compiled kernel
+        # at least 3 signals (zeros after the real ones; no row follows them), so runs with
+        # one, two or three motions share one compiled kernel; the kernel reads signal s's
+        # x, y, z from rows 3 s, 3 s + 1, 3 s + 2 of (3 S, T) arrays
         n_sig = max(3, len(signals))
-        pad = lambda x: np.pad(x, ((0, n_sig - len(signals)), (0, 0)))      # noqa: E731
-        disp = jnp.asarray(pad(np.stack([s.displacement for s in signals])), dtype)
-        vel = jnp.asarray(pad(np.stack([s.velocity for s in signals])), dtype)
+        disp, vel = (jnp.asarray(kernel_signals(x, n_sig), dtype)
+                     for x in rollout.stacked_translation(signals))
         segs, div = [], []
         for start, block, keep in self._chunks(thetas):
             rows = block.shape[0]
             part = jax.tree_util.tree_map(
                 lambda x: rollout.pad_rows(np.asarray(x)[start:start + keep], rows), settled)
             idx = np.pad(which[start:start + keep], (0, rows - keep), mode="edge")
-            amp = np.zeros((rows, n_sig, 3))
-            for j, sig in enumerate(signals):   # row r follows signal idx[r] along its axis
-                amp[idx == j, j, "xyz".index(sig.axis)] = 1.0
+            amp = np.zeros((rows, n_sig))
+            amp[np.arange(rows), idx] = 1.0     # row r follows signal idx[r]
             pose = np.concatenate([part["xpos"], part["xmat"].reshape(rows, -1, 9)], axis=-1)
             s, dv = self._runner.excite(block, part["qpos"], part["bristle"].reshape(rows, -1),
                                         pose.reshape(rows, -1),
@@ -223,13 +229,13 @@ class FusedSimulator(rollout.Simulator):
                                              jnp.arange(n_chunks * cfg.settle_chunk))
         return self._settled_state(qpos, z), t
 
-    def _excite_one(self, theta, settled, disp, vel, axis, which=None):
+    def _excite_one(self, theta, settled, disp, vel, which=None):
         cfg = self.config
         stiff, damp = self._joint_params(theta)
         k, c = self.contact_coefficients(theta)
         sub = cfg.substeps
-        n_samples = disp.shape[-1] // sub
-        platform = rollout.platform_reader(axis, which)
+        n_samples = disp.shape[-2] // sub
+        platform = rollout.platform_reader(which)
         pelvis = list(int(b) for b in self._resp_bodies).index(self._pelvis)
         ref_pos, ref_mat = settled["xpos"], settled["xmat"]
 

@@ -12,8 +12,9 @@ kernel for every tensor load and store, so its time grows with (loads + stores) 
 size)^2; one load per state entry did not compile in minutes, the packed kernels compile in
 seconds (bench/FINDINGS.md, "Why the fused kernels read and write packed rows").
 Input columns: theta 0-31, settled qpos 32-58, settled friction deflections 59-79 (7 pairs x
-3), and for the excitation the settled pose 80-115 and the axis amplitudes 116-127 (up to 4
-signals). The contact stiffness and damping are read from theta inside the kernel.
+3), and for the excitation the settled pose 80-115 and the row's signal weights 116-127 (one
+per signal, 1 for the signal the row follows: up to 12 signals). The signals are (3 S, T)
+arrays, rows 3 s, 3 s + 1, 3 s + 2 the x, y, z motion of signal s (`fused.kernel_signals`). The contact stiffness and damping are read from theta inside the kernel.
 Settle output (width 64): qpos, the friction deflections, then the settling time.
 Excitation outputs per recorded sample (width 32): for each response body its position
 relative to the settled one (3) and the five entries of R_settled^T R that the Cardan angles
@@ -147,6 +148,15 @@ def _settle_kernel(in_ref, out_ref, *, sim, n_chunks):
     out_ref[...] = _pack(out[:nq] + out[nq + nv:nq + nv + N_Z] + (out[-1],), SETTLE_WIDTH)
 
 
+def platform_value(amp, x_ref, i, n_signals: int):
+    """The platform's (x, y, z) at step i: sum over signals s of amp[s] x_ref[3 s + d, i]
+    (amp: one weight per signal, 1 for the row's own and 0 for the others, so a one-axis
+    signal gives the products x e of `signal.translation`, up to the sign of zeros)."""
+    return tuple(functools.reduce(jnp.add, [amp[s] * x_ref[3 * s + d, i]
+                                            for s in range(n_signals)])
+                 for d in range(3))
+
+
 def _excite_kernel(in_ref, disp_ref, vel_ref, out_ref, *, sim, n_samples, n_signals):
     cfg, tm = sim.config, sim.tree
     nq, nv = tm.nq, tm.nv
@@ -158,14 +168,12 @@ def _excite_kernel(in_ref, disp_ref, vel_ref, out_ref, *, sim, n_samples, n_sign
     z_set = cols[Z:Z + N_Z]
     v_set = tuple(jnp.zeros_like(q_set[0]) for _ in range(nv))
     ref = cols[POSE:POSE + 36]
-    amp = [cols[AMP + 3 * s:AMP + 3 * s + 3] for s in range(n_signals)]
+    amp = cols[AMP:AMP + n_signals]
     sub = cfg.substeps
     n_state = nq + nv + N_Z
 
     def platform(x_ref, i):
-        vals = [x_ref[s, i] for s in range(n_signals)]           # one scalar per signal
-        return tuple(functools.reduce(jnp.add, [amp[s][d] * vals[s] for s in range(n_signals)])
-                     for d in range(3))
+        return platform_value(amp, x_ref, i, n_signals)
 
     def inner(j, carry, base):
         q, v, z = carry[:nq], carry[nq:nq + nv], carry[nq + nv:n_state]
@@ -306,7 +314,7 @@ class KernelRunner:
         ends = starts[1:] + (IN_WIDTH,)
         x = jnp.zeros((thetas.shape[0], IN_WIDTH), thetas.dtype)
         for f, start, end in zip(fields, starts, ends):
-            if start + f.shape[1] > end:    # e.g. more than 4 signals in one batch
+            if start + f.shape[1] > end:    # e.g. more than 12 signals in one batch
                 raise ValueError(f"kernel input field of {f.shape[1]} columns at column "
                                  f"{start} overruns column {end} (of {IN_WIDTH})")
             x = x.at[:, start:start + f.shape[1]].set(f.astype(thetas.dtype))
@@ -352,8 +360,8 @@ class KernelRunner:
         if "excite" in kernels:
             [texts["excite"]] = triton_modules(
                 self._excite.jitted, thetas, zeros(n, self.sim.tree.nq), zeros(n, N_Z),
-                zeros(n, self.pose_width), zeros(n, 3 * 3), zeros(3, excite_steps),
-                zeros(3, excite_steps), n_signals=3)
+                zeros(n, self.pose_width), zeros(n, 3), zeros(3 * 3, excite_steps),
+                zeros(3 * 3, excite_steps), n_signals=3)
         return texts
 
     # ---- host API ------------------------------------------------------------------------
@@ -372,8 +380,8 @@ class KernelRunner:
         spec = lambda *shape: jax.ShapeDtypeStruct(shape, dtype)             # noqa: E731
         self._settle.start(spec(n, len(names.PARAM_NAMES)))
         self._excite.start(spec(n, len(names.PARAM_NAMES)), spec(n, nq), spec(n, N_Z),
-                           spec(n, self.pose_width), spec(n, 3 * n_signals),
-                           spec(n_signals, n_steps), spec(n_signals, n_steps),
+                           spec(n, self.pose_width), spec(n, n_signals),
+                           spec(3 * n_signals, n_steps), spec(3 * n_signals, n_steps),
                            n_signals=n_signals)
 
     def settle(self, thetas: np.ndarray):
@@ -385,5 +393,6 @@ class KernelRunner:
         n = thetas.shape[0]
         rows = lambda x: rollout.pad_rows(jnp.asarray(x), self.padded(n))    # noqa: E731
         segs, div = self._excite(rows(thetas), rows(qpos), rows(bristle), rows(pose), rows(amp),
-                                 jnp.asarray(disp), jnp.asarray(vel), n_signals=disp.shape[0])
+                                 jnp.asarray(disp), jnp.asarray(vel),
+                                 n_signals=disp.shape[0] // 3)
         return segs[:n], div[:n]

@@ -12,7 +12,7 @@ import mujoco
 import numpy as np
 
 from mjx_shm.model import params as params_lib
-from mjx_shm.simulate import contact
+from mjx_shm.simulate import contact, signal as signal_lib
 from mjx_shm.simulate.rollout import (ModelSetup, Responses, SimConfig, cardan_xyz,
                                       signal_record)
 
@@ -94,6 +94,10 @@ class CSimulator(ModelSetup):
     def simulate(self, theta, signal, contact_log: list | None = None) -> Responses:
         """Settles and shakes one parameter set; returns a batch-of-one `Responses`.
 
+        signal: a one-axis `signal.PlatformSignal`, or a combined (T, 3) one (a
+        `comfort.ride.RideSignal` too): anything `signal.translation` reads. `platform` is
+        (n,) for a one-axis signal, (n, 3) for a combined one (`rollout.Responses`).
+
         contact_log: if a list, each recorded sample appends the contact normal forces (P,)
         (N, `names.CONTACT_PAIRS` order) at the sample's last step; the first entry is the
         settled state's. How the seat carries the body, e.g. whether the torso stays on the
@@ -103,31 +107,26 @@ class CSimulator(ModelSetup):
         m, d, z, t_settle = self.settle(theta)
         k, c = (np.asarray(x, dtype=float) for x in params_lib.contact_coefficients(
             np.asarray(theta, dtype=float), self.fixed))
-        axis = np.zeros(3)
-        axis["xyz".index(signal.axis)] = 1.0
+        disp, vel = signal_lib.translation(signal)
         bodies = self._resp_bodies
         pos0 = d.xpos[bodies].copy()
         rot0 = d.xmat[bodies].reshape(-1, 3, 3).copy()
         pelvis0 = d.xpos[self._pelvis].copy()
-        n_samples = len(signal.displacement) // cfg.substeps
+        n_samples = disp.shape[0] // cfg.substeps
         if contact_log is not None:
             contact_log.append(self.contact_state(m, d, z, k, c)["normal_force"])
         segs = np.zeros((n_samples, 3, 6))
-        plat = np.zeros(n_samples)
         diverged = False
         for i in range(n_samples):
             for j in range(cfg.substeps):
                 s = i * cfg.substeps + j
-                z = self.step(m, d, z, k, c, signal.displacement[s] * axis,
-                              signal.velocity[s] * axis)
-            plat[i] = signal.displacement[i * cfg.substeps + cfg.substeps - 1]
+                z = self.step(m, d, z, k, c, disp[s], vel[s])
             if contact_log is not None:
                 mujoco.mj_fwdPosition(m, d)
                 mujoco.mj_fwdVelocity(m, d)
                 s_last = i * cfg.substeps + cfg.substeps - 1
                 contact_log.append(self.contact_state(
-                    m, d, z, k, c, signal.displacement[s_last] * axis,
-                    signal.velocity[s_last] * axis)["normal_force"])
+                    m, d, z, k, c, disp[s_last], vel[s_last])["normal_force"])
             if (not np.all(np.isfinite(d.qpos)) or
                     np.linalg.norm(d.xpos[self._pelvis] - pelvis0) > cfg.max_excursion):
                 diverged = True
@@ -136,7 +135,7 @@ class CSimulator(ModelSetup):
             rel = np.einsum("bji,bjk->bik", rot0, d.xmat[bodies].reshape(-1, 3, 3))
             segs[i, :, :3] = d.xpos[bodies] - pos0
             segs[i, :, 3:] = cardan_xyz(rel, xp=np)
-        time, _ = signal_record(signal, cfg.substeps)
+        time, plat = signal_record(signal, cfg.substeps)
         return Responses(time=time, platform=plat, segments=segs[None],
                          diverged=np.array([diverged]), settle_time=np.array([t_settle]))
 

@@ -6,8 +6,10 @@ kinematics of the state it acts on (no one-step lag) exactly as the MuJoCo C ref
 Integrator: MuJoCo's semi-implicit Euler, which integrates joint damping implicitly.
 
 Static sizes (steps, sample decimation, batch chunk) are Python ints; the 32 parameters are
-traced, so a new parameter grid never recompiles. The excited axis is a traced one-hot
-vector: the three motions share one compiled program.
+traced, so a new parameter grid never recompiles. The platform moves along x, y and z at
+once: each signal is a (T, 3) displacement and velocity (`signal.translation`; a one-axis
+signal has two zero columns), and the signals of a batch are one traced (S, T, 3) array, so
+the three motions, or several rides, share one compiled program.
 """
 
 from __future__ import annotations
@@ -90,7 +92,9 @@ class Responses:
 
     Attributes:
       time: (T,) s.
-      platform: (T,) platform displacement along the excited axis (m).
+      platform: the platform displacement (m) at the recorded samples: (T,) along the
+        excited axis for a one-axis signal (`signal.PlatformSignal` with `axis`), (T, 3)
+        along x, y, z for a combined one.
       segments: (B, T, 3, 6) head/trunk/pelvis x (x, y, z, roll, pitch, yaw): m and rad,
         relative to the settled state (rotations: Cardan x-y-z angles of R_settled^T R(t)).
       diverged: (B,) bool.
@@ -183,7 +187,7 @@ class Simulator(ModelSetup):
         # Each row picks one of several signals: the three motions' grids or end-of-pass
         # checks run as one program instead of one after another.
         self._excite_rows_jit = jax.jit(jax.vmap(self._excite_one,
-                                                 in_axes=(0, 0, None, None, None, 0)))
+                                                 in_axes=(0, 0, None, None, 0)))
 
     # ---- one trajectory --------------------------------------------------------------
     def _model_for(self, theta):
@@ -261,14 +265,14 @@ class Simulator(ModelSetup):
                               axis=-1)
         return (d, z), diverged, seg
 
-    def _excite_one(self, theta, settled, disp, vel, axis, which=None):
-        """disp, vel (T,) and axis (3,); or (S, T) and (S, 3) with `which` picking the row."""
+    def _excite_one(self, theta, settled, disp, vel, which=None):
+        """disp, vel (T, 3); or (S, T, 3) with `which` picking the signal."""
         cfg = self.config
         mx = self._model_for(theta)
         k, c = self._contact_coeffs(theta)
         sub = cfg.substeps
-        n_samples = disp.shape[-1] // sub
-        platform = platform_reader(axis, which)
+        n_samples = disp.shape[-2] // sub
+        platform = platform_reader(which)
 
         # Flat scan over physics steps; the response buffer (n_samples, 3, 6) lives in the
         # carry and each step overwrites its sample's row in place, so the last step of a
@@ -322,7 +326,8 @@ class Simulator(ModelSetup):
                 np.concatenate(times))
 
     def excite(self, thetas, settled, settle_time, signal) -> Responses:
-        """Shakes settled bodies with `signal` (a `simulate.signal.PlatformSignal`)."""
+        """Shakes settled bodies with `signal` (a `simulate.signal.PlatformSignal`, one-axis
+        or (T, 3), or a `comfort.ride.RideSignal`)."""
         n = np.atleast_2d(np.asarray(thetas)).shape[0]
         segs, div = self.excite_rows(thetas, settled, [signal], np.zeros(n, dtype=int))
         time, plat = self.signal_record(signal)
@@ -334,8 +339,9 @@ class Simulator(ModelSetup):
 
         Args:
           thetas: (B, 32); settled: their settled states (`settle`).
-          signals: `PlatformSignal`s of one length (e.g. the three motions'). Their number is
-            a static shape: keep it fixed (one compiled program per count).
+          signals: signals of one length (e.g. the three motions', or rides): anything
+            `signal.translation` reads. Their number is a static shape: keep it fixed (one
+            compiled program per count).
           which: (B,) int, the signal of each row.
 
         Returns:
@@ -343,12 +349,8 @@ class Simulator(ModelSetup):
           record and time axis of signal s are `signal_record(signals[s])`.
         """
         which = check_rows(signals, which)
-        axes = np.zeros((len(signals), 3))
-        for j, sig in enumerate(signals):
-            axes[j, "xyz".index(sig.axis)] = 1.0
-        disp, vel, axes = (distributed.replicate(x, self._sharding) for x in (
-            np.stack([s.displacement for s in signals]), np.stack([s.velocity for s in signals]),
-            axes))
+        disp, vel = (distributed.replicate(x, self._sharding)
+                     for x in stacked_translation(signals))
         segs, div = [], []
         for start, block, keep in self._chunks(thetas):
             sub = jax.tree_util.tree_map(
@@ -356,7 +358,7 @@ class Simulator(ModelSetup):
             idx = np.pad(which[start:start + keep], (0, block.shape[0] - keep), mode="edge")
             with _mjx_promotion():
                 sub = jax.tree_util.tree_map(self._put, sub)
-                s, dv = self._excite_rows_jit(self._put(block), sub, disp, vel, axes,
+                s, dv = self._excite_rows_jit(self._put(block), sub, disp, vel,
                                               self._put(idx))
             segs.append(distributed.to_host(s)[:keep])
             div.append(distributed.to_host(dv)[:keep])
@@ -374,7 +376,8 @@ class Simulator(ModelSetup):
 
 def signal_record(signal, substeps: int) -> tuple[np.ndarray, np.ndarray]:
     """(time, platform displacement) of `signal` at the samples recorded every `substeps`
-    physics steps (the last step of each)."""
+    physics steps (the last step of each): the displacement (n,) for a one-axis signal,
+    (n, 3) for a combined one (`Responses.platform`)."""
     n = signal.n_samples // substeps
     return (np.asarray(signal.time)[substeps - 1:n * substeps:substeps],
             np.asarray(signal.displacement)[substeps - 1:n * substeps:substeps])
@@ -391,12 +394,20 @@ def check_rows(signals, which) -> np.ndarray:
     return which
 
 
-def platform_reader(axis, which=None):
-    """(signal array, step) -> platform vector (3,): a signal (T,) along `axis` (3,), or row
-    `which` of stacked signals (S, T) along its own axis (S, 3)."""
+def stacked_translation(signals) -> tuple[np.ndarray, np.ndarray]:
+    """The signals' displacements and velocities as (S, T, 3) arrays (`signal.translation`)."""
+    from mjx_shm.simulate import signal as signal_lib
+
+    pairs = [signal_lib.translation(s) for s in signals]
+    return np.stack([d for d, _ in pairs]), np.stack([v for _, v in pairs])
+
+
+def platform_reader(which=None):
+    """(signal array, step) -> platform vector (3,): step i of a signal (T, 3), or of signal
+    `which` of stacked signals (S, T, 3)."""
     if which is None:
-        return lambda x, i: x[i] * axis
-    return lambda x, i: x[which, i] * axis[which]
+        return lambda x, i: x[i]
+    return lambda x, i: x[which, i]
 
 
 def _batch_sharding(devices: int | None):
