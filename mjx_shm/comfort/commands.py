@@ -1,12 +1,14 @@
 """CLI: `mjx-shm comfort` -> ISO 2631-1 metrics at the seat and at head, trunk and pelvis.
 
-Inputs (any combination, at least one):
+Metrics of given signals (any combination, at least one; `--out` is the table file):
   --seat FILE          measured seat acceleration (CSV/parquet: time + any of ax, ay, az)
   --road C --speed 80  a SYNTHETIC ride (comfort.ride.synthetic_ride) at the seat
   --timeseries FILE    a `mjx-shm simulate` parquet: segment accelerations by double
                        differentiation of the recorded positions (and the platform's, as the
                        seat, when no --seat/--road is given)
-Output: a tidy table (`--out`, .parquet or .csv) and a printed summary.
+The model driven by a combined three-axis ride (`--out` is a folder: table, plots, report):
+  --params SET (--ride FILE | --road C --speed 80)
+  --sweep FILE.yaml    a grid over seat parameters or the speed as one batch (comfort.sweep)
 """
 
 from __future__ import annotations
@@ -33,11 +35,23 @@ def register(subparsers) -> None:
                     "Annex C comfort band, at the seat and, from a simulated time series, at "
                     "head, trunk and pelvis (docs/comfort.md).")
     p.add_argument("--seat", type=Path, help="seat acceleration file (.csv/.parquet): time "
-                   "(s) and any of ax, ay, az (m/s^2)")
+                   "(s) and any of ax, ay, az (m/s^2); its metrics only")
+    p.add_argument("--params", help="simulate the model (bundled set name or params YAML) "
+                   "driven by --ride or --road; --out is then a folder")
+    p.add_argument("--ride", type=Path, help="with --params: measured seat-frame acceleration "
+                   "file (time, ax, ay, az) moving the platform along x, y, z at once")
+    p.add_argument("--sweep", type=Path, help="comfort sweep definition (YAML, see "
+                   "sweeps/comfort_seat.yaml); --out is a folder (default results/NAME)")
+    p.add_argument("--backend", choices=("auto", "native", "mujoco", "mjx", "fused"),
+                   default=None, help="simulator for --params/--sweep (default auto: fused "
+                   "kernel on one GPU, native C on a CPU)")
+    p.add_argument("--skip", type=float, default=2.0,
+                   help="with --params: seconds left out of the metrics (ramp-in, transient)")
     p.add_argument("--road", choices=tuple("ABCDEFGH"),
                    help="SYNTHETIC ride: ISO 8608 road class (with --speed)")
     p.add_argument("--speed", type=float, default=80.0, help="vehicle speed, km/h (--road)")
-    p.add_argument("--duration", type=float, default=40.0, help="synthetic ride length, s")
+    p.add_argument("--duration", type=float, default=40.0,
+                   help="synthetic ride length, s (with --params: the simulated length)")
     p.add_argument("--seed", type=int, default=0, help="synthetic ride seed")
     p.add_argument("--write-ride", type=Path,
                    help="also write the synthetic ride's seat acceleration (time, ax, ay, az) "
@@ -47,7 +61,8 @@ def register(subparsers) -> None:
     p.add_argument("--method", choices=("fft", "filter"), default="fft",
                    help="weighting: analog H per FFT bin (default) or the causal bilinear filter")
     p.add_argument("--tau", type=float, default=1.0, help="running rms time constant, s")
-    p.add_argument("--out", type=Path, required=True, help="output table (.parquet or .csv)")
+    p.add_argument("--out", type=Path, help="output table (.parquet or .csv); a folder with "
+                   "--params or --sweep")
     p.set_defaults(func=_run)
 
 
@@ -234,7 +249,139 @@ def summary(df: pd.DataFrame) -> str:
     return "\n".join(lines)
 
 
+def model_ride(*, road: str | None = None, speed: float = 80.0, duration: float = 40.0,
+               seed: int = 0, file: Path | None = None, dt: float = 1e-3):
+    """The ride that moves the model's platform: the seat frame under the cushion.
+
+    A synthetic road ride is taken without the seat transmissibility (`seat=None`): the
+    model's own seat contact (Sp, Ds, ...) is the cushion. A file is integrated as
+    `ride.ride_from_file` does, ramped in over 1 s so that the platform starts at rest.
+    """
+    from mjx_shm.comfort import ride
+
+    if file is not None:
+        return ride.ride_from_file(file, dt, fade_in=1.0)
+    return ride.synthetic_ride(road, speed, duration, dt, seed, seat=None)
+
+
+def _run_model(args: argparse.Namespace) -> int:
+    """--params with --ride/--road: simulate, then the table, figures and report in --out."""
+    from mjx_shm.comfort import plots, run as run_lib
+    from mjx_shm.simulate import rollout
+    from mjx_shm.simulate.commands import load_params
+
+    if (args.ride is None) == (args.road is None):
+        raise ValueError("--params needs one of --ride FILE or --road CLASS (with --speed)")
+    if args.seat is not None or args.timeseries is not None:
+        raise ValueError("--params simulates the model; --seat/--timeseries are for given "
+                         "signals (run them separately)")
+    out = args.out or Path("results/comfort")
+    r = model_ride(road=args.road, speed=args.speed, duration=args.duration, seed=args.seed,
+                   file=args.ride)
+    if args.road is not None:
+        source = f"SYNTHETIC road {args.road} {args.speed:g} km/h seed {args.seed}"
+    else:
+        source = args.ride.name
+    theta = load_params(args.params).to_array()
+    record = run_lib.simulate_rides(theta[None], [r], None, args.backend or "auto",
+                                    rollout.SimConfig(chunk_size=1))
+    if record.diverged[0]:
+        print("warning: the simulation diverged; its metrics are not a valid model output")
+    rows = run_lib.response_rows(record, 0, source=source, skip=args.skip, method=args.method,
+                                 tau=args.tau, synthetic=True)
+    df = pd.DataFrame(rows, columns=list(TABLE_COLUMNS))
+    meta = {"standard": "ISO 2631-1:1997", "method": args.method, "tau_s": f"{args.tau:g}",
+            "synthetic": "true", "params": str(args.params), "ride": source,
+            "backend": record.backend, "skip_s": f"{args.skip:g}",
+            "diverged": str(bool(record.diverged[0])).lower()}
+    out.mkdir(parents=True, exist_ok=True)
+    write_table(df, out / "comfort.parquet", meta)
+    df.to_csv(out / "comfort.csv", index=False)
+    write_ride(r, out / "ride.csv")
+    fs = run_lib.sample_rate(record)
+    first = int(round(args.skip * fs))
+    acc = {loc: {ax: a[first:] for ax, a in d.items()}
+           for loc, d in run_lib.response_accelerations(record, 0).items()}
+    title = f"{args.params}, {source}"
+    figures = {"spectra.png": plots.spectra_figure(acc, fs, title=title, method=args.method),
+               "running_rms.png": plots.running_rms_figure(acc, fs, tau=args.tau, title=title,
+                                                           method=args.method),
+               "comfort_bands.png": plots.comfort_band_figure(df, title=title)}
+    for name, fig in figures.items():
+        fig.savefig(out / name, dpi=120)
+    (out / "report.md").write_text(model_report(df, meta, list(figures)))
+    print(summary(df))
+    print(f"{len(df)} rows, figures and report.md -> {out} (backend {record.backend}; "
+          f"SYNTHETIC model output)")
+    return 0
+
+
+def model_report(df: pd.DataFrame, meta: dict[str, str], figures: list[str]) -> str:
+    """A short markdown report: inputs, per-location key metrics, the figures."""
+    from mjx_shm.comfort.sweep import markdown_table
+
+    rows = []
+    for loc, g in df.groupby("location", sort=False):
+        get = lambda ax, m: g[(g.axis == ax) & (g.metric == m)]  # noqa: E731
+        row = {"location": loc}
+        for ax in TRANSLATIONS:
+            v = get(ax, "rms")
+            row[f"a_w {ax} (m/s^2)"] = float(v.value.iloc[0]) if len(v) else math.nan
+        vtv, vdv, band = get("xyz", "vtv_comfort"), get("z", "vdv"), get("xyz", "comfort_band")
+        row["a_v (m/s^2)"] = float(vtv.value.iloc[0]) if len(vtv) else math.nan
+        row["VDV z (m/s^1.75)"] = float(vdv.value.iloc[0]) if len(vdv) else math.nan
+        row["Annex C"] = band.text.iloc[0] if len(band) else ""
+        rows.append(row)
+    lines = ["# Motion comfort (SYNTHETIC model output)", "",
+             f"Parameters `{meta['params']}`; ride: {meta['ride']}; backend "
+             f"{meta['backend']}; the first {meta['skip_s']} s left out; weighting by "
+             f"{meta['method']}. The seat is the platform (the seat frame under the model's "
+             "cushion contact); head, trunk and pelvis take the seat-surface weightings and "
+             "k-factors, an index beyond the standard (docs/comfort.md).", "",
+             markdown_table(pd.DataFrame(rows)), "",
+             "Every metric per axis and location: `comfort.csv` / `comfort.parquet`.", ""]
+    if meta.get("diverged") == "true":
+        lines += ["**The simulation diverged: these numbers are not a valid model output.**",
+                  ""]
+    lines += [f"![{f}]({f})" for f in figures]
+    return "\n".join(lines) + "\n"
+
+
+def _run_sweep(args: argparse.Namespace) -> int:
+    from mjx_shm.comfort import sweep
+
+    spec = sweep.load(args.sweep)
+    if args.backend is not None:
+        spec["simulation"]["backend"] = args.backend
+    out = args.out or Path("results") / spec["name"]
+    r = spec["ride"]
+    dt = float(spec["simulation"].get("timestep", 1e-3))
+
+    def ride_for(speed):
+        if "file" in r:
+            return model_ride(file=Path(r["file"]), dt=dt)
+        return model_ride(road=r["road"], speed=float(speed if speed is not None
+                                                      else r.get("speed", 80.0)),
+                          duration=float(r.get("duration", 12.0)), seed=int(r.get("seed", 0)),
+                          dt=dt)
+
+    grid, _, record = sweep.run(spec, out, ride_for)
+    print(sweep.markdown_table(grid.drop(columns=["metric"])))
+    print(f"{grid.metric.iloc[0]} over {len(grid)} grid points in one batch (backend "
+          f"{record.backend}) -> {out}")
+    return 0
+
+
 def _run(args: argparse.Namespace) -> int:
+    if args.sweep is not None:
+        return _run_sweep(args)
+    if args.params is not None:
+        return _run_model(args)
+    if args.ride is not None:
+        raise ValueError("--ride drives the model: give --params (for a file's own metrics "
+                         "use --seat FILE)")
+    if args.out is None:
+        raise ValueError("--out TABLE is required")
     if args.seat is None and args.road is None and args.timeseries is None:
         raise ValueError("give at least one of --seat FILE, --road CLASS, --timeseries FILE")
     if args.seat is not None and args.road is not None:

@@ -22,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import warnings
 
 import numpy as np
 import pandas as pd
@@ -30,6 +31,9 @@ from mjx_shm.simulate.signal import PlatformSignal, integrate_spectrum, ramp_in
 
 AXES: tuple[str, ...] = ("x", "y", "z")
 ACC_COLUMNS: dict[str, str] = {"x": "ax", "y": "ay", "z": "az"}
+# Column names taken for angular seat motion (roll/pitch/yaw, or a rotation axis): warned
+# about and ignored, since the platform only translates.
+ANGULAR_HINTS = ("roll", "pitch", "yaw", "ang", "omega", "arx", "ary", "arz", "wx", "wy", "wz")
 BAND_HI = 12.0   # Hz: the thesis's excitation band; a record must be sampled at >= 2x this
 _GRID_TOL = 1e-6
 
@@ -154,6 +158,11 @@ def read_acceleration_file(path: str | os.PathLike, *, time_column: str = "time"
         raise ValueError(f"{path}: missing time column {time_column!r}; found "
                          f"{list(table.columns)}")
     present = {ax: col for ax, col in columns.items() if col in table.columns}
+    angular = [c for c in table.columns if any(k in str(c).lower() for k in ANGULAR_HINTS)]
+    if angular:
+        warnings.warn(f"{path}: column(s) {angular} ignored: the model's platform translates "
+                      "only (x, y, z); seat rotations are not simulated (docs/comfort.md)",
+                      stacklevel=2)
     if not present:
         raise ValueError(f"{path}: none of the acceleration columns {list(columns.values())} "
                          f"(m/s^2); found {list(table.columns)}")
