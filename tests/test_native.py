@@ -86,17 +86,36 @@ def test_diverging_row_is_flagged_like_the_reference(nat, ref):
     assert not segs[0].any() and segs[1].any()
 
 
+def _three_axis(duration, seeds):
+    """Platform motion along x, y and z at once: three independent random vibrations."""
+    parts = [signal.random_vibration(duration=duration, seed=s, fade_in=0.2) for s in seeds]
+    cols = [np.stack([getattr(p, f) for p in parts], axis=1)
+            for f in ("acceleration", "velocity", "displacement")]
+    return signal.PlatformSignal(time=parts[0].time, acceleration=cols[0], velocity=cols[1],
+                                 displacement=cols[2], dt=parts[0].dt)
+
+
+def test_three_axis_motion_equals_mujoco_c(nat, ref):
+    """Combined fore-aft, lateral and vertical shaking: as the reference, to AGREEMENT."""
+    theta = params.get_set("thesis_grid").to_array()
+    sig = _three_axis(1.0, (11, 12, 13))
+    got, want = nat.simulate(theta, sig), ref.simulate(theta, sig)
+    np.testing.assert_array_equal(got.platform, want.platform)
+    assert np.abs(want.segments).max() > 1e3 * AGREEMENT
+    np.testing.assert_allclose(got.segments, want.segments, rtol=0, atol=AGREEMENT)
+
+
 def test_combined_motion_with_one_axis_equals_that_axis(nat):
     """A (T, 3) platform signal with only z non-zero gives the one-axis z run exactly."""
     one = signal.random_vibration(duration=0.5, axis="z", seed=4, fade_in=0.2)
     disp, vel = signal.translation(one)
-
-    class Combined:       # any signal with (T, 3) displacement and velocity
-        displacement, velocity = disp, vel
-
+    acc = np.zeros_like(disp)
+    acc[:, 2] = one.acceleration
+    three = signal.PlatformSignal(time=one.time, acceleration=acc, velocity=vel,
+                                  displacement=disp, dt=one.dt)
     theta = params.get_set("thesis_grid").to_array()
     a, _, _ = nat.simulate_rows(theta[None], [one], [0])
-    b, _, _ = nat.simulate_rows(theta[None], [Combined()], [0])
+    b, _, _ = nat.simulate_rows(theta[None], [three], [0])
     np.testing.assert_array_equal(a, b)
 
 
