@@ -258,3 +258,46 @@ def test_gains_cli_errors(tmp_path, capsys):
     jitter.to_parquet(bad)
     assert cli.main(["gains", str(bad), "--out", str(tmp_path / "o.parquet")]) == 2
     assert "not uniformly sampled" in capsys.readouterr().err
+
+
+# ---- ensembles of records (issue 24) -------------------------------------------------------
+
+def test_ensemble_of_one_record_is_the_single_record_estimate():
+    rng = np.random.default_rng(3)
+    u = rng.standard_normal(600)
+    y = 0.7 * np.roll(u, 2)[None, :] + 0.1 * rng.standard_normal((4, 600))
+    cfg = spectra.WelchConfig(fs=20.0, nperseg=100)
+    f1, h1, c1 = spectra.frequency_response(u, y, cfg)
+    fk, hk, ck = spectra.ensemble_frequency_response(u[None], y[:, None], cfg)
+    np.testing.assert_array_equal(f1, fk)
+    np.testing.assert_allclose(hk, h1, rtol=1e-14, atol=0)
+    np.testing.assert_allclose(ck, c1, rtol=1e-14, atol=1e-15)
+
+
+def test_ensemble_equals_scipy_on_the_pooled_segments():
+    """K records: H1 and coherence from SciPy's periodograms of every segment of every record,
+    averaged together (what one long record with those segments would give)."""
+    rng = np.random.default_rng(4)
+    fs, n, k, nper, nover = 20.0, 430, 3, 128, 64
+    u = rng.standard_normal((k, n))
+    y = 0.5 * np.roll(u, 3, axis=-1)[None] + 0.2 * rng.standard_normal((2, k, n))   # (2, K, T)
+    cfg = spectra.WelchConfig(fs=fs, nperseg=nper, noverlap=nover)
+    freqs, h, coh = spectra.ensemble_frequency_response(u, y, cfg)
+    kw = dict(fs=fs, window="hann", nperseg=nper, noverlap=0, detrend="constant")
+    starts = range(0, n - nper + 1, nper - nover)
+    segs = [(u[r, s:s + nper], y[:, r, s:s + nper]) for r in range(k) for s in starts]
+    p_uy = np.mean([ss.csd(us[None], ys, **kw)[1] for us, ys in segs], axis=0)[:, 1:]
+    p_uu = np.mean([ss.welch(us, **kw)[1] for us, _ in segs], axis=0)[1:]
+    p_yy = np.mean([ss.welch(ys, **kw)[1] for _, ys in segs], axis=0)[:, 1:]
+    np.testing.assert_allclose(freqs, ss.welch(u[0, :nper], **kw)[0][1:])
+    np.testing.assert_allclose(h, p_uy / p_uu, rtol=_SCIPY_RTOL)
+    np.testing.assert_allclose(coh, np.abs(p_uy) ** 2 / (p_uu * p_yy), rtol=_SCIPY_RTOL)
+    assert len(segs) == k * cfg.n_segments(n)
+
+
+def test_ensemble_rejects_mismatched_records():
+    cfg = spectra.WelchConfig(fs=20.0, nperseg=100)
+    with pytest.raises(ValueError, match="u must be"):
+        spectra.ensemble_frequency_response(np.zeros((2, 300)), np.zeros((3, 300)), cfg)
+    with pytest.raises(ValueError, match="shorter than one segment"):
+        spectra.ensemble_frequency_response(np.zeros((2, 50)), np.zeros((1, 2, 50)), cfg)

@@ -163,6 +163,46 @@ def frequency_response(u: jax.Array, y: jax.Array, cfg: WelchConfig
     return freqs, h, coh
 
 
+@functools.partial(jax.jit, static_argnames="cfg")
+def ensemble_frequency_response(u: jax.Array, y: jax.Array, cfg: WelchConfig
+                                ) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """H1 frequency response from an ensemble of K records of one length.
+
+    Each record's Welch spectra are averages over its segments; all records have the same
+    number of segments, so the mean over records is the Welch average over every segment of
+    every record: K records of length T/K-plus-a-transient estimate H1 and coherence like one
+    record holding the same number of segments (issue 24's ensembles, docs/signal.md).
+    K = 1 is `frequency_response`.
+
+    Args:
+      u: (K, T) input of each record.
+      y: (..., K, T) outputs, record axis second to last.
+      cfg: Welch settings (static).
+
+    Returns:
+      freqs (F,), H (..., F), coherence (..., F), as `frequency_response`.
+    """
+    if u.ndim != 2 or y.shape[-2:] != u.shape:
+        raise ValueError("ensemble_frequency_response: u must be (K, T) and y (..., K, T); "
+                         f"got {u.shape}, {y.shape}")
+    if u.shape[1] < cfg.nperseg:
+        raise ValueError(
+            f"ensemble_frequency_response: records of {u.shape[1]} samples are shorter than "
+            f"one segment ({cfg.nperseg} samples = {cfg.nperseg / cfg.fs:g} s)")
+    kw = _welch_kwargs(cfg)
+    u_b = jnp.reshape(u, (1,) * (y.ndim - 2) + u.shape)      # (1..., K, T)
+    freqs, p_uy = jsig.csd(u_b, y, **kw)                      # (..., K, F+1)
+    _, p_uu = jsig.welch(u_b, **kw)
+    _, p_yy = jsig.welch(y, **kw)
+    p_uy, p_uu, p_yy = (jnp.mean(p[..., 1:], axis=-2) for p in (p_uy, p_uu, p_yy))
+    uu_ok = p_uu > 0
+    h = jnp.where(uu_ok, p_uy / jnp.where(uu_ok, p_uu, 1.0), jnp.nan)
+    den = p_uu * p_yy
+    den_ok = den > 0
+    coh = jnp.where(den_ok, jnp.abs(p_uy) ** 2 / jnp.where(den_ok, den, 1.0), 0.0)
+    return freqs[1:], h, coh
+
+
 def gain_phase(h: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Gain |H| and phase angle(H) in degrees."""
     return jnp.abs(h), jnp.degrees(jnp.angle(h))
