@@ -43,8 +43,7 @@ def sensitivity_map(sens: pd.DataFrame, path: Path, synthetic: bool) -> Path:
 def correlation_matrix(names, corr: np.ndarray, path: Path, synthetic: bool) -> Path:
     """Correlation of the fitted log parameters (grey: not determined)."""
     fig, ax = plt.subplots(figsize=(1.5 + 0.35 * len(names), 1.2 + 0.35 * len(names)))
-    cmap = plt.get_cmap("RdBu_r").copy()
-    cmap.set_bad("0.8")
+    cmap = plt.get_cmap("RdBu_r").with_extremes(bad="0.8")
     im = ax.imshow(np.ma.masked_invalid(corr), vmin=-1, vmax=1, cmap=cmap)
     ax.set_xticks(range(len(names)), names, rotation=90, fontsize=8)
     ax.set_yticks(range(len(names)), names, fontsize=8)

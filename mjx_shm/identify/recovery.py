@@ -4,7 +4,7 @@ N hidden parameter sets are drawn inside the Table 3-5 bounds (uniform in the lo
 u of the free parameters, 10 % of each range inside both ends; the other parameters keep the
 start set's values). Each becomes a SYNTHETIC reference: the model's gains at the hidden set,
 simulated with its own excitation seed (signal seed + 10 (k + 1)) and its own multiplicative
-noise draw, all N in one simulation batch (`synthetic_references`); a hidden set whose
+noise draw, all N in one batch of a batched backend (`synthetic_references`); a hidden set whose
 simulation diverges is dropped (and logged). Each reference is then fitted from the same
 start by Levenberg-Marquardt in u on the criterion's weighted residuals (residuals.py), every
 iteration's central-difference Jacobians of all N fits in one simulation batch (on a GPU the N
@@ -26,8 +26,8 @@ import pandas as pd
 from mjx_shm.criterion import reference as reference_lib
 from mjx_shm.identify import information, jacobian, residuals as residuals_lib
 from mjx_shm.identify.space import LogSpace
-from mjx_shm.search import evaluate
-from mjx_shm.search.simulation import SimSettings, Simulation, judged
+from mjx_shm.search import evaluate, refine
+from mjx_shm.search.simulation import SimSettings, Simulation, judged, resolve_backend
 from mjx_shm.simulate import rollout
 from mjx_shm.simulate.backend import make_backend
 
@@ -35,6 +35,7 @@ log = logging.getLogger(__name__)
 
 SEED_STRIDE = 10          # hidden set k's excitation: signal_seed + SEED_STRIDE * (k + 1)
 LAMBDA0 = 1e-2            # Levenberg-Marquardt damping at the start (relative to diag J^T J)
+MAX_STEP = 0.5            # largest change of any u in one iteration (a factor e^0.5 = 1.65)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,6 +49,8 @@ class RecoverySettings:
       iterations: Levenberg-Marquardt iterations per fit.
       step: central-difference step in u.
       margin: hidden sets are drawn this fraction of each u range inside the bounds.
+      same_excitation: every reference with the fit's own random vibration (noise is then the
+        only difference between model and reference: a check of the intervals alone).
     """
 
     n: int = 8
@@ -56,6 +59,7 @@ class RecoverySettings:
     iterations: int = 6
     step: float = jacobian.STEP
     margin: float = 0.1
+    same_excitation: bool = False
 
     def __post_init__(self):
         if self.n < 1 or self.iterations < 0 or self.noise < 0 or self.step <= 0:
@@ -70,7 +74,8 @@ def hidden_references(settings: SimSettings, space: LogSpace, base, rs: Recovery
     rng = np.random.default_rng(rs.seed)
     u_hidden = space.draw(rng, rs.n, rs.margin)                         # (N, P)
     thetas = space.embed(u_hidden, base)                                # (N, 32)
-    seeds = [settings.signal_seed + SEED_STRIDE * (k + 1) for k in range(rs.n)]
+    seeds = [settings.signal_seed + (0 if rs.same_excitation else SEED_STRIDE * (k + 1))
+             for k in range(rs.n)]
     refs = synthetic_references(settings, thetas, motions, rs.noise,
                                 [rs.seed + k for k in range(rs.n)], seeds)
     keep = [k for k, r in enumerate(refs) if r is not None]
@@ -87,7 +92,14 @@ def synthetic_references(settings: SimSettings, thetas, motions, noise: float, n
     """SYNTHETIC references of N sets, all simulated in ONE backend batch: set k with the
     random vibration of `signal_seeds[k]` (fixed-length settle), its gains times
     (1 + noise N(0, 1)) drawn with `noise_seeds[k]` (`evaluate.noisy_gains_table`).
-    None for a set that diverged."""
+    None for a set that diverged. With the MuJoCo C backend: in this process, one after
+    another (`refine.synthetic_reference`, the same engine and settle)."""
+    if resolve_backend(settings.backend, settings.devices) == "mujoco":
+        # MuJoCo C in this process, one set after another: no worker pool to start (the
+        # pool's start-up costs more than a few short references on a CPU).
+        return [_in_process_reference(dataclasses.replace(settings, signal_seed=s), theta,
+                                      motions, noise, n) for theta, n, s
+                in zip(thetas, noise_seeds, signal_seeds)]
     fixed = jacobian.FixedSettleSettings(**dataclasses.asdict(settings))
     backend = make_backend(settings.backend, fixed.sim_config())
     signals, rows, which = [], [], []
@@ -127,6 +139,14 @@ def synthetic_references(settings: SimSettings, thetas, motions, noise: float, n
     return out
 
 
+def _in_process_reference(settings, theta, motions, noise, seed):
+    try:
+        return refine.synthetic_reference(settings, theta, motions, noise=noise, seed=seed)
+    except ValueError as err:                  # the hidden set diverged
+        log.warning("recovery: %s", err)
+        return None
+
+
 def grouped_residuals(sim: Simulation, layouts, space: LogSpace, base):
     """u rows (N k, P), point-major (row i belongs to fit i // k) -> (residuals, diverged),
     each fit's rows against its own reference; all rows in one simulation batch."""
@@ -149,7 +169,8 @@ def grouped_residuals(sim: Simulation, layouts, space: LogSpace, base):
 
 def fit_many(fn_points, fn_rows, space: LogSpace, u_start, iterations: int,
              step: float = jacobian.STEP):
-    """Levenberg-Marquardt of N fits at once.
+    """Levenberg-Marquardt of N fits at once (steps capped at MAX_STEP in u, clipped to the
+    bounds; a step is taken only where it lowers the fit's sum of squares).
 
     Args:
       fn_points: u (N, P) -> (r (N, R), diverged (N,)), one row per fit.
@@ -176,7 +197,9 @@ def fit_many(fn_points, fn_rows, space: LogSpace, u_start, iterations: int,
         cand = u.copy()
         for i in np.flatnonzero(~failed):
             a = jtj[i] + lam[i] * np.diag(np.maximum(np.diag(jtj[i]), 1e-12))
-            cand[i] = space.clip_u(u[i] - np.linalg.lstsq(a, g[i], rcond=None)[0])
+            du = -np.linalg.lstsq(a, g[i], rcond=None)[0]
+            du *= min(1.0, MAX_STEP / max(float(np.max(np.abs(du))), 1e-300))
+            cand[i] = space.clip_u(u[i] + du)
         r_c, div_c = fn_points(cand)
         better = ~failed & ~div_c & np.isfinite(r_c).all(1) & (np.sum(r_c**2, axis=1) < rss)
         u = np.where(better[:, None], cand, u)

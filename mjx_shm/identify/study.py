@@ -226,8 +226,11 @@ def report_lines(an, summary, cmp, rec, synthetic: bool, ids: IdentifySettings, 
         md.append("")
     if rec is not None:
         cov = rec["coverage"]
+        excitation = ("all with the fit's own excitation" if ids.recovery.same_excitation
+                      else "each with its own excitation")
         md += ["### Recovery study (SYNTHETIC references)", "",
                f"{ids.recovery.n} hidden sets, noise {ids.recovery.noise:g}, "
+               f"{excitation}, "
                f"{ids.recovery.iterations} Levenberg-Marquardt iterations each, "
                f"{rec['wall_s']:.0f} s; {rec['n_dropped']} hidden sets dropped (their "
                f"simulation diverged), {rec['n_failed']} fits failed (a Jacobian simulation "

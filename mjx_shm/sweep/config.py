@@ -20,10 +20,11 @@ import yaml
 from mjx_shm.model import names, params as params_lib
 from mjx_shm.search.grid import Axis, GridError, PairGrid
 from mjx_shm.search.loop import SCHEDULES, SearchSettings, check_concurrent
+from mjx_shm.search.settings import BAND, MODES as REFINE_MODES, RefineSettings
+from mjx_shm.simulate.settings import FADE_IN_S, SimSettings
 
 CRITERIA = ("new", "original")            # Eqs 6.1-6.4 / Eqs 3.2-3.7
-_BAND_HZ = 8.0                            # criterion band (0, 8] Hz: sampling must resolve it
-FADE_IN_S = 1.0                           # signal.random_vibration's default fade-in (s)
+CHUNK_SIZE = 128                          # `batch.chunk_size` unless given
 
 # Stiffness -> its damping, for the same joint (Table 2-4) or contact (Table 2-5).
 STIFFNESS_DAMPING: dict[str, str] = {
@@ -155,18 +156,6 @@ class StartSpec:
 
 
 @dataclass(frozen=True)
-class SimulationSpec:
-    """Simulation settings handed to the evaluator."""
-
-    timestep: float = 0.001
-    duration: float = 40.0
-    sample_rate: float = 100.0
-    settle_time: float = 3.0
-    signal_seed: int = 0
-    backend: str = "auto"
-
-
-@dataclass(frozen=True)
 class CriterionSpec:
     """`name` in `CRITERIA`; `g_ref` (Eq 3.2) for "original" only, None: the default."""
 
@@ -174,43 +163,15 @@ class CriterionSpec:
     g_ref: float | None = None
 
 
-@dataclass(frozen=True)
-class BatchSpec:
-    chunk_size: int = 128
-    devices: int | None = None       # local devices the batch is sharded over (None: all)
+def free_params(pairs) -> tuple[str, ...]:
+    """The parameters of `pairs` in order (each once): what `refine:` and `identify:`
+    free when they list none."""
+    return tuple(dict.fromkeys(n for g in pairs for n in g.names))
 
 
-REFINE_MODES = ("reverse", "forward")     # mjx_shm.search.refine.MODES
-
-
-@dataclass(frozen=True)
-class RefineSpec:
-    """Optional gradient refinement after the grid search (YAML `refine:`, docs/refine.md).
-
-    Not part of the definition hash: it runs after the search and never changes its nodes.
-    Defaults mirror `mjx_shm.search.refine` (not imported here: it needs JAX).
-
-    Attributes:
-      params: free parameters; () means every parameter of `pairs`.
-      motions: motions whose criteria are summed.
-      iterations, learning_rate, mode, starts, spread, seed: `refine.RefineSettings`
-        (iterations, learning_rate, mode, n_starts, start_spread, seed).
-    """
-
-    params: tuple[str, ...] = ()
-    motions: tuple[str, ...] = names.MOTIONS
-    iterations: int = 30
-    learning_rate: float = 0.05
-    mode: str = "reverse"
-    starts: int = 1
-    spread: float = 1.0
-    seed: int = 0
-
-    def free_params(self, pairs) -> tuple[str, ...]:
-        """`params`, or the parameters of `pairs` in order (each once)."""
-        if self.params:
-            return self.params
-        return tuple(dict.fromkeys(n for g in pairs for n in g.names))
+def default_refine(pairs) -> RefineSettings:
+    """`refine: true`: the defaults of `RefineSettings`, freeing every parameter of `pairs`."""
+    return RefineSettings(params=free_params(pairs))
 
 
 IDENTIFY_JACOBIANS = ("central", "autodiff", "both")   # mjx_shm.identify.study.JACOBIAN_MODES
@@ -228,7 +189,8 @@ class IdentifySpec:
       jacobian: "central", "autodiff" or "both"; step: central-difference step in log space.
       sigma: noise level from the "residuals" or the reference's "coherence".
       recovery: hidden sets of a recovery study (0: none); noise, seed, iterations: its
-        synthetic references' noise, the draws' seed, Levenberg-Marquardt iterations.
+        synthetic references' noise, the draws' seed, Levenberg-Marquardt iterations;
+        same_excitation: references with the fit's own excitation (noise the only difference).
     """
 
     params: tuple[str, ...] = ()
@@ -240,6 +202,7 @@ class IdentifySpec:
     noise: float = 0.05
     seed: int = 0
     iterations: int = 6
+    same_excitation: bool = False
 
     def free_params(self, pairs) -> tuple[str, ...]:
         """`params`, or the parameters of `pairs` in order (each once)."""
@@ -256,13 +219,12 @@ class SweepConfig:
     reference: ReferenceSpec
     pairs: tuple[PairGrid, ...]
     start: StartSpec = field(default_factory=StartSpec)
-    simulation: SimulationSpec = field(default_factory=SimulationSpec)
+    simulation: SimSettings = field(default_factory=lambda: SimSettings(chunk_size=CHUNK_SIZE))
     criterion: CriterionSpec = field(default_factory=CriterionSpec)
     loop: SearchSettings = field(default_factory=SearchSettings)
-    batch: BatchSpec = field(default_factory=BatchSpec)
     output: Path = Path("results")
     source: Path | None = None
-    refine: RefineSpec | None = None          # gradient refinement after the search
+    refine: RefineSettings | None = None      # gradient refinement after the search
     identify: IdentifySpec | None = None      # identifiability analysis after the search
 
     @property
@@ -274,14 +236,16 @@ class SweepConfig:
         return self.start.theta()
 
     def definition(self) -> dict[str, Any]:
-        """Everything that decides the search path (not: name, output, batch, and the
-        stopping settings max_passes/abs_tol/rel_tol, so a run can be extended)."""
+        """Everything that decides the search path (not: name, output, the batch sizes
+        chunk_size/devices, and the stopping settings max_passes/abs_tol/rel_tol, so a run
+        can be extended)."""
         ref = ({"synthetic": asdict(self.reference.synthetic)} if self.reference.synthetic
                else {"file_sha256": _file_hash(self.reference.file)})
         return {
             "reference": ref,
             "start": [float(x) for x in self.start_theta()],
-            "simulation": asdict(self.simulation),
+            "simulation": {k: v for k, v in asdict(self.simulation).items()
+                           if k not in ("chunk_size", "devices")},
             "criterion": asdict(self.criterion),
             "pairs": [{"motion": g.motion, g.stiffness.name: list(g.stiffness.values),
                        g.damping.name: list(g.damping.values), "order": list(g.names)}
@@ -294,7 +258,7 @@ class SweepConfig:
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-# --- Bundled sets and grids (mjx_shm.model.params, imported lazily). -----------------
+# --- Bundled sets and grids (mjx_shm.model.params). ---------------------------------
 
 def _vector(values: Mapping[str, float]) -> np.ndarray:
     return np.array([float(values[n]) for n in names.PARAM_NAMES], dtype=float)
@@ -318,9 +282,7 @@ def params_to_vector(p: Any) -> np.ndarray:
 
 def bundled_set(name: str) -> np.ndarray:
     """`mjx_shm.model.params.get_set(name)` as a (32,) vector."""
-    from mjx_shm.model.params import get_set   # lazy: the model package may be absent
-
-    return params_to_vector(get_set(name))
+    return params_to_vector(params_lib.get_set(name))
 
 
 def table_axis(name: str, finer: int = 1) -> Axis:
@@ -331,11 +293,9 @@ def table_axis(name: str, finer: int = 1) -> Axis:
     Raises:
       KeyError: no bundled grid for `name`.
     """
-    from mjx_shm.model import params as P      # lazy, as above
-
-    if name not in P.GRID_TABLE:
+    if name not in params_lib.GRID_TABLE:
         raise KeyError(name)
-    return Axis.from_values(name, P.grid_values(name, finer))
+    return Axis.from_values(name, params_lib.grid_values(name, finer))
 
 
 def load_param_file(path: Path) -> dict[str, float]:
@@ -495,12 +455,19 @@ def _start(ctx: _Ctx, value) -> StartSpec:
     return StartSpec(set=None, file=path, file_values=file_values, values=values)
 
 
-def _simulation(ctx: _Ctx, value) -> SimulationSpec:
-    keys = tuple(f.name for f in SimulationSpec.__dataclass_fields__.values())
-    d = ctx.mapping(value or {}, "simulation", keys)
-    base = SimulationSpec()
+SIMULATION_KEYS = ("timestep", "duration", "sample_rate", "settle_time", "signal_seed",
+                   "backend")                 # the YAML's `simulation:` block
+BATCH_KEYS = ("chunk_size", "devices")        # the YAML's `batch:` block
+
+
+def _simulation(ctx: _Ctx, value, batch) -> SimSettings:
+    """`SimSettings` from the `simulation:` and `batch:` blocks."""
+    d = ctx.mapping(value or {}, "simulation", SIMULATION_KEYS)
+    b = ctx.mapping(batch or {}, "batch", BATCH_KEYS)
+    base = SimSettings()
     p = lambda k: f"simulation.{k}"  # noqa: E731
-    spec = SimulationSpec(
+    devices = b.get("devices")
+    spec = SimSettings(
         timestep=ctx.number(d.get("timestep", base.timestep), p("timestep"), strict=True),
         duration=ctx.number(d.get("duration", base.duration), p("duration"), strict=True),
         sample_rate=ctx.number(d.get("sample_rate", base.sample_rate), p("sample_rate"),
@@ -508,7 +475,11 @@ def _simulation(ctx: _Ctx, value) -> SimulationSpec:
         settle_time=ctx.number(d.get("settle_time", base.settle_time), p("settle_time")),
         signal_seed=ctx.number(d.get("signal_seed", base.signal_seed), p("signal_seed"),
                                integer=True),
-        backend=ctx.string(d.get("backend", base.backend), p("backend"), names.BACKENDS))
+        backend=ctx.string(d.get("backend", base.backend), p("backend"), names.BACKENDS),
+        chunk_size=ctx.number(b.get("chunk_size", CHUNK_SIZE), "batch.chunk_size", low=1,
+                              integer=True),
+        devices=None if devices is None else ctx.number(devices, "batch.devices", low=1,
+                                                        integer=True))
     if spec.timestep * spec.sample_rate > 1 + 1e-9:
         raise ctx.error(p("timestep"), f"{spec.timestep:g} s is longer than the sample "
                                        f"interval {1 / spec.sample_rate:g} s (sample_rate "
@@ -520,10 +491,11 @@ def _simulation(ctx: _Ctx, value) -> SimulationSpec:
     if per_sample < 1 - 1e-9 or abs(per_sample - round(per_sample)) > 1e-9 * per_sample:
         raise ctx.error(p("sample_rate"), f"{spec.sample_rate:g} Hz is not the simulation rate "
                                           f"{1 / spec.timestep:g} Hz divided by an integer")
-    if spec.sample_rate <= 2 * _BAND_HZ:
+    band_hz = BAND[1]                 # sampling must resolve the criterion band
+    if spec.sample_rate <= 2 * band_hz:
         raise ctx.error(p("sample_rate"), f"{spec.sample_rate:g} Hz cannot resolve the "
-                                          f"criterion band up to {_BAND_HZ:g} Hz (need > "
-                                          f"{2 * _BAND_HZ:g} Hz)")
+                                          f"criterion band up to {band_hz:g} Hz (need > "
+                                          f"{2 * band_hz:g} Hz)")
     return spec
 
 
@@ -639,13 +611,13 @@ def _loop(ctx: _Ctx, value) -> SearchSettings:
         schedule=ctx.string(d.get("schedule", base.schedule), "loop.schedule", SCHEDULES))
 
 
-def _refine(ctx: _Ctx, value) -> RefineSpec | None:
+def _refine(ctx: _Ctx, value, pairs) -> RefineSettings | None:
     if value is None or value is False:
         return None
     d = ctx.mapping({} if value is True else value, "refine",
                     ("params", "motions", "iterations", "learning_rate", "mode", "starts",
                      "spread", "seed"))
-    base = RefineSpec()
+    base = default_refine(pairs)
     free = d.get("params", [])
     if not isinstance(free, list):
         raise ctx.error("refine.params", "expected a list of parameter names")
@@ -657,15 +629,16 @@ def _refine(ctx: _Ctx, value) -> RefineSpec | None:
         raise ctx.error("refine.motions", "expected a non-empty list of motions")
     motions = tuple(ctx.string(v, f"refine.motions[{i}]", names.MOTIONS)
                     for i, v in enumerate(motions))
-    return RefineSpec(
-        params=free, motions=motions,
+    return RefineSettings(
+        params=free or free_params(pairs), motions=motions,
         iterations=ctx.number(d.get("iterations", base.iterations), "refine.iterations",
                               integer=True),
         learning_rate=ctx.number(d.get("learning_rate", base.learning_rate),
                                  "refine.learning_rate", strict=True),
         mode=ctx.string(d.get("mode", base.mode), "refine.mode", REFINE_MODES),
-        starts=ctx.number(d.get("starts", base.starts), "refine.starts", low=1, integer=True),
-        spread=ctx.number(d.get("spread", base.spread), "refine.spread"),
+        n_starts=ctx.number(d.get("starts", base.n_starts), "refine.starts", low=1,
+                            integer=True),
+        start_spread=ctx.number(d.get("spread", base.start_spread), "refine.spread"),
         seed=ctx.number(d.get("seed", base.seed), "refine.seed", integer=True))
 
 
@@ -674,7 +647,7 @@ def _identify(ctx: _Ctx, value) -> IdentifySpec | None:
         return None
     d = ctx.mapping({} if value is True else value, "identify",
                     ("params", "motions", "jacobian", "step", "sigma", "recovery", "noise",
-                     "seed", "iterations"))
+                     "seed", "iterations", "same_excitation"))
     base = IdentifySpec()
     free = d.get("params", [])
     if not isinstance(free, list):
@@ -700,7 +673,9 @@ def _identify(ctx: _Ctx, value) -> IdentifySpec | None:
         noise=ctx.number(d.get("noise", base.noise), "identify.noise"),
         seed=ctx.number(d.get("seed", base.seed), "identify.seed", integer=True),
         iterations=ctx.number(d.get("iterations", base.iterations), "identify.iterations",
-                              integer=True))
+                              integer=True),
+        same_excitation=ctx.boolean(d.get("same_excitation", base.same_excitation),
+                                    "identify.same_excitation"))
 
 
 TOP_KEYS = ("name", "reference", "start", "simulation", "criterion", "pairs", "loop", "batch",
@@ -741,23 +716,17 @@ def parse_config(data: Any, source: str | Path = "<sweep>",
     if not force:
         _check_size(ctx, pairs, ctx.number(d.get("max_nodes", MAX_NODES), "max_nodes", low=1,
                                            integer=True))
-    batch = ctx.mapping(d.get("batch") or {}, "batch", ("chunk_size", "devices"))
-    devices = batch.get("devices")
     config = SweepConfig(
         name=name,
         reference=_reference(ctx, d["reference"]),
         pairs=pairs,
         start=_start(ctx, d.get("start", "thesis_initial")),
-        simulation=_simulation(ctx, d.get("simulation")),
+        simulation=_simulation(ctx, d.get("simulation"), d.get("batch")),
         criterion=_criterion(ctx, d.get("criterion")),
         loop=_loop(ctx, d.get("loop")),
-        batch=BatchSpec(ctx.number(batch.get("chunk_size", 128), "batch.chunk_size", low=1,
-                                   integer=True),
-                        None if devices is None else ctx.number(devices, "batch.devices", low=1,
-                                                                integer=True)),
         output=Path(ctx.string(d.get("output", f"results/{name}"), "output")),
         source=Path(source) if base_dir is not None else None,
-        refine=_refine(ctx, d.get("refine")),
+        refine=_refine(ctx, d.get("refine"), pairs),
         identify=_identify(ctx, d.get("identify")))
     if config.loop.schedule == "concurrent":
         try:
@@ -765,8 +734,7 @@ def parse_config(data: Any, source: str | Path = "<sweep>",
         except ValueError as err:
             raise ctx.error("loop.schedule", str(err)) from None
     if config.refine is not None:     # refinement needs bounds (Table 3-5) for its transform
-        unbounded = [n for n in config.refine.free_params(config.pairs)
-                     if n not in params_lib.GRID_TABLE]
+        unbounded = [n for n in config.refine.params if n not in params_lib.GRID_TABLE]
         if unbounded:
             raise ctx.error("refine.params", f"no Table 3-5 bounds for {unbounded}; list "
                             "bounded parameters explicitly")
@@ -795,6 +763,9 @@ def with_overrides(config: SweepConfig, *, output: str | Path | None = None,
     return config
 
 
-def simulation_spec(values: Mapping[str, Any], source: str = "<settings>") -> SimulationSpec:
-    """A validated `SimulationSpec` from a mapping (e.g. CLI flags); errors name `source`."""
-    return _simulation(_Ctx(source, Path.cwd()), dict(values))
+def simulation_spec(values: Mapping[str, Any], source: str = "<settings>") -> SimSettings:
+    """Validated `SimSettings` from one mapping of `simulation:` and `batch:` keys (e.g. CLI
+    flags over a sweep's settings); errors name `source`."""
+    values = dict(values)
+    batch = {k: values.pop(k) for k in BATCH_KEYS if k in values}
+    return _simulation(_Ctx(source, Path.cwd()), values, batch)

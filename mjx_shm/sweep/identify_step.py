@@ -8,6 +8,7 @@ parameters (by default those of the sweep's pairs).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 from dataclasses import replace
 from pathlib import Path
@@ -20,7 +21,8 @@ log = logging.getLogger(__name__)
 
 
 def identify_after_search(config, theta, out: str | Path, reference=None,
-                          spec: IdentifySpec | None = None) -> dict:
+                          spec: IdentifySpec | None = None,
+                          reference_folder: str | Path | None = None) -> dict:
     """The analysis at `theta` (32,) with `config`'s settings, written into `out`
     (identify.parquet, plots/identify_*.png, identify_report.md; `identify.study`).
 
@@ -30,19 +32,19 @@ def identify_after_search(config, theta, out: str | Path, reference=None,
       out: folder written.
       reference: the evaluator's reference (None: the sweep's, from its file or cached).
       spec: settings (default `config.identify`, or the defaults when it has none).
+      reference_folder: where a synthetic reference is cached (default `out`).
     """
     from mjx_shm.identify import recovery, study
     from mjx_shm.search.evaluate import sweep_reference
-    from mjx_shm.search.simulation import SimSettings
 
     spec = spec or config.identify or IdentifySpec()
     out = Path(out)
-    settings = SimSettings.from_spec(config.simulation, chunk_size=config.batch.chunk_size,
-                                     devices=config.batch.devices)
+    settings = config.simulation
     if reference is None:
-        reference = sweep_reference(config, settings, out)
+        reference = sweep_reference(config.reference, settings, out)
     rs = (recovery.RecoverySettings(n=spec.recovery, noise=spec.noise, seed=spec.seed,
-                                    iterations=spec.iterations, step=spec.step)
+                                    iterations=spec.iterations, step=spec.step,
+                                    same_excitation=spec.same_excitation)
           if spec.recovery > 0 else None)
     ids = study.IdentifySettings(params=spec.free_params(config.pairs), motions=spec.motions,
                                  criterion=config.criterion.name, g_ref=config.criterion.g_ref,
@@ -81,6 +83,8 @@ def register(subparsers) -> None:
     p.add_argument("--noise", type=float, help="recovery references' relative noise")
     p.add_argument("--iterations", type=int, help="Levenberg-Marquardt iterations per fit")
     p.add_argument("--seed", type=int, help="recovery draws' seed")
+    p.add_argument("--same-excitation", action="store_true", default=None,
+                   help="recovery references with the fit's own excitation (noise only)")
     p.add_argument("--duration", type=float, help="override simulation.duration (s)")
     p.add_argument("--settle-time", type=float, help="override simulation.settle_time (s)")
     p.add_argument("--backend", help="override simulation.backend")
@@ -118,21 +122,26 @@ def _identify(args: argparse.Namespace) -> int:
         spec = replace(spec, params=free)
     if args.motions:
         spec = replace(spec, motions=tuple(m.strip() for m in args.motions.split(",")))
-    for key in ("jacobian", "sigma", "step", "recovery", "noise", "iterations", "seed"):
+    for key in ("jacobian", "sigma", "step", "recovery", "noise", "iterations", "seed",
+                "same_excitation"):
         if getattr(args, key) is not None:
             spec = replace(spec, **{key: getattr(args, key)})
-    sim = {k: getattr(config.simulation, k) for k in ("timestep", "duration", "sample_rate",
-                                                       "settle_time", "signal_seed", "backend")}
+    sim = dataclasses.asdict(config.simulation)
     for key in ("duration", "settle_time", "backend"):
         if getattr(args, key) is not None:
             sim[key] = getattr(args, key)
     config = replace(config, simulation=simulation_spec(sim, source="command line"))
     if args.chunk_size is not None:
-        config = replace(config, batch=replace(config.batch, chunk_size=args.chunk_size))
+        config = replace(config, simulation=replace(config.simulation, chunk_size=args.chunk_size))
     theta, where = _theta(config, args.params)
     out = Path(args.out) if args.out else Path(config.output) / "identify"
     log.info("identify: parameter set from %s", where)
-    res = identify_after_search(config, theta, out, spec=spec)
+    # a synthetic reference the sweep has already simulated is reused from its folder (never
+    # written there: with changed simulation settings it is simulated into `out`)
+    cached = Path(config.output) / "reference_synthetic.parquet"
+    folder = (config.output if cached.is_file() and args.duration is None
+              and args.settle_time is None else out)
+    res = identify_after_search(config, theta, out, spec=spec, reference_folder=folder)
     labels = res["summary"]["label"].value_counts().to_dict()
     print(f"wrote {out / 'identify.parquet'} and {out / 'identify_report.md'}: "
           + ", ".join(f"{v} {k}" for k, v in labels.items()))
