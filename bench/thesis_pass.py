@@ -21,7 +21,8 @@ import jax
 import numpy as np
 
 from mjx_shm.model import names
-from mjx_shm.search import evaluate, loop
+from mjx_shm.search import loop
+from mjx_shm.sweep import runner
 from mjx_shm.sweep.config import load_config, with_overrides
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -52,10 +53,10 @@ def main():
         config = dataclasses.replace(config, simulation=dataclasses.replace(
             config.simulation, backend=args.backend))
     out_file = args.out / f"thesis_pass{args.tag}.json"
-    info.update(duration_s=config.simulation.duration, chunk_size=config.batch.chunk_size,
+    info.update(duration_s=config.simulation.duration, chunk_size=config.simulation.chunk_size,
                 nodes=config.n_nodes)
     t0 = time.perf_counter()
-    ev = evaluate.build_evaluator(config)          # simulates the SYNTHETIC reference
+    ev = runner.build_default_evaluator(config)    # simulates the SYNTHETIC reference
     info["reference_s"] = time.perf_counter() - t0
     info["backend"] = ev.sim.backend
     t0 = time.perf_counter()                       # compile: one warm-up batch

@@ -16,6 +16,7 @@ from mjx_shm.model import names, params
 from mjx_shm.response import spectra
 from mjx_shm.search import evaluate
 from mjx_shm.simulate import simulation
+from mjx_shm.sweep import runner
 from mjx_shm.sweep.config import load_config
 
 SETTINGS = evaluate.SimSettings(duration=1.3, settle_time=0.2, sample_rate=50.0,
@@ -86,7 +87,7 @@ def test_reference_and_search_share_one_simulation(tmp_path, monkeypatch):
     }
     path = tmp_path / "s.yaml"
     path.write_text(yaml.safe_dump(sweep))
-    ev = evaluate.build_evaluator(load_config(path), warm=False)
+    ev = runner.build_default_evaluator(load_config(path))
     try:
         assert made == [ev.sim]                  # the reference ran on the search's simulation
         assert ev.reference.synthetic

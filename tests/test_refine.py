@@ -14,6 +14,7 @@ import pytest
 from mjx_shm.model import names, params
 from mjx_shm.search import refine
 from mjx_shm.simulate.settings import SimSettings
+from mjx_shm.sweep import refine_step, store
 
 # Central differences in z with step H. The criterion is smooth only piecewise: at set_b the
 # Swy difference quotient reaches the exact derivative only for H <= 1e-4 (its error is 4 %
@@ -91,7 +92,8 @@ def test_adam_decreases_the_criterion(objective, tmp_path):
     start[names.PARAM_INDEX["Ds"]] = 1200.0        # truth 750
     rs = refine.RefineSettings(params=("Sp", "Ds"), motions=("vertical",), iterations=4,
                                learning_rate=0.2)
-    res = refine.refine(objective, start, rs, out=tmp_path)
+    res = refine.refine(objective, start, rs,
+                        on_history=lambda h: refine_step.write_history(tmp_path, h))
     h = res.history
     assert list(h.columns) == refine.history_columns(("vertical",))
     assert len(h) == 5 and h["accepted"].all() and h["iteration"].tolist() == list(range(5))
@@ -102,7 +104,7 @@ def test_adam_decreases_the_criterion(objective, tmp_path):
     err0 = np.abs(np.log(start[idx] / TRUTH[idx]))
     err = np.abs(np.log(res.theta[idx] / TRUTH[idx]))
     assert err.sum() < err0.sum()
-    stored = pd.read_parquet(tmp_path / refine.HISTORY)
+    stored = pd.read_parquet(tmp_path / store.REFINE_HISTORY)
     pd.testing.assert_frame_equal(stored, h)
     assert not list(tmp_path.glob(".*tmp*"))      # the atomic write left no temp file
 
@@ -164,17 +166,17 @@ def test_vmapped_gradient_equals_one_at_a_time(objective):
 
 
 def test_sweep_config_refine_section():
-    from mjx_shm.sweep.config import ConfigError, RefineSpec, parse_config
+    from mjx_shm.sweep.config import ConfigError, parse_config
 
     base = {"name": "t", "reference": {"synthetic": {}},
             "pairs": [{"motion": "vertical", "params": ["Sp", "Ds"],
                        "grid": {"Sp": {"values": [80000, 90000]}, "Ds": {"values": [0, 750]}}}]}
     assert parse_config(base).refine is None
     c = parse_config(base | {"refine": True})
-    assert c.refine == RefineSpec() and c.refine.free_params(c.pairs) == ("Sp", "Ds")
+    assert c.refine == refine.RefineSettings(params=("Sp", "Ds"))
     c = parse_config(base | {"refine": {"params": ["Swx"], "motions": ["lateral"],
                                         "iterations": 5, "mode": "forward"}})
-    assert c.refine.free_params(c.pairs) == ("Swx",) and c.refine.iterations == 5
+    assert c.refine.params == ("Swx",) and c.refine.iterations == 5
     # Refinement runs after the search: it does not change what the grid nodes are.
     assert c.definition_hash() == parse_config(base).definition_hash()
     for bad, where in (({"mode": "backward"}, "refine.mode"), ({"itertions": 3}, "refine.itertions"),
@@ -215,7 +217,7 @@ def test_sweep_with_refine_section_end_to_end(objective, tmp_path):
     config = load_config(path)
     result = run_sweep(config, progress=False, refine_objective=objective)
     out = tmp_path / "out"
-    h = pd.read_parquet(out / refine.HISTORY)
+    h = pd.read_parquet(out / store.REFINE_HISTORY)
     assert len(h) == 3 and h["accepted"].all()
     # It starts from the grid search's answer and only moves the pair's parameters.
     first = h.iloc[0]
@@ -223,7 +225,7 @@ def test_sweep_with_refine_section_end_to_end(objective, tmp_path):
     fixed = [n for n in names.PARAM_NAMES if n not in ("Sp", "Ds")]
     assert (h[fixed].nunique() == 1).all()
     assert h["criterion"].min() <= first["criterion"]
-    best = yaml.safe_load((out / refine.REFINED_PARAMS).read_text())
+    best = yaml.safe_load((out / store.REFINED_PARAMS).read_text())
     best = best.get("params", best)
     i = int(h["criterion"].idxmin())
     assert best["Sp"] == pytest.approx(h.loc[i, "Sp"]) and best["Ds"] == pytest.approx(h.loc[i, "Ds"])

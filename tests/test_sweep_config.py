@@ -78,7 +78,7 @@ def test_defaults_and_reordering(tmp_path):
     c = load_config(write(tmp_path, d, "ok.yaml"))
     assert c.pairs[1].names == ("Sto", "Dsb")
     assert c.pairs[1].stiffness.values == tuple(params.grid_values("Sto"))
-    assert c.simulation.timestep == 0.001 and c.batch.chunk_size == 128
+    assert c.simulation.timestep == 0.001 and c.simulation.chunk_size == 128
     assert c.output == Path("results/t") and c.loop.max_passes == 2
 
 

@@ -28,7 +28,7 @@ import yaml
 
 from mjx_shm.model import names
 from mjx_shm.plot import figures
-from mjx_shm.sweep.store import MANIFEST, NODES, PASSES, atomic_write
+from mjx_shm.sweep.store import MANIFEST, NODES, PASSES, REFINE_HISTORY as REFINE, atomic_write
 
 log = logging.getLogger(__name__)
 
@@ -37,7 +37,6 @@ REFERENCE_FILES = ("reference_synthetic.parquet", "reference.parquet")
 PLOTS, REPORT = "plots", "report.md"
 _OUR_PNGS = ("gains_*.png", "surface_p*_s*_*.png", "criterion_history.png",
              "refine_history.png")
-REFINE = "refine.parquet"      # mjx_shm.search.refine.HISTORY (not imported: needs JAX)
 IDENTIFY = "identify_report.md"  # mjx_shm.identify.study.REPORT (its figures are in plots/)
 
 

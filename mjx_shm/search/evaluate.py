@@ -23,13 +23,11 @@ from mjx_shm.criterion import reference as reference_lib
 from mjx_shm.model import builder, names, params as params_lib
 from mjx_shm.response import spectra, table as table_lib
 from mjx_shm.search.loop import EvalResult
+from mjx_shm.search.settings import BAND
 from mjx_shm.simulate import contact, distributed, rollout
 from mjx_shm.simulate.settings import SimSettings
 from mjx_shm.simulate.simulation import Simulation
 
-# Criterion band. The thesis's criteria use (0, 8] Hz but its sums start at 0.3 Hz (Eqs 6.2-6.4)
-# and measured references start there: (0.25, 8] keeps the 0.3 ... 8.0 Hz bins of a 0.1 Hz grid.
-BAND = (0.25, 8.0)
 _log = logging.getLogger(__name__)
 
 
@@ -199,8 +197,7 @@ class SimEvaluator:
         model_xml = builder.SCENE_XML.read_text() + builder.BODY_XML.read_text()
         ref = self.reference.table.to_csv(index=False)
         payload = json.dumps({
-            "settings": {k: v for k, v in dataclasses.asdict(self.settings).items()
-                         if k not in ("backend", "chunk_size", "devices")},
+            "settings": self.settings.physics(),
             "sim": dataclasses.asdict(self.sim.config) | {"chunk_size": None, "devices": None},
             "criterion": self.criterion_name, "band": self.band, "welch": str(self.welch),
             "contact_law": contact.LAW_VERSION,
@@ -260,9 +257,9 @@ def synthesize_table(theta: np.ndarray, settings: SimSettings, seed: int, noise:
     return df, meta
 
 
-def synthesize_reference(params_name: str, seed: int, noise: float, out: Path, sim_spec) -> Path:
+def synthesize_reference(params_name: str, seed: int, noise: float, out: Path,
+                         settings: SimSettings) -> Path:
     """CLI `mjx-shm reference synth`: writes a synthetic reference file (parquet or CSV)."""
-    settings = SimSettings.from_spec(sim_spec)
     theta = params_lib.get_set(params_name).to_array()
     df, meta = synthesize_table(theta, settings, seed, noise, params_name)
     out = Path(out)
@@ -271,66 +268,69 @@ def synthesize_reference(params_name: str, seed: int, noise: float, out: Path, s
     return out
 
 
-def check_reference(config) -> None:
-    """A sweep's reference file holds every gain the criterion needs, over the criterion
-    band, for every motion of its pairs (the pass-end checks evaluate those motions too).
+def check_reference(file: Path, settings: SimSettings, motions) -> None:
+    """A reference file holds every gain the criterion needs, over the criterion band, for
+    every one of `motions` (a sweep's: the pass-end checks evaluate all its pairs' motions).
 
-    Why here and first: a reference lacking one motion used to fail only at that motion's
-    first grid, after 9-38 s of simulation and with the output folder already written
-    (issue 25). Synthetic references are made from the model and cover everything.
+    Why first: a reference lacking one motion used to fail only at that motion's first grid,
+    after 9-38 s of simulation and with the output folder already written (issue 25).
+    Synthetic references are made from the model and cover everything.
 
     Raises:
       ValueError naming the file, motion, segment and dof (`reference.reference_arrays`).
     """
-    if config.reference.file is None:
-        return
-    ref = reference_lib.load_reference(config.reference.file)
-    freqs = welch_for(SimSettings.from_spec(config.simulation)).freqs()
-    for motion in sorted({g.motion for g in config.pairs}):
+    ref = reference_lib.load_reference(file)
+    freqs = welch_for(settings).freqs()
+    for motion in sorted(set(motions)):
         reference_lib.reference_arrays(ref, motion, freqs, band=BAND)
 
 
-def build_evaluator(config, warm: bool | None = None) -> SimEvaluator:
-    """The evaluator of a sweep definition (`sweep.config.SweepConfig`). One `Simulation`
-    serves the synthetic reference and the search, so its programs compile once.
+def build_evaluator(settings: SimSettings, reference, criterion, start: np.ndarray,
+                    grid_rows, folder: Path, warm: bool | None = None) -> SimEvaluator:
+    """The evaluator of a sweep. One `Simulation` serves the synthetic reference and the
+    search, so its programs compile once.
 
-    warm: compile the gains and criterion programs of the sweep's grid sizes in the
-    background (`warm_up`); default: on a GPU with a batched backend, where compilation,
-    not simulation, decides a short sweep's start (CPU cores are busy simulating)."""
-    settings = SimSettings.from_spec(config.simulation, chunk_size=config.batch.chunk_size,
-                                     devices=config.batch.devices)
+    Args:
+      settings: what to simulate.
+      reference: where the reference comes from (`file` or `synthetic`, `sweep_reference`).
+      criterion: `name` and `g_ref` of the criterion.
+      start: (32,) the search's start point, simulated along with the reference.
+      grid_rows: rows of the requests the search will make (a grid and its incumbent).
+      folder: output folder (a synthetic reference is cached there).
+      warm: compile the gains and criterion programs of `grid_rows` in the background
+        (`warm_up`); default: where the backend is accelerated, where compilation, not
+        simulation, decides a short sweep's start (CPU cores are busy simulating).
+    """
     sim = Simulation(settings)
     _log.info("simulation: backend %s on %s", sim.backend, sim.device_summary())
     # the search starts by evaluating its start point: simulated with the reference's batch
-    sim.prefetch([(m, config.start_theta()[None]) for m in names.MOTIONS])
+    sim.prefetch([(m, np.asarray(start)[None]) for m in names.MOTIONS])
     if warm is None:
         warm = sim.accelerated
     if warm:
-        warm_up(sim, config.criterion.name, [1] + [g.size + 1 for g in config.pairs],
-                g_ref=config.criterion.g_ref)
+        warm_up(sim, criterion.name, [1] + list(grid_rows), g_ref=criterion.g_ref)
     # Each process of a jax.distributed run caches a synthetic one in its own folder.
-    ref = sweep_reference(config, settings, distributed.output_folder(Path(config.output)),
+    ref = sweep_reference(reference, settings, distributed.output_folder(Path(folder)),
                           simulation=sim)
-    return SimEvaluator(settings, ref, criterion=config.criterion.name,
-                        g_ref=config.criterion.g_ref, simulation=sim)
+    return SimEvaluator(settings, ref, criterion=criterion.name, g_ref=criterion.g_ref,
+                        simulation=sim)
 
 
-def sweep_reference(config, settings: SimSettings, folder: Path,
+def sweep_reference(reference, settings: SimSettings, folder: Path,
                     simulation: Simulation | None = None) -> reference_lib.Reference:
-    """The reference of a sweep definition: its file, or its synthetic spec simulated once
-    (by `simulation` if given) and cached in `folder` (reference_synthetic.parquet)."""
-    if config.reference.file is not None:
-        return reference_lib.load_reference(config.reference.file)
-    return _cached_synthetic(config.reference.synthetic, settings,
+    """A sweep's reference: `reference.file`, or `reference.synthetic` (a bundled set, seed
+    and noise) simulated once (by `simulation` if given) and cached in `folder`
+    (reference_synthetic.parquet)."""
+    if reference.file is not None:
+        return reference_lib.load_reference(reference.file)
+    return _cached_synthetic(reference.synthetic, settings,
                              Path(folder) / "reference_synthetic.parquet", simulation)
 
 
 def _cached_synthetic(spec, settings: SimSettings, path: Path,
                       simulation: Simulation | None = None) -> reference_lib.Reference:
     """A synthetic reference is simulated once per output folder and reused on resume."""
-    key = json.dumps({"spec": dataclasses.asdict(spec), "settings": {
-        k: v for k, v in dataclasses.asdict(settings).items()
-        if k not in ("backend", "chunk_size", "devices")},
+    key = json.dumps({"spec": dataclasses.asdict(spec), "settings": settings.physics(),
         "model": hashlib.sha256((builder.SCENE_XML.read_text() + builder.BODY_XML.read_text())
                                 .encode()).hexdigest(),
         "contact_law": contact.LAW_VERSION}, sort_keys=True)

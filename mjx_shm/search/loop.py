@@ -28,7 +28,7 @@ from typing import Callable, Protocol, Sequence
 import numpy as np
 from tqdm.auto import tqdm
 
-from mjx_shm.model import names
+from mjx_shm.model import names, params as params_lib
 from mjx_shm.search.grid import PairGrid
 
 log = logging.getLogger(__name__)
@@ -261,9 +261,7 @@ class SearchResult:
 
     def params(self):
         """The final parameters as a `mjx_shm.model.params.Params`."""
-        from mjx_shm.model.params import Params   # lazy: keeps the loop free of the model
-
-        return Params.from_array(self.theta)
+        return params_lib.Params.from_array(self.theta)
 
     def records(self) -> list[NodeRecords]:
         """All rows in run order: each pass's end check after its steps."""

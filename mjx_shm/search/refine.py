@@ -32,7 +32,6 @@ import dataclasses
 import functools
 import logging
 import time
-from pathlib import Path
 from typing import Callable, Sequence
 
 import jax
@@ -45,7 +44,9 @@ from mjx_shm.criterion import criteria as criteria_lib
 from mjx_shm.criterion import reference as reference_lib
 from mjx_shm.model import names, params as params_lib
 from mjx_shm.response import spectra
-from mjx_shm.search.evaluate import BAND, welch_for
+from mjx_shm.search.evaluate import welch_for
+from mjx_shm.search.settings import (  # noqa: F401 - RefineSettings: refine's argument
+    BAND, ITERATIONS, LEARNING_RATE, MODES, RefineSettings)
 from mjx_shm.simulate import rollout
 from mjx_shm.simulate.settings import SimSettings
 from mjx_shm.simulate.mjx_quiet import mjx
@@ -53,11 +54,7 @@ from mjx_shm.simulate.mjx_quiet import mjx
 log = logging.getLogger(__name__)
 
 BOUND_EPS = 1e-3            # start values are kept this far (in sigmoid units) inside a bound
-LEARNING_RATE = 0.05        # Adam step in z units: ~5 % of a damping's range, ~e^(0.05*4.6*0.25)
-ITERATIONS = 30
 REMAT_CHUNK = 1             # checkpoint every physics step (fastest on CPU; GRADIENTS.md)
-MODES = ("reverse", "forward")
-HISTORY = "refine.parquet"
 
 
 # --- Bounded transform. ----------------------------------------------------------------------
@@ -489,46 +486,6 @@ def synthetic_reference(settings: SimSettings, theta, motions: Sequence[str] = n
 # --- The optimiser. --------------------------------------------------------------------------
 
 @dataclasses.dataclass(frozen=True)
-class RefineSettings:
-    """Refinement settings (the sweep YAML's optional `refine:` block).
-
-    Attributes:
-      params: free parameter names (the others stay at the start vector's values).
-      motions: motions whose criteria are summed.
-      iterations: Adam steps per start.
-      learning_rate: Adam step size in z units (module docstring).
-      mode: "reverse" or "forward" derivatives.
-      n_starts: starts: the given start, then n_starts - 1 random ones (uniform in z within
-        +-start_spread of it).
-      start_spread: spread of the extra starts in z units.
-      seed: seed of the extra starts.
-      batch_starts: evaluate all starts as one batch (`jax.vmap` over the staged
-        derivatives; one launch sequence for all starts, the fast path on a GPU) instead of
-        one after another (the fast path on CPU, where vmap costs 10-20x per trajectory,
-        bench/NOTES.md). None: batched when JAX's default backend is a GPU. Both give the
-        same iterates (tests/test_refine.py).
-    """
-
-    params: tuple[str, ...]
-    motions: tuple[str, ...] = names.MOTIONS
-    iterations: int = ITERATIONS
-    learning_rate: float = LEARNING_RATE
-    mode: str = "reverse"
-    n_starts: int = 1
-    start_spread: float = 1.0
-    seed: int = 0
-    batch_starts: bool | None = None
-
-    def __post_init__(self):
-        if not self.params:
-            raise ValueError("refine: no free parameters")
-        if self.mode not in MODES:
-            raise ValueError(f"refine: mode must be one of {MODES}, got {self.mode!r}")
-        if self.iterations < 0 or self.n_starts < 1 or not self.learning_rate > 0:
-            raise ValueError("refine: iterations >= 0, n_starts >= 1, learning_rate > 0")
-
-
-@dataclasses.dataclass(frozen=True)
 class RefineResult:
     """Outcome of `refine`.
 
@@ -562,7 +519,8 @@ def start_points(theta0: np.ndarray, bounds: Bounds, n_starts: int, spread: floa
 
 
 def refine(objective: Objective, theta0, settings: RefineSettings,
-           out: str | Path | None = None, vg: Callable | None = None) -> RefineResult:
+           on_history: Callable[[pd.DataFrame], None] | None = None,
+           vg: Callable | None = None) -> RefineResult:
     """Minimise `objective.total` over `settings.params` with Adam on the bounded transform.
 
     Each iteration evaluates the objective and its gradient at the current z, records the row,
@@ -574,7 +532,8 @@ def refine(objective: Objective, theta0, settings: RefineSettings,
       objective: the criterion.
       theta0: (32,) start vector (fixed parameters keep its values).
       settings: see `RefineSettings`.
-      out: folder for refine.parquet (written after every iteration, atomically); None: none.
+      on_history: called with the history so far after every iteration (the sweep step
+        writes it to refine.parquet, `sweep.refine_step`); None: not called.
       vg: a compiled (value, grad) function of z to reuse (tests); None: built here.
 
     Returns:
@@ -594,7 +553,7 @@ def refine(objective: Objective, theta0, settings: RefineSettings,
     if batched is None:
         batched = jax.default_backend() == "gpu" and settings.n_starts > 1
     if batched:
-        return _refine_batched(objective, bounds, base, settings, starts, vg, out, t0)
+        return _refine_batched(objective, bounds, base, settings, starts, vg, on_history, t0)
     for s, z in enumerate(starts):
         z = jnp.asarray(z)
         state = opt.init(z)
@@ -610,9 +569,8 @@ def refine(objective: Objective, theta0, settings: RefineSettings,
                     time.perf_counter() - t0)
             if ok and value < best[0]:
                 best = (value, theta)
-            if out is not None:
-                write_history(Path(out), pd.DataFrame(rows, columns=history_columns(
-                    objective.motions)))
+            if on_history is not None:
+                on_history(pd.DataFrame(rows, columns=history_columns(objective.motions)))
             if it == settings.iterations:
                 break
             if not ok:
@@ -629,7 +587,8 @@ def refine(objective: Objective, theta0, settings: RefineSettings,
                         n_evaluations=n_eval, wall_s=time.perf_counter() - t0)
 
 
-def _refine_batched(objective, bounds, base, settings, starts, vg, out, t0) -> RefineResult:
+def _refine_batched(objective, bounds, base, settings, starts, vg, on_history,
+                    t0) -> RefineResult:
     """`refine` with all starts in one `jax.vmap`ped evaluation per iteration. Per start the
     same rules as the sequential loop: Adam state, learning rate, undo of a rejected step,
     and a start that diverges at its first point stops (its rows end there)."""
@@ -657,9 +616,8 @@ def _refine_batched(objective, bounds, base, settings, starts, vg, out, t0) -> R
                     theta[s], grad[s], float(lr[s]), bool(ok[s]), wall)
             if ok[s] and value[s] < best[0]:
                 best = (float(value[s]), theta[s])
-        if out is not None:
-            write_history(Path(out), pd.DataFrame(rows, columns=history_columns(
-                objective.motions)))
+        if on_history is not None:
+            on_history(pd.DataFrame(rows, columns=history_columns(objective.motions)))
         if it == settings.iterations:
             break
         active &= ok | have_prev             # a start whose own point diverged stops
@@ -694,63 +652,3 @@ def _row(it, start, value, per_motion, motions, theta, grad_norm, lr, ok, wall) 
     row.update({"grad_norm": grad_norm, "learning_rate": lr, "accepted": bool(ok),
                 "wall_s": wall})
     return row
-
-
-def write_history(out: Path, history: pd.DataFrame) -> Path:
-    """refine.parquet in `out`, written atomically (`sweep.store.atomic_write`)."""
-    from mjx_shm.sweep.store import atomic_write
-
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / HISTORY
-    atomic_write(path, lambda tmp: history.to_parquet(tmp, index=False))
-    return path
-
-
-REFINED_PARAMS = "params_refined.yaml"
-
-
-def refine_after_search(config, theta0, out: str | Path,
-                        reference: reference_lib.Reference | None = None,
-                        objective: Objective | None = None) -> RefineResult:
-    """The sweep runner's hook: refine the grid search's result (`config.refine` set).
-
-    Writes refine.parquet (history) and params_refined.yaml (best vector) in `out`.
-
-    Args:
-      config: the sweep definition (`sweep.config.SweepConfig` with `refine`).
-      theta0: (32,) the grid search's final vector.
-      out: the sweep's output folder.
-      reference: the evaluator's reference (None: loaded from `config.reference`).
-      objective: an `Objective` to reuse (its compiled stages; tests), built here if None.
-        It must have been built for `config`'s reference, settings, criterion and motions.
-    """
-    from mjx_shm.search.evaluate import sweep_reference
-    from mjx_shm.sweep.store import atomic_write, params_yaml
-
-    spec, out = config.refine, Path(out)
-    settings = SimSettings.from_spec(config.simulation)
-    if reference is None and objective is None:
-        reference = sweep_reference(config, settings, out)
-    rs = RefineSettings(params=spec.free_params(config.pairs), motions=spec.motions,
-                        iterations=spec.iterations, learning_rate=spec.learning_rate,
-                        mode=spec.mode, n_starts=spec.starts, start_spread=spec.spread,
-                        seed=spec.seed)
-    if objective is None:
-        objective = Objective(settings, reference, motions=rs.motions,
-                              criterion=config.criterion.name, g_ref=config.criterion.g_ref)
-    elif (objective.motions, objective.criterion_name) != (rs.motions, config.criterion.name):
-        raise ValueError(f"refine: the given objective is for motions {objective.motions} and "
-                         f"criterion {objective.criterion_name!r}, the sweep asks for "
-                         f"{rs.motions} and {config.criterion.name!r}")
-    log.info("refine: Adam on %s (%s mode), %d iterations x %d start(s), motions %s",
-             ", ".join(rs.params), rs.mode, rs.iterations, rs.n_starts, ", ".join(rs.motions))
-    result = refine(objective, theta0, rs, out=out)
-    header = (f"Gradient refinement of sweep {config.name!r}: best criterion "
-              f"({config.criterion.name}, summed over {', '.join(rs.motions)}) "
-              f"{result.criterion:.6g} after {result.n_evaluations} evaluations.",
-              "Criterion with a fixed-length settle (docs/refine.md).")
-    atomic_write(out / REFINED_PARAMS,
-                 lambda tmp: tmp.write_text(params_yaml(result.theta, header)))
-    log.info("refine: criterion %.6g -> %.6g; %s, %s", float(result.history["criterion"].iloc[0]),
-             result.criterion, out / HISTORY, out / REFINED_PARAMS)
-    return result

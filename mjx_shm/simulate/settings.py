@@ -14,6 +14,7 @@ from mjx_shm.simulate import signal as signal_lib
 
 # Each motion gets its own random vibration: `signal_seed` + this offset.
 MOTION_SEED_OFFSET: dict[str, int] = {"fore_aft": 0, "lateral": 1, "vertical": 2}
+FADE_IN_S = 1.0         # s: the vibration fades in, so the platform starts at rest
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,11 +42,6 @@ class SimSettings:
     chunk_size: int = 64
     devices: int | None = None
 
-    @classmethod
-    def from_spec(cls, spec, chunk_size: int = 64, devices: int | None = None) -> "SimSettings":
-        return cls(**{f.name: getattr(spec, f.name) for f in dataclasses.fields(spec)},
-                   chunk_size=chunk_size, devices=devices)
-
     def sim_config(self):
         """The simulator's static settings (`rollout.SimConfig`, which imports JAX)."""
         from mjx_shm.simulate import rollout
@@ -56,10 +52,11 @@ class SimSettings:
 
     def signal(self, motion: str) -> signal_lib.PlatformSignal:
         """The platform signal of `motion` (`signal.PlatformSignal`): random vibration along
-        the motion's axis, seeded by `signal_seed` + `MOTION_SEED_OFFSET[motion]`."""
+        the motion's axis, seeded by `signal_seed` + `MOTION_SEED_OFFSET[motion]`, faded in
+        over `FADE_IN_S`."""
         return signal_lib.random_vibration(
             duration=self.duration, dt=self.timestep,
-            seed=self.signal_seed + MOTION_SEED_OFFSET[motion],
+            seed=self.signal_seed + MOTION_SEED_OFFSET[motion], fade_in=FADE_IN_S,
             axis=names.motion_axis_letter(motion))
 
     def physics(self) -> dict:

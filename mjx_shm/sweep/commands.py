@@ -132,13 +132,13 @@ def _refine(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
     from mjx_shm.model import params as params_lib
-    from mjx_shm.search.refine import refine_after_search
-    from mjx_shm.sweep.config import RefineSpec, load_config
+    from mjx_shm.sweep.config import default_refine, load_config
+    from mjx_shm.sweep.refine_step import refine_after_search
 
     _logging()
     config = load_config(args.file)
     if config.refine is None:
-        config = replace(config, refine=RefineSpec())
+        config = replace(config, refine=default_refine(config.pairs))
     theta = config.start_theta()
     if args.start:
         start = Path(args.start)
@@ -152,11 +152,11 @@ def _refine(args: argparse.Namespace) -> int:
 def _synth(args: argparse.Namespace) -> int:
     from dataclasses import asdict
 
-    from mjx_shm.sweep.config import load_config, simulation_spec
+    from mjx_shm.sweep.config import SIMULATION_KEYS, load_config, simulation_spec
 
     _logging()
     base = asdict(load_config(args.sweep).simulation) if args.sweep else {}
-    for key in ("timestep", "duration", "sample_rate", "settle_time", "signal_seed", "backend"):
+    for key in SIMULATION_KEYS:
         if getattr(args, key) is not None:
             base[key] = getattr(args, key)
     sim = simulation_spec(base, source="command line")

@@ -30,7 +30,9 @@ def build_default_evaluator(config: SweepConfig) -> Evaluator:
             raise
         raise ValueError("the simulator-backed evaluator (mjx_shm.search.evaluate) is not "
                          "available in this installation") from err
-    return build_evaluator(config)
+    return build_evaluator(config.simulation, config.reference, config.criterion,
+                           config.start_theta(), [g.size + 1 for g in config.pairs],
+                           Path(config.output))
 
 
 class Terminated(KeyboardInterrupt):
@@ -58,7 +60,7 @@ def preflight(config: SweepConfig, out: Path, restart: bool = False) -> None:
       ValueError (SweepMismatch among them), FileNotFoundError: one line naming the problem.
     """
     check_output(out, config.definition_hash(), restart)
-    # Welch segments are min(10 s, duration / 2) long (SimSettings.welch): short runs have
+    # Welch segments are min(10 s, duration / 2) long (search.evaluate.welch_for): short runs have
     # coarse bins that the criterion band (0.25, 8] Hz barely samples. Allowed (tests use
     # them), never silently.
     bin_hz = 1.0 / min(10.0, config.simulation.duration / 2)
@@ -75,7 +77,8 @@ def preflight(config: SweepConfig, out: Path, restart: bool = False) -> None:
             return                     # no simulator installed: the evaluator checks it
         where = f"{config.source}: " if config.source is not None else ""
         try:
-            check_reference(config)
+            check_reference(config.reference.file, config.simulation,
+                            [g.motion for g in config.pairs])
         except ValueError as err:
             raise ValueError(f"{where}reference.file: {err}") from None
 
@@ -202,7 +205,7 @@ def _run(config, evaluator, store, start, out, progress, refine_objective) -> Se
     store.finish(result)
     write_gains(evaluator, result, out)
     if config.refine is not None:     # optional gradient refinement (docs/refine.md)
-        from mjx_shm.search.refine import refine_after_search   # lazy: heavy (JAX)
+        from mjx_shm.sweep.refine_step import refine_after_search   # lazy: heavy (JAX)
 
         refined = refine_after_search(config, result.theta, out,
                                       reference=getattr(evaluator, "reference", None),

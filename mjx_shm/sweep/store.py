@@ -35,6 +35,7 @@ log = logging.getLogger(__name__)
 
 MANIFEST, DEFINITION = "sweep.json", "sweep.yaml"
 NODES, PASSES, PARAMS = "nodes.parquet", "passes.parquet", "params.yaml"
+REFINE_HISTORY, REFINED_PARAMS = "refine.parquet", "params_refined.yaml"   # `refine:` step
 NODE_COLUMNS = ("pass", "step", "pair", "motion", "node", *names.PARAM_NAMES,
                 "criterion_name", "criterion", "diverged", "chosen", "is_incumbent", "key")
 _NODE_ID = ["pass", "step", "node", "motion"]   # a row's place in the (deterministic) run
