@@ -170,6 +170,22 @@ class ModelSetup:
         self._settle_damping = np.diag(full) / config.settle_tau
         return m
 
+    # Public names for code that builds its own loops on a simulator (search.refine).
+    @property
+    def settle_damping(self) -> np.ndarray:
+        """(nv,) extra joint damping used only while settling, M_ii(qpos0) / settle_tau."""
+        return self._settle_damping
+
+    def model_for(self, theta):
+        """The model (MJX `Model` or `MjModel`, as the backend holds it) with the parameter
+        vector `theta` (32,) applied."""
+        return self._model_for(theta)
+
+    def contact_params(self, theta):
+        """Per-pair contact stiffness and damping (P,) of `theta`
+        (`params.contact_coefficients` with this simulator's fixed feet values)."""
+        return params_lib.contact_coefficients(theta, self.fixed)
+
 
 class Simulator(ModelSetup):
     """Holds the compiled model and the jitted, vmapped settle/excite programs."""
