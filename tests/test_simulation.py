@@ -16,6 +16,7 @@ from mjx_shm.simulate import mujoco_c, rollout, signal
 
 # MJX and MuJoCo C run the same float64 arithmetic in a different order; over 1 s of shaking
 # the responses agree to ~1e-10 m (measured 2026-12-12); 1e-7 m / 1e-6 rad leaves margin.
+# (The test now shakes for 0.5 s.)
 _MJX_TOL_M = 1e-7
 _MJX_TOL_RAD = 1e-6
 
@@ -74,10 +75,11 @@ def test_mjx_matches_mujoco_c():
     # row 0 lateral ("y"), row 1 vertical, row 2 along x, y and z at once; each equals
     # MuJoCo C with that signal. Row 3 is row 1's vertical signal as a combined one with two
     # zero columns: bit for bit row 1.
+    # 4 rows of 0.5 s: the compute of the 2 rows of 1 s this test ran before combined motion.
     cfg = rollout.SimConfig(settle_time=0.5, chunk_size=4, sample_rate=100.0)
-    sig = signal.random_vibration(duration=1.0, seed=3, axis="y", fade_in=0.2)
-    sig_z = signal.random_vibration(duration=1.0, seed=4, axis="z", fade_in=0.2)
-    sig_xyz = _combined(1.0, (5, 6, 7), 0.2)
+    sig = signal.random_vibration(duration=0.5, seed=3, axis="y", fade_in=0.2)
+    sig_z = signal.random_vibration(duration=0.5, seed=4, axis="z", fade_in=0.2)
+    sig_xyz = _combined(0.5, (5, 6, 7), 0.2)
     initial = params.get_set("thesis_initial").to_array()
     thetas = np.stack([GRID, initial, GRID, initial])
     sim = rollout.Simulator(cfg)
@@ -92,7 +94,7 @@ def test_mjx_matches_mujoco_c():
         np.testing.assert_allclose(segs[i, :, :, :3], ref.segments[0, :, :, :3], atol=_MJX_TOL_M)
         np.testing.assert_allclose(segs[i, :, :, 3:], ref.segments[0, :, :, 3:], atol=_MJX_TOL_RAD)
         assert np.abs(ref.segments[0]).max() > 1e-4     # it did move
-    assert sim.signal_record(sig_xyz)[1].shape == (100, 3)
+    assert sim.signal_record(sig_xyz)[1].shape == (50, 3)
     np.testing.assert_array_equal(segs[3], segs[1])
     assert np.abs(segs[1, :, :, 2]).max() > 10 * np.abs(segs[0, :, :, 2]).max()   # z shaken
     for d in range(3):                           # the combined row moves along every axis

@@ -14,7 +14,8 @@ seconds (bench/FINDINGS.md, "Why the fused kernels read and write packed rows").
 Input columns: theta 0-31, settled qpos 32-58, settled friction deflections 59-79 (7 pairs x
 3), and for the excitation the settled pose 80-115 and the row's signal weights 116-127 (one
 per signal, 1 for the signal the row follows: up to 12 signals). The signals are (3 S, T)
-arrays, rows 3 s, 3 s + 1, 3 s + 2 the x, y, z motion of signal s (`fused.kernel_signals`). The contact stiffness and damping are read from theta inside the kernel.
+arrays, rows 3 s, 3 s + 1, 3 s + 2 the x, y, z motion of signal s (`fused.kernel_signals`).
+The contact stiffness and damping are read from theta inside the kernel.
 Settle output (width 64): qpos, the friction deflections, then the settling time.
 Excitation outputs per recorded sample (width 32): for each response body its position
 relative to the settled one (3) and the five entries of R_settled^T R that the Cardan angles
