@@ -126,6 +126,8 @@ def identify_at(settings: SimSettings, reference: reference_lib.Reference, theta
     wall, cmp = {}, None
     t0 = time.perf_counter()
     sim = jacobian_lib.fixed_settle_simulation(settings)
+    log.info("identify: simulation backend %s, %d residuals, %d free parameters", sim.backend,
+             lay.size, space.size)
     try:
         fn = jacobian_lib.simulated_residuals(sim, lay, space, theta)
         j_ad = None
