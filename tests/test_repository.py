@@ -58,10 +58,6 @@ PUBLIC_QUALIFIED = {("os", "_exit"), ("sys", "_getframe")}
 # them by public functions (a backend protocol, public step/settle/excite) and shrinks this
 # list to zero.
 PRIVATE_ALLOW_LIST = {
-    ("mjx_shm/search/refine.py", "_contact_coeffs"),
-    ("mjx_shm/search/refine.py", "_model_for"),
-    ("mjx_shm/search/refine.py", "_settle_damping"),
-    ("mjx_shm/simulate/commands.py", "_signals"),
     ("mjx_shm/simulate/fused.py", "_add"),
     ("mjx_shm/simulate/kernel.py", "_joint_params"),
     ("mjx_shm/simulate/kernel.py", "_pelvis"),
@@ -73,7 +69,6 @@ PRIVATE_ALLOW_LIST = {
 
 REMOVED = re.compile(r"bench/NOTES\.md|gpu_todo\.sh|results_h100|results_cpu_2core")
 REMOVED_ALLOW_LIST = {
-    ("mjx_shm/search/refine.py", "bench/NOTES.md"),
     ("mjx_shm/simulate/kernel.py", "bench/NOTES.md"),
     ("mjx_shm/simulate/rollout.py", "bench/NOTES.md"),
     ("mjx_shm/simulate/tree.py", "bench/NOTES.md"),

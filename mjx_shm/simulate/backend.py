@@ -90,14 +90,15 @@ class Batched(Backend):
     def __init__(self, name: str, make: Callable[[], object]):
         self.name, self._make, self.simulator = name, make, None
 
-    def _start(self, signals) -> None:
+    def start(self, signals) -> None:
+        """Makes the simulator; called before the first batch (with its signals)."""
         self.simulator = self._make()
 
     def simulate(self, thetas, signals, which) -> Batch:
         first = self.simulator is None
         t0 = time.perf_counter()
         if first:
-            self._start(signals)
+            self.start(signals)
         settled, t_settle = self.simulator.settle(thetas)
         segs, div = self.simulator.excite_rows(thetas, settled, signals, which)
         if first:   # from empty caches this is mostly compilation: worth a line in the log
@@ -113,8 +114,8 @@ class Fused(Batched):
     def __init__(self, config: rollout.SimConfig):
         super().__init__("fused", lambda: fused.FusedSimulator(config))
 
-    def _start(self, signals) -> None:
-        super()._start(signals)
+    def start(self, signals) -> None:
+        super().start(signals)
         self.simulator.precompile(signals)
 
     def describe(self) -> str:
