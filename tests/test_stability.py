@@ -19,7 +19,7 @@ def _run(args):
 
     sim = mujoco_c.CSimulator(rollout.SimConfig(settle_time=0.5))
     sig = signal.random_vibration(duration=2.0, seed=0, fade_in=0.3,
-                                  axis="xyz"[names.MOTION_AXIS[motion]])
+                                  axis=names.motion_axis_letter(motion))
     r = sim.simulate(theta, sig)
     return bool(r.diverged[0]), float(np.abs(r.segments).max())
 

@@ -37,7 +37,7 @@ _RATIO_BOUND = 0.6                            # err(0.5 ms) / err(1 ms); first o
 def _gains(motion: str, dt: float) -> tuple[np.ndarray, np.ndarray]:
     theta = params.get_set("thesis_grid").to_array()
     sig = signal.random_vibration(duration=DURATION, dt=dt, f_lo=F_LO, seed=SEEDS[motion],
-                                  axis="xyz"[names.MOTION_AXIS[motion]])
+                                  axis=names.motion_axis_letter(motion))
     sim = mujoco_c.CSimulator(rollout.SimConfig(timestep=dt, settle_time=2.0))
     resp = sim.simulate(theta, sig)
     assert not resp.diverged[0]

@@ -12,7 +12,7 @@ from mjx_shm.model import names
 from mjx_shm.response import spectra, table
 
 PLATFORM = "platform"
-_AXIS_MOTION = {"xyz"[axis]: motion for motion, axis in names.MOTION_AXIS.items()}  # x -> fore_aft
+_AXIS_MOTION = {names.motion_axis_letter(m): m for m in names.MOTIONS}  # x -> fore_aft
 _UNIFORM_RTOL = 1e-6
 
 
@@ -60,7 +60,7 @@ def _sampling_rate(time: np.ndarray, source: str) -> float:
 def _motion_of(platform: pd.DataFrame, motion: str | None, source: str) -> str:
     axes = sorted(platform["dof"].unique())
     if motion is not None:
-        axis = "xyz"[names.MOTION_AXIS[motion]]
+        axis = names.motion_axis_letter(motion)
         if axis not in axes:
             raise ValueError(f"{source}: --motion {motion} needs platform dof {axis!r}; "
                              f"platform rows have dofs {axes}")
@@ -111,7 +111,7 @@ def timeseries_to_gains(ts: pd.DataFrame, motion: str | None = None,
     if not is_plat.any():
         raise ValueError(f"{source}: no platform input (rows with segment 'platform')")
     motion = _motion_of(ts[is_plat], motion, source)
-    axis = "xyz"[names.MOTION_AXIS[motion]]
+    axis = names.motion_axis_letter(motion)
     unknown = sorted(set(ts.loc[~is_plat, "dof"]) - set(names.DOFS))
     if unknown:
         raise ValueError(f"{source}: unknown dof name(s) {unknown}; valid: {', '.join(names.DOFS)}")
