@@ -10,6 +10,9 @@
     comments and strings do not count). A module's own `_helpers` called by name are fine.
 (d) No references to the removed lab-notebook files (bench/NOTES.md, bench/gpu_todo.sh, the
     per-run folders).
+(e) No upward imports between the pipeline packages of mjx_shm (`PIPELINE`, lowest first):
+    a package imports only itself and the packages below it, at module level or inside a
+    function alike.
 
 Each check has an allow-list of the offenders present when it was written (committed or in the
 working tree), so the suite passes now and fails on a new offender; a listed offender that is
@@ -72,6 +75,20 @@ REMOVED_ALLOW_LIST = {
     ("mjx_shm/simulate/kernel.py", "bench/NOTES.md"),
     ("mjx_shm/simulate/rollout.py", "bench/NOTES.md"),
     ("mjx_shm/simulate/tree.py", "bench/NOTES.md"),
+}
+
+
+# --- (e) upward imports -----------------------------------------------------------------
+
+# The pipeline, lowest first. identify sits between search and sweep (the sweep's identify:
+# step runs it); comfort uses the simulation and the plot helpers, and nothing uses it.
+PIPELINE = ("model", "simulate", "response", "criterion", "search", "identify", "sweep",
+            "plot", "comfort")
+
+# (path, imported package): upward imports present when the check was written.
+UPWARD_ALLOW_LIST = {
+    # `mjx-shm sweep` writes the plot report after the run (plot.report.make_report)
+    ("mjx_shm/sweep/commands.py", "plot"),
 }
 
 
@@ -196,3 +213,53 @@ def test_no_references_to_removed_notebook():
     assert not new, ("references to removed files (bench/FINDINGS.md and bench/RESULTS.md "
                      "replace them):\n" + _report(found, new))
     _warn_stale(REMOVED_ALLOW_LIST, found, "REMOVED_ALLOW_LIST")
+
+
+def _imported_packages(tree: ast.AST) -> set[str]:
+    """mjx_shm packages a module imports (`import mjx_shm.x.y`, `from mjx_shm.x import y`,
+    `from mjx_shm import x`), anywhere in its syntax tree."""
+    found = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            mods = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            mods = ([f"{node.module}.{a.name}" for a in node.names]
+                    if node.module == "mjx_shm" else [node.module])
+        else:
+            continue
+        found |= {m.split(".")[1] for m in mods
+                  if m.startswith("mjx_shm.") and m.count(".") >= 1}
+    return found
+
+
+def _upward_imports():
+    """{(path, package): ["path imports mjx_shm.package (layer i > j)"]} for every import of
+    a higher pipeline package."""
+    rank = {p: i for i, p in enumerate(PIPELINE)}
+    found: dict[tuple[str, str], list[str]] = {}
+    for path in _tracked():
+        parts = path.split("/")
+        if not (len(parts) == 3 and parts[0] == "mjx_shm" and parts[1] in rank
+                and path.endswith(".py")):
+            continue
+        tree = ast.parse((ROOT / path).read_text(), path)
+        for pkg in _imported_packages(tree):
+            if pkg in rank and rank[pkg] > rank[parts[1]]:
+                found.setdefault((path, pkg), []).append(
+                    f"{path} ({parts[1]}) imports mjx_shm.{pkg}, a later stage")
+    return found
+
+
+def test_import_scan_sees_every_form():
+    tree = ast.parse("import mjx_shm.plot.report\nfrom mjx_shm.sweep import store\n"
+                     "from mjx_shm import comfort\ndef f():\n    from mjx_shm.search.loop "
+                     "import search\nimport os\nfrom . import x\n")
+    assert _imported_packages(tree) == {"plot", "sweep", "comfort", "search"}
+
+
+def test_no_upward_imports_between_pipeline_packages():
+    found = _upward_imports()
+    new = set(found) - UPWARD_ALLOW_LIST
+    assert not new, ("an import of a later pipeline stage (move the code down, or pass what "
+                     "it needs in as an argument):\n" + _report(found, new))
+    _warn_stale(UPWARD_ALLOW_LIST, found, "UPWARD_ALLOW_LIST")
