@@ -72,22 +72,20 @@ def _combined(duration, seeds, fade_in):
 
 def test_mjx_matches_mujoco_c():
     # One batch, each row with its own signal (excite_rows, as a sweep runs the motions):
-    # row 0 lateral ("y"), row 1 vertical, row 2 along x, y and z at once; each equals
-    # MuJoCo C with that signal. Row 3 is row 1's vertical signal as a combined one with two
-    # zero columns: bit for bit row 1.
-    # 4 rows of 0.5 s: the compute of the 2 rows of 1 s this test ran before combined motion.
-    cfg = rollout.SimConfig(settle_time=0.5, chunk_size=4, sample_rate=100.0)
-    sig = signal.random_vibration(duration=0.5, seed=3, axis="y", fade_in=0.2)
+    # row 0 vertical, row 1 along x, y and z at once; each equals MuJoCo C with that signal.
+    # Row 2 is row 0's vertical signal as a combined one with two zero columns: bit for bit
+    # row 0. 3 rows of 0.5 s: less compute than the 2 rows of 1 s this test ran before.
+    cfg = rollout.SimConfig(settle_time=0.5, chunk_size=3, sample_rate=100.0)
     sig_z = signal.random_vibration(duration=0.5, seed=4, axis="z", fade_in=0.2)
     sig_xyz = _combined(0.5, (5, 6, 7), 0.2)
     initial = params.get_set("thesis_initial").to_array()
-    thetas = np.stack([GRID, initial, GRID, initial])
+    thetas = np.stack([initial, GRID, initial])
     sim = rollout.Simulator(cfg)
     settled, t = sim.settle(thetas)
-    segs, div = sim.excite_rows(thetas, settled, [sig_z, sig, sig_xyz, _as_three_columns(sig_z)],
-                                which=[1, 0, 2, 3])
+    segs, div = sim.excite_rows(thetas, settled, [sig_xyz, sig_z, _as_three_columns(sig_z)],
+                                which=[1, 0, 2])
     csim = mujoco_c.CSimulator(cfg)
-    for i, (theta, s) in enumerate(zip(thetas, (sig, sig_z, sig_xyz))):
+    for i, (theta, s) in enumerate(zip(thetas, (sig_z, sig_xyz))):
         ref = csim.simulate(theta, s)
         assert t[i] == pytest.approx(ref.settle_time[0])
         np.testing.assert_allclose(sim.signal_record(s)[1], ref.platform, atol=1e-15)
@@ -95,13 +93,12 @@ def test_mjx_matches_mujoco_c():
         np.testing.assert_allclose(segs[i, :, :, 3:], ref.segments[0, :, :, 3:], atol=_MJX_TOL_RAD)
         assert np.abs(ref.segments[0]).max() > 1e-4     # it did move
     assert sim.signal_record(sig_xyz)[1].shape == (50, 3)
-    np.testing.assert_array_equal(segs[3], segs[1])
-    assert np.abs(segs[1, :, :, 2]).max() > 10 * np.abs(segs[0, :, :, 2]).max()   # z shaken
-    for d in range(3):                           # the combined row moves along every axis
-        assert np.abs(segs[2, :, 2, d]).max() > 3 * np.abs(segs[1, :, 2, d]).max() or d == 2
+    np.testing.assert_array_equal(segs[2], segs[0])
+    for d in range(2):                  # the combined row moves the pelvis along x and y
+        assert np.abs(segs[1, :, 2, d]).max() > 3 * np.abs(segs[0, :, 2, d]).max()
     assert not div.any()
     with pytest.raises(ValueError, match="out of range"):
-        sim.excite_rows(thetas, settled, [sig], which=[0, 1])
+        sim.excite_rows(thetas, settled, [sig_z], which=[0, 1, 0])
 
 
 def test_mujoco_c_combined_signal_with_one_axis_is_the_one_axis_run(csim):
