@@ -86,9 +86,10 @@ def simulate_rides(thetas, rides, which=None, backend: str = "auto",
 
         try:
             sim = native.NativeSimulator(config)
-        except native.NativeUnavailable:
+        except native.NativeUnavailable as err:
             if backend == "native":
                 raise
+            _log.warning("native backend unavailable (%s); running MuJoCo C", err)
             name = "mujoco"
     if name == "native":
         try:
