@@ -35,6 +35,7 @@ log = logging.getLogger(__name__)
 
 SEED_STRIDE = 10          # hidden set k's excitation: signal_seed + SEED_STRIDE * (k + 1)
 LAMBDA0 = 1e-2            # Levenberg-Marquardt damping at the start (relative to diag J^T J)
+CONVERGED_RTOL = 1e-3     # a fit converged if its RSS <= the hidden set's RSS x (1 + this)
 MAX_STEP = 0.5            # largest change of any u in one iteration (a factor e^0.5 = 1.65)
 
 
@@ -249,7 +250,14 @@ def coverage(table: pd.DataFrame) -> pd.DataFrame:
     per.columns = ["param", "coverage", "fits"]
     total = pd.DataFrame({"param": ["all"], "coverage": [table["covered"].mean()],
                           "fits": [len(table)]})
-    return pd.concat([per, total], ignore_index=True)
+    out = pd.concat([per, total], ignore_index=True)
+    if "converged" in table:           # the same among the fits that reached the minimum
+        conv = table[table["converged"].astype(bool)]
+        out["coverage_converged"] = [conv[conv["param"] == p]["covered"].mean() if p != "all"
+                                     else conv["covered"].mean() for p in out["param"]]
+        out["fits_converged"] = [int((conv["param"] == p).sum()) if p != "all" else len(conv)
+                                 for p in out["param"]]
+    return out
 
 
 def recovery_study(settings: SimSettings, space: LogSpace, base, rs: RecoverySettings,
@@ -268,6 +276,7 @@ def recovery_study(settings: SimSettings, space: LogSpace, base, rs: RecoverySet
             raise ValueError("recovery: every hidden set diverged")
         u_start = np.repeat(space.to_u(space.clip_theta(space.free_of(base)))[None], n, 0)
         u_fit, r, jac, history, failed = fit_many(fn, fn, space, u_start, rs.iterations, rs.step)
+        r_hidden, _ = fn(u_hidden)                       # (N, R): did a fit find the minimum?
     finally:
         if simulation is None:
             sim.close()
@@ -277,6 +286,12 @@ def recovery_study(settings: SimSettings, space: LogSpace, base, rs: RecoverySet
         log.warning("recovery: %d of %d fits failed (a Jacobian simulation diverged)",
                     int(failed.sum()), n)
     table = recovery_table(space, u_hidden, u_fit, analyses)
+    rss_fit, rss_hidden = np.sum(r**2, axis=1), np.sum(r_hidden**2, axis=1)          # (N,)
+    table["rss_fit"] = rss_fit[table["fit"].to_numpy()]
+    table["rss_hidden"] = rss_hidden[table["fit"].to_numpy()]
+    # A fit whose sum of squares is above the hidden set's own stopped short of the minimum
+    # (a local minimum, or too few iterations): its interval is not the question there.
+    table["converged"] = table["rss_fit"] <= table["rss_hidden"] * (1.0 + CONVERGED_RTOL)
     cov = coverage(table)
     wall = time.perf_counter() - t0
     log.info("recovery: %d fits in %.0f s (references %.0f s); coverage of 95 %% intervals %.2f",

@@ -185,6 +185,7 @@ def identify_at(settings: SimSettings, reference: reference_lib.Reference, theta
     if rec is not None:
         _write(rec["table"], out / "recovery.parquet", True)
         _write(rec["coverage"], out / "recovery_coverage.parquet", True)
+        _write(rec["history"], out / "recovery_history.parquet", True)
         figures.recovery_scatter(rec["table"], plots / "identify_recovery.png")
         wall["recovery_s"] = rec["wall_s"]
     wall["total_s"] = time.perf_counter() - t0
@@ -238,13 +239,18 @@ def report_lines(an, summary, cmp, rec, synthetic: bool, ids: IdentifySettings, 
                f"simulation diverged), {rec['n_failed']} fits failed (a Jacobian simulation "
                f"diverged). Coverage of the predicted 95 % intervals (a fit's interval "
                f"covers the hidden value):", "",
-               "| parameter | coverage | fits | median abs error (grid steps) |", "|---|---|---|---|"]
+               "| parameter | coverage | fits | coverage, converged fits | converged fits | "
+               "median abs error (grid steps) |", "|---|---|---|---|---|---|"]
         t = rec["table"]
         for r in cov.itertuples():
             sub = t[~t["failed"].astype(bool)]
             sub = sub if r.param == "all" else sub[sub["param"] == r.param]
             md.append(f"| {r.param} | {r.coverage:.2f} | {r.fits} | "
+                      f"{r.coverage_converged:.2f} | {r.fits_converged} | "
                       f"{np.nanmedian(np.abs(sub['error_grid_steps'])):.3g} |")
+        md += ["", "A fit counts as converged when its sum of squares is at most the hidden "
+               "set's own (x 1.001): short of that it stopped in a local minimum or ran out of "
+               "iterations, and its interval describes a point that is not the fit's answer."]
         md += ["", f"![recovery]({PLOTS}/identify_recovery.png)", ""]
     md += ["Wall time: " + ", ".join(f"{k} {v:.0f} s" for k, v in wall.items()) + ".", ""]
     return md
