@@ -86,18 +86,41 @@ class Expr(tree.Traced):
         return self.program.let(f"{self.program.value(self)} {op} {self.program.value(other)}",
                                 "int")
 
-    __add__ = lambda s, o: s._bin("+", o)                                     # noqa: E731
-    __radd__ = lambda s, o: s._bin("+", o, True)                              # noqa: E731
-    __sub__ = lambda s, o: s._bin("-", o)                                     # noqa: E731
-    __rsub__ = lambda s, o: s._bin("-", o, True)                              # noqa: E731
-    __mul__ = lambda s, o: s._bin("*", o)                                     # noqa: E731
-    __rmul__ = lambda s, o: s._bin("*", o, True)                              # noqa: E731
-    __truediv__ = lambda s, o: s._bin("/", o)                                 # noqa: E731
-    __rtruediv__ = lambda s, o: s._bin("/", o, True)                          # noqa: E731
-    __gt__ = lambda s, o: s._cmp(">", o)                                      # noqa: E731
-    __lt__ = lambda s, o: s._cmp("<", o)                                      # noqa: E731
-    __ge__ = lambda s, o: s._cmp(">=", o)                                     # noqa: E731
-    __le__ = lambda s, o: s._cmp("<=", o)                                     # noqa: E731
+    def __add__(self, other):
+        return self._bin("+", other)
+
+    def __radd__(self, other):
+        return self._bin("+", other, True)
+
+    def __sub__(self, other):
+        return self._bin("-", other)
+
+    def __rsub__(self, other):
+        return self._bin("-", other, True)
+
+    def __mul__(self, other):
+        return self._bin("*", other)
+
+    def __rmul__(self, other):
+        return self._bin("*", other, True)
+
+    def __truediv__(self, other):
+        return self._bin("/", other)
+
+    def __rtruediv__(self, other):
+        return self._bin("/", other, True)
+
+    def __gt__(self, other):
+        return self._cmp(">", other)
+
+    def __lt__(self, other):
+        return self._cmp("<", other)
+
+    def __ge__(self, other):
+        return self._cmp(">=", other)
+
+    def __le__(self, other):
+        return self._cmp("<=", other)
 
     def __neg__(self):
         return self.program.let(f"-{self.code}")
