@@ -14,11 +14,12 @@ import logging
 
 import numpy as np
 
-from mjx_shm.simulate import divergence, rollout
+from mjx_shm.model import names
+from mjx_shm.simulate import backend as backend_lib, divergence, rollout
 
 _log = logging.getLogger(__name__)
 
-BACKENDS = ("auto", "native", "mujoco", "mjx", "fused")
+BACKENDS = names.BACKENDS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,17 +47,10 @@ class RideRecord:
 
 
 def resolve(backend: str) -> str:
-    """auto: the fused kernel on one GPU, MJX on several, else the native C backend where a C
-    compiler builds it, else MuJoCo C (rows one after another)."""
+    """The backend `backend` stands for here (`simulate.backend.resolve_backend`)."""
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}: use {', '.join(BACKENDS)}")
-    if backend != "auto":
-        return backend
-    import jax
-
-    if jax.default_backend() == "gpu":
-        return "fused" if jax.local_device_count() == 1 else "mjx"
-    return "native"
+    return backend_lib.resolve_backend(backend)
 
 
 def simulate_rides(thetas, rides, which=None, backend: str = "auto",
@@ -68,8 +62,8 @@ def simulate_rides(thetas, rides, which=None, backend: str = "auto",
       rides: signals of one length that `signal.translation` reads (`comfort.ride.RideSignal`,
         `signal.PlatformSignal`), sampled at `config.timestep`.
       which: (N,) ride of each row (default: all rows ride 0).
-      backend: see `resolve`. native: rows over threads; mjx/fused: one vmapped program or
-        GPU kernel per chunk; mujoco: one row after another.
+      backend: `names.BACKENDS`, made by `simulate.backend.make_backend` (auto: the fused
+        kernel on one GPU, the native C backend on a CPU; docs/simulation.md, "Backends").
       config: simulation settings (default: `SimConfig()` with the chunk the batch size).
     """
     thetas = np.atleast_2d(np.asarray(thetas, dtype=np.float64))
@@ -80,39 +74,13 @@ def simulate_rides(thetas, rides, which=None, backend: str = "auto",
     if abs(rides[0].dt - config.timestep) > 1e-12:
         raise ValueError(f"the rides are sampled at {rides[0].dt} s, the simulation steps "
                          f"{config.timestep} s")
-    name = resolve(backend)
-    if name == "native":
-        from mjx_shm.simulate import native
-
-        try:
-            sim = native.NativeSimulator(config)
-        except native.NativeUnavailable as err:
-            if backend == "native":
-                raise
-            _log.warning("native backend unavailable (%s); running MuJoCo C", err)
-            name = "mujoco"
-    if name == "native":
-        try:
-            segs, div, t_settle = sim.simulate_rows(thetas, rides, which)
-        finally:
-            sim.close()
-    elif name == "mujoco":
-        from mjx_shm.simulate import mujoco_c
-
-        csim = mujoco_c.CSimulator(config)
-        out = [csim.simulate(th, rides[w]) for th, w in zip(thetas, which)]
-        segs = np.concatenate([r.segments for r in out])
-        div = np.concatenate([r.diverged for r in out])
-        t_settle = np.concatenate([r.settle_time for r in out])
-    else:
-        if name == "fused":
-            from mjx_shm.simulate import fused
-
-            sim = fused.FusedSimulator(config)
-        else:
-            sim = rollout.Simulator(config)
-        settled, t_settle = sim.settle(thetas)
-        segs, div = sim.excite_rows(thetas, settled, rides, which)
+    resolve(backend)
+    sim = backend_lib.make_backend(backend, config)
+    try:
+        segs, div, t_settle, _ = sim.simulate(thetas, rides, which)
+    finally:
+        sim.close()
+    name = sim.name
     time, _ = rollout.signal_record(rides[0], config.substeps)
     sub = config.substeps
     disp, _ = rollout.stacked_translation(rides)                            # (S, T_steps, 3)
