@@ -4,7 +4,7 @@ Two independent routes:
   * `central_difference`: all 2P perturbed rows (+ the centre) of one or several base points
     in ONE batch of the simulation (`Simulation.run_many`), J_i = (r(u + h e_i) - r(u - h e_i)) / 2h;
   * `autodiff_jacobian`: forward mode (`jax.jvp`, one tangent per parameter) through the MJX
-    rollout of the gradient refinement (`search.refine.settle`, `search.refine.excite`).
+    rollout of the gradient refinement (`search.objective.settle`, `search.objective.excite`).
 Both simulate with the fixed-length settle of the refinement (`fixed_settle_simulation`): the
 grid search's rollout freezes a settled body at a step that jumps with theta, which would make
 small differences meaningless.
@@ -28,7 +28,7 @@ from mjx_shm.identify import residuals as residuals_lib
 from mjx_shm.identify.space import LogSpace
 from mjx_shm.model import names
 from mjx_shm.response import spectra
-from mjx_shm.search import evaluate, refine
+from mjx_shm.search import evaluate, objective
 from mjx_shm.search.simulation import SimSettings, Simulation
 from mjx_shm.simulate import rollout
 
@@ -100,7 +100,7 @@ def autodiff_jacobian(settings: SimSettings, lay: residuals_lib.ResidualLayout,
 
     One jitted `jax.jvp` of the whole chain (settle, every motion's excitation, Welch gains,
     weighted residuals), called once per parameter; the rollout is the refinement's
-    (`refine.settle`, `refine.excite`, fixed-length settle), a flat scan (forward mode keeps
+    (`objective.settle`, `objective.excite`, fixed-length settle), a flat scan (forward mode keeps
     no residuals, so no checkpointing)."""
     config = dataclasses.replace(settings.sim_config(), settle_tol=0.0)
     sim = rollout.Simulator(config)
@@ -120,10 +120,10 @@ def autodiff_jacobian(settings: SimSettings, lay: residuals_lib.ResidualLayout,
     def res(u):
         theta = base.at[idx].set(jnp.maximum(jnp.exp(u) - offset, 0.0))
         with jax.numpy_rank_promotion("allow"):         # MJX relies on rank promotion
-            settled = refine.settle(sim, theta, None)
+            settled = objective.settle(sim, theta, None)
             parts = []
             for _, disp, vel, axis, mask, ref, w in inputs:
-                segs, plat, _ = refine.excite(sim, theta, settled, disp, vel, axis, None)
+                segs, plat, _ = objective.excite(sim, theta, settled, disp, vel, axis, None)
                 g = spectra.gains_for_responses(plat, segs[None], welch).gain[0]   # (S, D, F)
                 parts.append(((g - ref) * w)[mask])     # (R_m,): a static selection
         return jnp.concatenate(parts)

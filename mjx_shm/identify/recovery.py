@@ -26,7 +26,7 @@ import pandas as pd
 from mjx_shm.criterion import reference as reference_lib
 from mjx_shm.identify import information, jacobian, residuals as residuals_lib
 from mjx_shm.identify.space import LogSpace
-from mjx_shm.search import evaluate, refine
+from mjx_shm.search import evaluate, objective
 from mjx_shm.search.simulation import SimSettings, Simulation, judged, resolve_backend
 from mjx_shm.simulate import rollout
 from mjx_shm.simulate.backend import make_backend
@@ -94,7 +94,7 @@ def synthetic_references(settings: SimSettings, thetas, motions, noise: float, n
     random vibration of `signal_seeds[k]` (fixed-length settle), its gains times
     (1 + noise N(0, 1)) drawn with `noise_seeds[k]` (`evaluate.noisy_gains_table`).
     None for a set that diverged. With the MuJoCo C backend: in this process, one after
-    another (`refine.synthetic_reference`, the same engine and settle)."""
+    another (`objective.synthetic_reference`, the same engine and settle)."""
     if resolve_backend(settings.backend, settings.devices) == "mujoco":
         # MuJoCo C in this process, one set after another: no worker pool to start (the
         # pool's start-up costs more than a few short references on a CPU).
@@ -142,7 +142,7 @@ def synthetic_references(settings: SimSettings, thetas, motions, noise: float, n
 
 def _in_process_reference(settings, theta, motions, noise, seed):
     try:
-        return refine.synthetic_reference(settings, theta, motions, noise=noise, seed=seed)
+        return objective.synthetic_reference(settings, theta, motions, noise=noise, seed=seed)
     except ValueError as err:                  # the hidden set diverged
         log.warning("recovery: %s", err)
         return None
