@@ -154,13 +154,17 @@ def frequency_response(u: jax.Array, y: jax.Array, cfg: WelchConfig
     _, p_uu = jsig.welch(u_b, **kw)                           # (1..., F+1)
     _, p_yy = jsig.welch(y, **kw)                             # (..., F+1)
     freqs, p_uy, p_uu, p_yy = freqs[1:], p_uy[..., 1:], p_uu[..., 1:], p_yy[..., 1:]  # drop DC
+    return (freqs,) + _h1(p_uy, p_uu, p_yy)
 
+
+def _h1(p_uy, p_uu, p_yy):
+    """H1 = P_uy / P_uu (nan where P_uu = 0) and coherence (0 where P_uu P_yy = 0)."""
     uu_ok = p_uu > 0
     h = jnp.where(uu_ok, p_uy / jnp.where(uu_ok, p_uu, 1.0), jnp.nan)
     den = p_uu * p_yy
     den_ok = den > 0
     coh = jnp.where(den_ok, jnp.abs(p_uy) ** 2 / jnp.where(den_ok, den, 1.0), 0.0)
-    return freqs, h, coh
+    return h, coh
 
 
 @functools.partial(jax.jit, static_argnames="cfg")
@@ -195,12 +199,7 @@ def ensemble_frequency_response(u: jax.Array, y: jax.Array, cfg: WelchConfig
     _, p_uu = jsig.welch(u_b, **kw)
     _, p_yy = jsig.welch(y, **kw)
     p_uy, p_uu, p_yy = (jnp.mean(p[..., 1:], axis=-2) for p in (p_uy, p_uu, p_yy))
-    uu_ok = p_uu > 0
-    h = jnp.where(uu_ok, p_uy / jnp.where(uu_ok, p_uu, 1.0), jnp.nan)
-    den = p_uu * p_yy
-    den_ok = den > 0
-    coh = jnp.where(den_ok, jnp.abs(p_uy) ** 2 / jnp.where(den_ok, den, 1.0), 0.0)
-    return freqs[1:], h, coh
+    return (freqs[1:],) + _h1(p_uy, p_uu, p_yy)
 
 
 def gain_phase(h: jax.Array) -> tuple[jax.Array, jax.Array]:

@@ -83,6 +83,18 @@ class Backend(abc.ABC):
         """Releases workers or devices: after their current job, or at once (kill)."""
 
 
+class CpuBackend(Backend):
+    """A backend of float64 CPU code (MuJoCo C, native): no compiled GPU programs."""
+
+    @property
+    def segments_dtype(self) -> np.dtype:
+        return np.dtype(np.float64)
+
+    @property
+    def accelerated(self) -> bool:
+        return False
+
+
 class Batched(Backend):
     """A backend around a batched simulator (`rollout.Simulator`'s `settle` and
     `excite_rows`), made on the first batch (model load and compilation happen there)."""

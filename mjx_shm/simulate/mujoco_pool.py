@@ -15,7 +15,7 @@ import jax
 import numpy as np
 
 from mjx_shm.simulate import divergence, rollout
-from mjx_shm.simulate.backend import Backend, Batch
+from mjx_shm.simulate.backend import Batch, CpuBackend
 
 _log = logging.getLogger(__name__)
 _WORKER = {}
@@ -23,7 +23,7 @@ _PR_SET_PDEATHSIG = 1          # linux/prctl.h
 _WATCH_PARENT_S = 1.0          # how often a worker checks that its parent is alive
 
 
-class MujocoC(Backend):
+class MujocoC(CpuBackend):
     """MuJoCo C in `workers` processes (None: one per core), started on the first batch."""
 
     name = "mujoco"
@@ -32,14 +32,6 @@ class MujocoC(Backend):
         self.config = config
         self.workers = workers or os.cpu_count() or 1
         self._pool: cf.ProcessPoolExecutor | None = None
-
-    @property
-    def segments_dtype(self) -> np.dtype:
-        return np.dtype(np.float64)
-
-    @property
-    def accelerated(self) -> bool:
-        return False
 
     def describe(self) -> str:
         return f"{self.workers} CPU worker process(es), MuJoCo C"

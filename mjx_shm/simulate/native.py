@@ -35,7 +35,7 @@ import numpy as np
 
 from mjx_shm.model import params as params_lib
 from mjx_shm.simulate import codegen, fused, signal as signal_lib, tree
-from mjx_shm.simulate.backend import Backend, Batch
+from mjx_shm.simulate.backend import Batch, CpuBackend
 from mjx_shm.simulate.rollout import ModelSetup, Responses, SimConfig, cardan_xyz, signal_record
 
 _log = logging.getLogger(__name__)
@@ -276,7 +276,7 @@ class NativeSimulator(ModelSetup):
             pool.shutdown(wait=wait, cancel_futures=not wait)
 
 
-class Native(Backend):
+class Native(CpuBackend):
     """The `native` backend: `NativeSimulator` with `workers` threads (None: one per core).
     The library is built (or loaded from the cache) here, so an impossible build raises
     NativeUnavailable before any work is queued."""
@@ -285,14 +285,6 @@ class Native(Backend):
 
     def __init__(self, config: SimConfig, workers: int | None = None):
         self.simulator = NativeSimulator(config, threads=workers)
-
-    @property
-    def segments_dtype(self) -> np.dtype:
-        return np.dtype(np.float64)
-
-    @property
-    def accelerated(self) -> bool:
-        return False
 
     def describe(self) -> str:
         return self.simulator.describe()
