@@ -36,6 +36,9 @@ import numpy as np  # noqa: E402
 
 from mjx_shm.model import names, params  # noqa: E402
 from mjx_shm.search import refine  # noqa: E402
+from mjx_shm.search import bounds as bounds_lib  # noqa: E402
+from mjx_shm.search import objective as objective_lib  # noqa: E402
+from mjx_shm.search import settings as refine_settings  # noqa: E402
 from mjx_shm.simulate.settings import SimSettings  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
@@ -82,18 +85,18 @@ def _rss() -> int:
 def _objective(duration, settle_time, motions, chunk, free, noise=0.0):
     s = SimSettings(duration=duration, settle_time=settle_time, backend="mjx")
     truth = params.get_set("thesis_grid").to_array()
-    ref = refine.synthetic_reference(s, truth, motions, noise=noise)
-    obj = refine.Objective(s, ref, motions=motions, remat_chunk=chunk)
-    return obj, refine.Bounds.from_table(free), truth
+    ref = objective_lib.synthetic_reference(s, truth, motions, noise=noise)
+    obj = objective_lib.Objective(s, ref, motions=motions, remat_chunk=chunk)
+    return obj, bounds_lib.Bounds.from_table(free), truth
 
 
 def one_variant(variant: str, chunk, duration: float, settle_time: float, free,
                 motions=("vertical",)) -> dict:
     """Compile and run one derivative variant; returns its timings and gradient.
 
-    Variants: "primal" (criterion only); "mono_<mode>" (`refine.value_and_grad`: the whole
+    Variants: "primal" (criterion only); "mono_<mode>" (`objective_lib.value_and_grad`: the whole
     chain as one jitted program, modes reverse / forward / forward_vmap); "staged_<mode>"
-    (`refine.make_value_and_grad`: settle, excite and criterion compiled separately).
+    (`objective_lib.make_value_and_grad`: settle, excite and criterion compiled separately).
     """
     obj, bounds, truth = _objective(duration, settle_time, motions, chunk, free)
     base = jnp.asarray(truth)
@@ -118,11 +121,11 @@ def one_variant(variant: str, chunk, duration: float, settle_time: float, free,
             outs = [comp(z, t) for t in eye]
             return outs[0][0], jnp.stack([o[1][0] for o in outs])
     elif variant.startswith("mono_"):
-        comp = refine.value_and_grad(loss, variant[5:]).lower(z).compile()
+        comp = objective_lib.value_and_grad(loss, variant[5:]).lower(z).compile()
         temp = comp.memory_analysis().temp_size_in_bytes
         run = comp
     else:                               # staged: compiled on the first call
-        run = refine.make_value_and_grad(obj, bounds, base, variant[7:])
+        run = objective_lib.make_value_and_grad(obj, bounds, base, variant[7:])
     first = time.perf_counter()
     jax.block_until_ready(run(z))
     t_first = time.perf_counter() - first
@@ -202,7 +205,7 @@ def roughness(out: Path, duration: float, settle_time: float, with_tangent: bool
                              "thesis_grid")
     ref = reference_lib.Reference(table=reference_lib.validate_reference(df), synthetic=True)
     base = params.get_set("thesis_initial").to_array()
-    objs = {c: refine.Objective(settings, ref, criterion=c) for c in ("new", "original")}
+    objs = {c: objective_lib.Objective(settings, ref, criterion=c) for c in ("new", "original")}
     fixed = objs["new"]                       # its compiled stages serve both criteria
     freqs = fixed.freqs
     frozen_sim = rollout.Simulator(settings.sim_config())
@@ -338,7 +341,7 @@ def compare(out: Path, duration: float, settle_time: float, iterations: int, lr:
     free = tuple(TRUTH_C)
     settings = SimSettings(duration=duration, settle_time=settle_time, backend="mujoco",
                            chunk_size=16)
-    ref = refine.synthetic_reference(settings, truth)          # noise-free: optimum is 0
+    ref = objective_lib.synthetic_reference(settings, truth)          # noise-free: optimum is 0
     start = params.get_set("thesis_initial").to_array()
     # The grid search with the same criterion function as refinement (fixed-length settle),
     # on the MuJoCo C backend (fast on CPU): the demo's three pairs and 3x3 grids.
@@ -348,10 +351,10 @@ def compare(out: Path, duration: float, settle_time: float, iterations: int, lr:
     pairs = (grid.PairGrid("vertical", ax("Sp", [80000, 90000, 100000]), ax("Ds", [0, 750, 1500])),
              grid.PairGrid("fore_aft", ax("Sto", [20000, 40000, 60000]), ax("Dsb", [0, 800, 1600])),
              grid.PairGrid("lateral", ax("Swx", [500, 2000, 10000]), ax("Dwx", [0, 10, 20])))
-    obj = refine.Objective(dataclasses.replace(settings, backend="mjx"), ref)
-    bounds = refine.Bounds.from_table(free)
+    obj = objective_lib.Objective(dataclasses.replace(settings, backend="mjx"), ref)
+    bounds = bounds_lib.Bounds.from_table(free)
     total = jax.jit(obj.criteria)
-    rs = refine.RefineSettings(params=free, iterations=iterations, learning_rate=lr)
+    rs = refine_settings.RefineSettings(params=free, iterations=iterations, learning_rate=lr)
     rows = []
 
     def record(label, theta, n_sims, wall, extra=None):
@@ -376,12 +379,12 @@ def compare(out: Path, duration: float, settle_time: float, iterations: int, lr:
     t_grid = time.perf_counter() - t
     ev.sim.close()
     record("grid search", res.theta, res.n_evaluated, t_grid)
-    vg = refine.make_value_and_grad(obj, bounds, jnp.asarray(res.theta), "reverse")
+    vg = objective_lib.make_value_and_grad(obj, bounds, jnp.asarray(res.theta), "reverse")
     r1 = refine.refine(obj, res.theta, rs, out=out / f"grid_then_refine_{base}", vg=vg)
     # simulations: one settle + one excitation per motion per evaluation (each with gradient)
     record("grid search + refinement", r1.theta, res.n_evaluated + r1.n_evaluations * 3,
            t_grid + r1.wall_s, {"refine_evaluations": r1.n_evaluations})
-    vg0 = refine.make_value_and_grad(obj, bounds, jnp.asarray(start), "reverse")
+    vg0 = objective_lib.make_value_and_grad(obj, bounds, jnp.asarray(start), "reverse")
     r2 = refine.refine(obj, start, rs, out=out / f"refine_only_{base}", vg=vg0)
     record("refinement alone (from thesis_initial)", r2.theta, r2.n_evaluations * 3, r2.wall_s,
            {"refine_evaluations": r2.n_evaluations})
@@ -397,7 +400,7 @@ def main(argv=None):
     p.add_argument("--settle", type=float, default=None)
     p.add_argument("--params", default="Sp,Ds,Swy")
     p.add_argument("--iterations", type=int, default=15)
-    p.add_argument("--lr", type=float, default=refine.LEARNING_RATE)
+    p.add_argument("--lr", type=float, default=refine_settings.LEARNING_RATE)
     p.add_argument("--no-tangent", action="store_true")
     p.add_argument("--base", default="thesis_initial",
                    help="compare: the set the SYNTHETIC truth is built on")

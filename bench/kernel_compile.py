@@ -36,7 +36,7 @@ def _piece_fn(sim, piece):
 
     tm = sim.tree
     theta = tuple(1000.0 + 0.0 * i for i in range(32))
-    stiff, damp = sim._joint_params(theta)
+    stiff, damp = sim.joint_params(theta)
     k, c = theta[:7], theta[7:14]
 
     def fold(q, v, outs):

@@ -124,7 +124,7 @@ def test_fused_steps_follow_mujoco_c_with_contacts(sim):
     m = csim._model_for(theta)
     d = mujoco.MjData(m)
     k, c = (np.asarray(x) for x in params.contact_coefficients(theta, sim.fixed))
-    stiff, damp = sim._joint_params(tuple(map(float, theta)))
+    stiff, damp = sim.joint_params(tuple(map(float, theta)))
     sig = signal.random_vibration(duration=0.2, axis="z", fade_in=0.05, seed=1)
     axis = np.array([0.0, 0.0, 1.0])
     q, v = m.qpos0.copy(), np.zeros(m.nv)
@@ -392,7 +392,7 @@ def test_kernel_path_compiles_one_shape_per_chunk():
     m = sim.mj_model
     d = mujoco.MjData(m)
     mujoco.mj_kinematics(m, d)
-    body = int(sim._resp_bodies[0])
+    body = int(sim.response_bodies[0])
     np.testing.assert_allclose(settled["xpos"][0, 0], d.xpos[body], atol=1e-6)
 
 

@@ -11,7 +11,7 @@
   * Jacobians: batched central differences against `jax.jacfwd` on a smooth analytic gain (a
     base-excited oscillator), and `compare` flags a column that is wrong;
   * simulation: the fixed-length settle of the identify simulation reproduces the noise-free
-    SYNTHETIC reference of `refine.synthetic_reference` (residuals ~ 0);
+    SYNTHETIC reference of `objective.synthetic_reference` (residuals ~ 0);
   * end to end: a tiny sweep with an `identify:` block (MuJoCo C, 2 s records) writes
     identify.parquet, its plots and a report section; `mjx-shm identify` with a 2-set recovery.
 """
@@ -29,8 +29,8 @@ from mjx_shm.criterion import criteria
 from mjx_shm.identify import information, jacobian, recovery, residuals
 from mjx_shm.identify.space import LogSpace
 from mjx_shm.model import names, params as params_lib
-from mjx_shm.search import refine
-from mjx_shm.search.simulation import SimSettings
+from mjx_shm.search import objective as objective_lib
+from mjx_shm.simulate.settings import SimSettings
 from mjx_shm.sweep.config import ConfigError, parse_config
 
 _TOLERANCE = 1e-9           # linear algebra against numpy's own answer
@@ -203,7 +203,7 @@ def test_log_space_round_trip_and_damping_offset():
 def test_fixed_settle_simulation_reproduces_the_noise_free_reference():
     settings = SimSettings(**TINY_SIM)
     theta = params_lib.get_set("thesis_grid").to_array()
-    ref = refine.synthetic_reference(settings, theta, ("vertical",), noise=0.0)
+    ref = objective_lib.synthetic_reference(settings, theta, ("vertical",), noise=0.0)
     freqs = jacobian.evaluate.welch_for(settings).freqs()
     lay = residuals.layout(ref, freqs, ("vertical",), "new")
     space = LogSpace.of(("Sp", "Ds"))

@@ -13,6 +13,9 @@ import pytest
 
 from mjx_shm.model import names, params
 from mjx_shm.search import refine
+from mjx_shm.search import bounds as bounds_lib
+from mjx_shm.search import objective as objective_lib
+from mjx_shm.search import settings as refine_settings
 from mjx_shm.simulate.settings import SimSettings
 from mjx_shm.sweep import refine_step, store
 
@@ -32,12 +35,12 @@ Z_SETS = (np.array([0.5, -0.3, 0.2]), np.array([-0.4, 0.6, -0.8]))
 
 @pytest.fixture(scope="module")
 def objective():
-    ref = refine.synthetic_reference(SETTINGS, TRUTH, motions=("vertical",))
-    return refine.Objective(SETTINGS, ref, motions=("vertical",))
+    ref = objective_lib.synthetic_reference(SETTINGS, TRUTH, motions=("vertical",))
+    return objective_lib.Objective(SETTINGS, ref, motions=("vertical",))
 
 
 def test_bounds_round_trip_and_limits():
-    b = refine.Bounds.from_table(["Sp", "Ds", "Swx", "Dnz"])
+    b = bounds_lib.Bounds.from_table(["Sp", "Ds", "Swx", "Dnz"])
     np.testing.assert_array_equal(b.log, [True, False, True, False])
     np.testing.assert_array_equal(b.lower, [60000, 0, 250, 0])
     np.testing.assert_array_equal(b.upper, [100000, 2000, 100000, 80])
@@ -60,7 +63,7 @@ def test_bounds_round_trip_and_limits():
     keep = np.setdiff1d(np.arange(32), b.index)
     np.testing.assert_array_equal(full[keep], TRUTH[keep])
     with pytest.raises(ValueError, match="no bounds"):
-        refine.Bounds.from_table(["Sp"], table={})
+        bounds_lib.Bounds.from_table(["Sp"], table={})
 
 
 def test_reference_is_the_models_own_gains(objective):
@@ -70,8 +73,8 @@ def test_reference_is_the_models_own_gains(objective):
 
 @pytest.mark.parametrize("z", Z_SETS, ids=["set_a", "set_b"])
 def test_gradient_matches_central_differences(objective, z):
-    bounds = refine.Bounds.from_table(FREE)
-    vg = refine.make_value_and_grad(objective, bounds, TRUTH, "reverse")
+    bounds = bounds_lib.Bounds.from_table(FREE)
+    vg = objective_lib.make_value_and_grad(objective, bounds, TRUTH, "reverse")
     (value, per_motion), grad = vg(z)
     grad = np.asarray(grad)
     assert np.isfinite(float(value)) and float(value) > 1e-4
@@ -90,7 +93,7 @@ def test_adam_decreases_the_criterion(objective, tmp_path):
     start = TRUTH.copy()
     start[names.PARAM_INDEX["Sp"]] = 75000.0       # truth 95000
     start[names.PARAM_INDEX["Ds"]] = 1200.0        # truth 750
-    rs = refine.RefineSettings(params=("Sp", "Ds"), motions=("vertical",), iterations=4,
+    rs = refine_settings.RefineSettings(params=("Sp", "Ds"), motions=("vertical",), iterations=4,
                                learning_rate=0.2)
     res = refine.refine(objective, start, rs,
                         on_history=lambda h: refine_step.write_history(tmp_path, h))
@@ -132,9 +135,9 @@ def test_batched_starts_follow_the_sequential_iterates():
               start_spread=1.5, seed=4)
     theta0 = TRUTH.copy()
     theta0[names.PARAM_INDEX["Sp"]] = 77460.0       # z0 ~ 0 (the range's geometric middle)
-    seq = refine.refine(_Bowl(), theta0, refine.RefineSettings(**rs, batch_starts=False),
+    seq = refine.refine(_Bowl(), theta0, refine_settings.RefineSettings(**rs, batch_starts=False),
                         vg=_Bowl.vg)
-    bat = refine.refine(_Bowl(), theta0, refine.RefineSettings(**rs, batch_starts=True),
+    bat = refine.refine(_Bowl(), theta0, refine_settings.RefineSettings(**rs, batch_starts=True),
                         vg=_Bowl.vg)
     h_seq, h_bat = (r.history.drop(columns="wall_s") for r in (seq, bat))
     # seed 4: starts 1 and 2 land in the diverging region and stop at once; 0 and 3 run on,
@@ -154,8 +157,8 @@ def test_vmapped_gradient_equals_one_at_a_time(objective):
     criterion and gradient."""
     import jax
 
-    bounds = refine.Bounds.from_table(FREE)
-    vg = refine.make_value_and_grad(objective, bounds, TRUTH, "reverse")
+    bounds = bounds_lib.Bounds.from_table(FREE)
+    vg = objective_lib.make_value_and_grad(objective, bounds, TRUTH, "reverse")
     z = np.stack(Z_SETS)
     (value, _), grad = jax.vmap(vg)(z)
     for i, zi in enumerate(Z_SETS):
@@ -173,7 +176,7 @@ def test_sweep_config_refine_section():
                        "grid": {"Sp": {"values": [80000, 90000]}, "Ds": {"values": [0, 750]}}}]}
     assert parse_config(base).refine is None
     c = parse_config(base | {"refine": True})
-    assert c.refine == refine.RefineSettings(params=("Sp", "Ds"))
+    assert c.refine == refine_settings.RefineSettings(params=("Sp", "Ds"))
     c = parse_config(base | {"refine": {"params": ["Swx"], "motions": ["lateral"],
                                         "iterations": 5, "mode": "forward"}})
     assert c.refine.params == ("Swx",) and c.refine.iterations == 5
@@ -199,7 +202,7 @@ def test_sweep_with_refine_section_end_to_end(objective, tmp_path):
     from mjx_shm.sweep.config import load_config
     from mjx_shm.sweep.runner import run_sweep
 
-    ref = refine.synthetic_reference(SETTINGS, TRUTH, motions=("vertical",))   # SYNTHETIC
+    ref = objective_lib.synthetic_reference(SETTINGS, TRUTH, motions=("vertical",))   # SYNTHETIC
     reference_lib.write_reference(ref.table, tmp_path / "ref.parquet", synthetic=True)
     definition = {
         "name": "refine_e2e", "reference": {"file": "ref.parquet"},

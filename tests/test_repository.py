@@ -44,11 +44,7 @@ LABEL = re.compile(
 
 # (path, label in lower case): code comments that issue 20's owners of mjx_shm/ rewrite to
 # keep the reason and a link to bench/FINDINGS.md, without the numbers.
-LABEL_ALLOW_LIST = {
-    ("mjx_shm/simulate/kernel.py", "notes.md entries"),
-    ("mjx_shm/simulate/kernel.py", "notes.md entry"),
-    ("mjx_shm/simulate/tree.py", "notes.md entry"),
-}
+LABEL_ALLOW_LIST: set = set()
 
 # --- (c) private names across modules ------------------------------------------------------
 
@@ -60,22 +56,12 @@ PUBLIC_QUALIFIED = {("os", "_exit"), ("sys", "_getframe")}
 # (path, attribute): another module's or object's private member used here. Issue 20 replaces
 # them by public functions (a backend protocol, public step/settle/excite) and shrinks this
 # list to zero.
-PRIVATE_ALLOW_LIST = {
-    ("mjx_shm/simulate/fused.py", "_add"),
-    ("mjx_shm/simulate/kernel.py", "_joint_params"),
-    ("mjx_shm/simulate/kernel.py", "_pelvis"),
-    ("mjx_shm/simulate/kernel.py", "_resp_bodies"),
-    ("mjx_shm/simulate/kernel.py", "_settle_damping"),
-}
+PRIVATE_ALLOW_LIST: set = set()
 
 # --- (d) references to the removed notebook -----------------------------------------------
 
 REMOVED = re.compile(r"bench/NOTES\.md|gpu_todo\.sh|results_h100|results_cpu_2core")
-REMOVED_ALLOW_LIST = {
-    ("mjx_shm/simulate/kernel.py", "bench/NOTES.md"),
-    ("mjx_shm/simulate/rollout.py", "bench/NOTES.md"),
-    ("mjx_shm/simulate/tree.py", "bench/NOTES.md"),
-}
+REMOVED_ALLOW_LIST: set = set()
 
 
 # --- (e) upward imports -----------------------------------------------------------------
@@ -86,10 +72,7 @@ PIPELINE = ("model", "simulate", "response", "criterion", "search", "identify", 
             "plot", "comfort")
 
 # (path, imported package): upward imports present when the check was written.
-UPWARD_ALLOW_LIST = {
-    # `mjx-shm sweep` writes the plot report after the run (plot.report.make_report)
-    ("mjx_shm/sweep/commands.py", "plot"),
-}
+UPWARD_ALLOW_LIST: set = set()
 
 
 def _tracked() -> list[str]:

@@ -113,7 +113,7 @@ def test_mujoco_c_combined_signal_with_one_axis_is_the_one_axis_run(csim):
     m, d, z, _ = csim.settle(GRID)
     k, c = (np.asarray(x, dtype=float) for x in params.contact_coefficients(GRID, csim.fixed))
     unit, sub = np.array([1.0, 0.0, 0.0]), csim.config.substeps
-    bodies = csim._resp_bodies
+    bodies = csim.response_bodies
     pos0 = d.xpos[bodies].copy()
     for s in range(sig.n_samples):
         z = csim.step(m, d, z, k, c, sig.displacement[s] * unit, sig.velocity[s] * unit)

@@ -29,7 +29,8 @@ from mjx_shm.identify.space import LogSpace
 from mjx_shm.model import names
 from mjx_shm.response import spectra
 from mjx_shm.search import evaluate, objective
-from mjx_shm.search.simulation import SimSettings, Simulation
+from mjx_shm.simulate.settings import SimSettings
+from mjx_shm.simulate.simulation import Simulation
 from mjx_shm.simulate import rollout
 
 STEP = 1e-3          # central-difference step in u (a 0.1 % change of a stiffness)

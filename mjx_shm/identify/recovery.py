@@ -27,7 +27,9 @@ from mjx_shm.criterion import reference as reference_lib
 from mjx_shm.identify import information, jacobian, residuals as residuals_lib
 from mjx_shm.identify.space import LogSpace
 from mjx_shm.search import evaluate, objective
-from mjx_shm.search.simulation import SimSettings, Simulation, judged, resolve_backend
+from mjx_shm.simulate.backend import resolve_backend
+from mjx_shm.simulate.settings import SimSettings
+from mjx_shm.simulate.simulation import Simulation, judged
 from mjx_shm.simulate import rollout
 from mjx_shm.simulate.backend import make_backend
 

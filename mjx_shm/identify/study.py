@@ -32,7 +32,7 @@ from mjx_shm.identify.space import LogSpace
 from mjx_shm.model import names
 from mjx_shm.response import table as table_lib
 from mjx_shm.search import evaluate
-from mjx_shm.search.simulation import SimSettings
+from mjx_shm.simulate.settings import SimSettings
 
 log = logging.getLogger(__name__)
 

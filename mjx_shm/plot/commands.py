@@ -8,7 +8,11 @@ from pathlib import Path
 
 
 def register(subparsers) -> None:
-    """Add the `plot` subcommand."""
+    """Add the `plot` and `reproduce` subcommands; `mjx-shm sweep` then ends with the report."""
+    from mjx_shm.sweep import commands as sweep_commands
+
+    if _report_after_sweep not in sweep_commands.AFTER_SWEEP:
+        sweep_commands.AFTER_SWEEP.append(_report_after_sweep)
     p = subparsers.add_parser(
         "plot", help="plots and report.md of a sweep's results folder",
         description="Write RESULTS_DIR/plots/*.png (gains and coherence, criterion surfaces, "
@@ -79,3 +83,10 @@ def _reproduce(args: argparse.Namespace) -> int:
     reproduce(out=args.out, duration=duration, quick=args.quick, workers=args.workers,
               img_dir=args.img_dir)
     return 0
+
+
+def _report_after_sweep(output) -> None:
+    """The plots and report.md of a sweep just finished (`mjx-shm sweep` without --no-report)."""
+    from mjx_shm.plot.report import make_report
+
+    make_report(output)

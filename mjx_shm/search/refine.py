@@ -21,12 +21,9 @@ import optax
 import pandas as pd
 
 from mjx_shm.model import names
-from mjx_shm.search.bounds import BOUND_EPS, Bounds  # noqa: F401 - re-exported
-from mjx_shm.search.objective import (  # noqa: F401 - re-exported
-    REMAT_CHUNK, Objective, chunked_scan, excite, make_value_and_grad, settle,
-    synthetic_reference, value_and_grad)
-from mjx_shm.search.settings import (  # noqa: F401 - re-exported
-    ITERATIONS, LEARNING_RATE, MODES, RefineSettings)
+from mjx_shm.search.bounds import Bounds
+from mjx_shm.search.objective import Objective, make_value_and_grad
+from mjx_shm.search.settings import RefineSettings
 
 log = logging.getLogger(__name__)
 

@@ -155,14 +155,14 @@ class FusedSimulator(rollout.Simulator):
         return np.concatenate(segs), np.concatenate(div)
 
     # ---- parameters -------------------------------------------------------------------
-    def _joint_params(self, theta, extra_damping=None):
+    def joint_params(self, theta, extra_damping=None):
         """Per-joint stiffness and per-dof damping (tuples of scalars) from theta (32,)."""
         stiff = tuple(theta[self._stiff_of_joint[j]] if j in self._stiff_of_joint else s
                       for j, s in enumerate(self.tree.stiffness))
         damp = [theta[self._damp_of_dof[k]] if k in self._damp_of_dof else b
                 for k, b in enumerate(self.tree.damping)]
         if extra_damping is not None:
-            damp = [tree._add(b, float(e)) for b, e in zip(damp, extra_damping)]
+            damp = [b + float(e) for b, e in zip(damp, extra_damping)]
         return stiff, tuple(damp)
 
     def contact_coefficients(self, theta):
@@ -206,7 +206,7 @@ class FusedSimulator(rollout.Simulator):
     # ---- one trajectory (vmapped by the base class) ------------------------------------
     def _settle_one(self, theta):
         cfg, tm = self.config, self.tree
-        stiff, damp = self._joint_params(theta, self._settle_damping)
+        stiff, damp = self.joint_params(theta, self._settle_damping)
         k, c = self.contact_coefficients(theta)
         zero = jnp.zeros(3)
         n_chunks = max(1, int(round(cfg.settle_time / (cfg.settle_chunk * cfg.timestep))))
@@ -231,7 +231,7 @@ class FusedSimulator(rollout.Simulator):
 
     def _excite_one(self, theta, settled, disp, vel, which=None):
         cfg = self.config
-        stiff, damp = self._joint_params(theta)
+        stiff, damp = self.joint_params(theta)
         k, c = self.contact_coefficients(theta)
         sub = cfg.substeps
         n_samples = disp.shape[-2] // sub

@@ -2,7 +2,7 @@
 
 `fused.FusedSimulator` on a GPU. Each GPU thread owns one parameter set and loops over all
 physics steps with the state in registers: one kernel launch per batch instead of ~490 per
-physics step (bench/NOTES.md entries 5 and 7). The step is `simulate.tree`'s scalar code,
+physics step (bench/FINDINGS.md, "MJX on a GPU is launch-bound" and "The fused step"). The step is `simulate.tree`'s scalar code,
 unchanged; the loops, the decimation, the rest checks and the divergence rule are those of
 `rollout.Simulator` (see `_settle_kernel`, `_excite_kernel`).
 
@@ -83,7 +83,7 @@ def _response(sim, kin, ref):
     """(3 bodies x 8) channels of the pre-step pose against the settled reference `ref`
     (per body: position (3), matrix rows (9)); and the pelvis position."""
     out, pelvis = [], None
-    for r, b in enumerate(int(x) for x in sim._resp_bodies):
+    for r, b in enumerate(int(x) for x in sim.response_bodies):
         pos, mat = kin.xpos[b], kin.xmat[b]
         rpos = ref[12 * r:12 * r + 3]
         rmat = tuple(ref[12 * r + 3 + 3 * i:12 * r + 6 + 3 * i] for i in range(3))
@@ -91,7 +91,7 @@ def _response(sim, kin, ref):
                                     tuple(mat[k][j] for k in range(3)))
         out += [pos[0] - rpos[0], pos[1] - rpos[1], pos[2] - rpos[2]]
         out += [rel(i, j) for i, j in R_ENTRIES]
-        if b == sim._pelvis:
+        if b == sim.pelvis:
             pelvis = tuple(p - q for p, q in zip(pos, rpos))
     return tuple(out), pelvis
 
@@ -119,7 +119,7 @@ def _settle_kernel(in_ref, out_ref, *, sim, n_chunks):
     nq, nv = tm.nq, tm.nv
     cols = _unpack(in_ref)
     theta = cols[TH:TH + 32]
-    stiff, damp = sim._joint_params(theta, sim._settle_damping)
+    stiff, damp = sim.joint_params(theta, sim.settle_damping)
     k, c = sim.contact_coefficients(theta)
     q = cols[Q:Q + nq]
     v = tuple(jnp.zeros_like(q[0]) for _ in range(nv))
@@ -163,7 +163,7 @@ def _excite_kernel(in_ref, disp_ref, vel_ref, out_ref, *, sim, n_samples, n_sign
     nq, nv = tm.nq, tm.nv
     cols = _unpack(in_ref)
     theta = cols[TH:TH + 32]
-    stiff, damp = sim._joint_params(theta)
+    stiff, damp = sim.joint_params(theta)
     k, c = sim.contact_coefficients(theta)
     q_set = cols[Q:Q + nq]
     z_set = cols[Z:Z + N_Z]
@@ -184,7 +184,7 @@ def _excite_kernel(in_ref, disp_ref, vel_ref, out_ref, *, sim, n_samples, n_sign
         resp, pelvis = _response(sim, kin, ref)
         return tuple(qn) + tuple(vn) + tuple(zn) + resp + pelvis
 
-    n_resp = N_CHANNELS * len(sim._resp_bodies)
+    n_resp = N_CHANNELS * len(sim.response_bodies)
 
     def sample(s, carry):
         state, div = carry[:n_state], carry[-1]
@@ -249,7 +249,8 @@ class AheadOfTime:
 
     Why: the settle and excitation kernels take 16-20 s each to compile on an H100 and were
     compiled one after the other (settle, then the excitation only once settling had run);
-    side by side the first batch waits for the longer of the two (bench/NOTES.md entry 9)."""
+    side by side the first batch waits for the longer of the two (bench/FINDINGS.md,
+    "Compiling the kernels side by side")."""
 
     def __init__(self, fn, static_argnames=()):
         self.jitted = jax.jit(fn, static_argnames=static_argnames)
@@ -336,7 +337,7 @@ class KernelRunner:
         sim, cfg = self.sim, self.sim.config
         n = thetas.shape[0]
         n_samples = disp.shape[-1] // cfg.substeps
-        n_resp = N_CHANNELS * len(sim._resp_bodies)
+        n_resp = N_CHANNELS * len(sim.response_bodies)
         kern = functools.partial(_excite_kernel, sim=sim, n_samples=n_samples,
                                  n_signals=n_signals)
         out = self._call(kern, self._packed(thetas, qpos, bristle, (pose, amp)), (disp, vel),
@@ -372,7 +373,7 @@ class KernelRunner:
     @property
     def pose_width(self) -> int:
         """Columns of the excitation's settled-pose input: xpos 3 + xmat 9 per response body."""
-        return 12 * len(self.sim._resp_bodies)
+        return 12 * len(self.sim.response_bodies)
 
     def precompile(self, rows: int, n_steps: int, n_signals: int, dtype) -> None:
         """Starts compiling both kernels for `rows` rows and an excitation of `n_steps`

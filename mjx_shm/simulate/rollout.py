@@ -49,7 +49,7 @@ class SimConfig:
       devices: local devices the batch axis is sharded over (None: all of them; the chunk
         is rounded up to a multiple). One device: no sharding.
       unroll: physics steps unrolled per loop iteration inside a sample (fewer, larger
-        kernels per step on a GPU; see bench/NOTES.md).
+        kernels per step on a GPU; bench/FINDINGS.md).
     """
 
     timestep: float = 1e-3
@@ -170,7 +170,18 @@ class ModelSetup:
         self._settle_damping = np.diag(full) / config.settle_tau
         return m
 
-    # Public names for code that builds its own loops on a simulator (search.refine).
+    # Public names for code that builds its own loops on a simulator (search.objective, the
+    # fused kernel's runner).
+    @property
+    def response_bodies(self) -> np.ndarray:
+        """MuJoCo body ids of the response segments, `names.RESPONSE_SEGMENTS` order."""
+        return self._resp_bodies
+
+    @property
+    def pelvis(self) -> int:
+        """MuJoCo body id of the pelvis (the divergence rule's excursion is measured there)."""
+        return self._pelvis
+
     @property
     def settle_damping(self) -> np.ndarray:
         """(nv,) extra joint damping used only while settling, M_ii(qpos0) / settle_tau."""
@@ -235,8 +246,8 @@ class Simulator(ModelSetup):
         d0 = mjx.make_data(mx)
         n_chunks = max(1, int(round(cfg.settle_time / (cfg.settle_chunk * cfg.timestep))))
 
-        # One flat scan over steps (a loop nested in a scan ran ~10x slower on XLA:CPU, see
-        # bench/NOTES.md). Rest is checked every `settle_chunk` steps, as the C backend does;
+        # One flat scan over steps (a loop nested in a scan ran slower on XLA:CPU, bench/FINDINGS.md,
+        # "One flat scan over physics steps"). Rest is checked every `settle_chunk` steps, as the C backend does;
         # a settled body is frozen (qpos, qvel: the rest of Data is recomputed from them).
         def step(carry, i):
             d, z, done, t = carry

@@ -1,6 +1,6 @@
 """This model's rigid-body-tree dynamics, unrolled into scalar arithmetic (the fused step).
 
-Why: one MJX step of the seated body is ~490 small dependent kernels (bench/NOTES.md entry 5),
+Why: one MJX step of the seated body is ~490 small dependent kernels (bench/FINDINGS.md),
 so at the thesis's grid sizes (50-250 runs) a GPU step costs ~0.3 ms whatever the batch. Here
 every quantity of one trajectory is a 0-d array and every vector or matrix a Python tuple of
 them, so the step is one long chain of elementwise operations: under `jax.vmap` each becomes

@@ -11,6 +11,12 @@ import threading
 from pathlib import Path
 
 
+# Steps the primary process runs on a finished sweep's output folder, unless --no-report: the
+# plot stage adds its report here when it registers its commands (plot/commands.py), so the
+# sweep stage never imports the stage above it.
+AFTER_SWEEP: list = []
+
+
 def register(subparsers) -> None:
     """Add the `sweep` and `reference` subcommands."""
     p = subparsers.add_parser("sweep", help="run or resume a grid-search sweep (YAML file)",
@@ -119,12 +125,11 @@ def _sweep(args: argparse.Namespace) -> int:
     with terminate_on_sigterm(), logging_redirect_tqdm():
         run_sweep(config, restart=args.restart, progress=progress)
     if primary and not args.no_report:
-        try:
-            from mjx_shm.plot.report import make_report
-
-            make_report(config.output)
-        except ImportError as err:
-            logging.getLogger(__name__).info("no report (%s)", err)
+        for step in AFTER_SWEEP:
+            try:
+                step(config.output)
+            except ImportError as err:
+                logging.getLogger(__name__).info("no report (%s)", err)
     return 0
 
 

@@ -11,6 +11,7 @@ import pandas as pd
 
 from mjx_shm.criterion import reference as reference_lib
 from mjx_shm.search import refine as refine_lib
+from mjx_shm.search import objective as objective_lib
 from mjx_shm.search.evaluate import sweep_reference
 from mjx_shm.sweep.config import SweepConfig
 from mjx_shm.sweep.store import REFINE_HISTORY, REFINED_PARAMS, atomic_write, params_yaml
@@ -28,7 +29,7 @@ def write_history(out: Path, history: pd.DataFrame) -> Path:
 
 def refine_after_search(config: SweepConfig, theta0, out: str | Path,
                         reference: reference_lib.Reference | None = None,
-                        objective: refine_lib.Objective | None = None
+                        objective: objective_lib.Objective | None = None
                         ) -> refine_lib.RefineResult:
     """Refines the grid search's result (`config.refine` set).
 
@@ -46,7 +47,7 @@ def refine_after_search(config: SweepConfig, theta0, out: str | Path,
     if reference is None and objective is None:
         reference = sweep_reference(config.reference, config.simulation, out)
     if objective is None:
-        objective = refine_lib.Objective(config.simulation, reference, motions=rs.motions,
+        objective = objective_lib.Objective(config.simulation, reference, motions=rs.motions,
                                          criterion=crit.name, g_ref=crit.g_ref)
     elif (objective.motions, objective.criterion_name) != (rs.motions, crit.name):
         raise ValueError(f"refine: the given objective is for motions {objective.motions} and "
