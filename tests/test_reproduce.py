@@ -1,6 +1,7 @@
-"""`mjx-shm reproduce` (mjx_shm/plot/reproduce.py): the finding judges on hand-made gain arrays
-(no simulation), the spectra on a known linear system, and one quick end-to-end run (two
-variants, 12 s records, vertical motion) that writes the document and its figures."""
+"""`mjx-shm reproduce` (mjx_shm/plot/reproduce.py, its parts in mjx_shm/plot/reproduction/):
+the finding judges on hand-made gain arrays (no simulation), the spectra on a known linear
+system, and one quick end-to-end run (two variants, 12 s records, vertical motion) that
+writes the document and its figures."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ import pytest
 
 from mjx_shm.model import names
 from mjx_shm.plot import reproduce as rp
+from mjx_shm.plot.reproduction import findings, judges, spectra, variants
 
 FREQS = np.round(np.arange(1, 501) * 0.1, 10)          # 0.1 .. 50 Hz, as 10 s segments give
 
@@ -23,7 +25,7 @@ def resonance(f0: float, peak: float, f=FREQS) -> np.ndarray:
 
 
 def spectrum(scale: float = 1.0, coherence: float = 0.95, f0: float = 5.0,
-             peak: float = 1.5, out_of_plane: float = 0.0) -> rp.Spectrum:
+             peak: float = 1.5, out_of_plane: float = 0.0) -> spectra.Spectrum:
     gain = np.zeros((3, 6, FREQS.size))
     for i in range(3):
         for j in range(6):
@@ -31,7 +33,7 @@ def spectrum(scale: float = 1.0, coherence: float = 0.95, f0: float = 5.0,
     for j in (1, 3, 5):                                   # y, roll, yaw
         gain[:, j] *= out_of_plane if out_of_plane else 1.0
     coh = np.full((3, 6, FREQS.size), coherence)
-    return rp.Spectrum(freqs=FREQS, gain=gain, coherence=coh)
+    return spectra.Spectrum(freqs=FREQS, gain=gain, coherence=coh)
 
 
 def all_motions(**kw) -> dict:
@@ -43,12 +45,12 @@ def all_motions(**kw) -> dict:
 def test_highest_gain_is_judged_highest():
     results = {"a": all_motions(scale=1.2), "b": all_motions(), "c": all_motions(scale=0.9)}
     ch = [("lateral", s, "y") for s in names.RESPONSE_SEGMENTS]
-    v = rp.judge_extreme(results, "a", ("a", "b", "c"), ch)
-    assert v.verdict == rp.REPRODUCED and "3 of 3" in v.measured
-    v = rp.judge_extreme(results, "b", ("a", "b", "c"), ch)
-    assert v.verdict == rp.NOT_REPRODUCED and "0 of 3" in v.measured
-    assert rp.judge_extreme(results, "c", ("a", "b", "c"), ch,
-                            highest=False).verdict == rp.REPRODUCED
+    v = judges.judge_extreme(results, "a", ("a", "b", "c"), ch)
+    assert v.verdict == judges.REPRODUCED and "3 of 3" in v.measured
+    v = judges.judge_extreme(results, "b", ("a", "b", "c"), ch)
+    assert v.verdict == judges.NOT_REPRODUCED and "0 of 3" in v.measured
+    assert judges.judge_extreme(results, "c", ("a", "b", "c"), ch,
+                                highest=False).verdict == judges.REPRODUCED
 
 
 def test_highest_in_one_channel_only_is_not_reproduced_unless_any():
@@ -56,91 +58,92 @@ def test_highest_in_one_channel_only_is_not_reproduced_unless_any():
     a["lateral"].gain[0, 1] *= 1.5                          # head y only
     results = {"a": a, "b": all_motions()}
     ch = [("lateral", s, "y") for s in names.RESPONSE_SEGMENTS]
-    v = rp.judge_extreme(results, "a", ("a", "b"), ch)
-    assert v.verdict == rp.NOT_REPRODUCED and "1 of 3" in v.measured
-    assert rp.judge_extreme(results, "a", ("a", "b"), ch, need="any").verdict == rp.REPRODUCED
+    v = judges.judge_extreme(results, "a", ("a", "b"), ch)
+    assert v.verdict == judges.NOT_REPRODUCED and "1 of 3" in v.measured
+    assert (judges.judge_extreme(results, "a", ("a", "b"), ch, need="any").verdict
+            == judges.REPRODUCED)
 
 
 def test_coherence_ties_and_peaks():
     results = {"a": all_motions(coherence=0.951), "b": all_motions(coherence=0.95)}
     ch = [("fore_aft", s, "x") for s in names.RESPONSE_SEGMENTS]
-    v = rp.judge_extreme(results, "a", ("a", "b"), ch, what="coherence")
-    assert v.verdict == rp.NOT_REPRODUCED and "3 ties" in v.measured
+    v = judges.judge_extreme(results, "a", ("a", "b"), ch, what="coherence")
+    assert v.verdict == judges.NOT_REPRODUCED and "3 ties" in v.measured
     results = {"a": all_motions(coherence=0.99), "b": all_motions(coherence=0.9)}
-    assert rp.judge_extreme(results, "a", ("a", "b"), ch,
-                            what="coherence").verdict == rp.REPRODUCED
+    assert judges.judge_extreme(results, "a", ("a", "b"), ch,
+                                what="coherence").verdict == judges.REPRODUCED
     results = {"a": all_motions(peak=2.0), "b": all_motions(peak=1.5)}
-    assert rp.judge_extreme(results, "a", ("a", "b"), [("vertical", "head", "z")],
-                            metric="peak").verdict == rp.REPRODUCED
+    assert judges.judge_extreme(results, "a", ("a", "b"), [("vertical", "head", "z")],
+                                metric="peak").verdict == judges.REPRODUCED
 
 
 def test_missing_or_diverged_variant_is_not_checkable():
     results = {"a": all_motions()}
-    v = rp.judge_extreme(results, "a", ("a", "b"), [("vertical", "head", "z")])
-    assert v.verdict == rp.NOT_CHECKABLE and "b (vertical)" in v.why
-    bad = rp.Spectrum(FREQS, np.full((3, 6, FREQS.size), np.nan),
-                      np.full((3, 6, FREQS.size), np.nan), diverged=True)
+    v = judges.judge_extreme(results, "a", ("a", "b"), [("vertical", "head", "z")])
+    assert v.verdict == judges.NOT_CHECKABLE and "b (vertical)" in v.why
+    bad = spectra.Spectrum(FREQS, np.full((3, 6, FREQS.size), np.nan),
+                           np.full((3, 6, FREQS.size), np.nan), diverged=True)
     results = {"a": all_motions(), "b": {"vertical": bad}}
-    assert rp.judge_extreme(results, "a", ("a", "b"),
-                            [("vertical", "head", "z")]).verdict == rp.NOT_CHECKABLE
+    assert judges.judge_extreme(results, "a", ("a", "b"),
+                                [("vertical", "head", "z")]).verdict == judges.NOT_CHECKABLE
 
 
 def test_channels_at_rest_are_left_out():
     results = {"a": all_motions(out_of_plane=1e-12), "b": all_motions(out_of_plane=1e-12)}
-    v = rp.judge_extreme(results, "a", ("a", "b"), [("vertical", "head", "yaw")],
-                         what="coherence")
-    assert v.verdict == rp.NOT_CHECKABLE and "no moving channel" in v.measured
+    v = judges.judge_extreme(results, "a", ("a", "b"), [("vertical", "head", "yaw")],
+                             what="coherence")
+    assert v.verdict == judges.NOT_CHECKABLE and "no moving channel" in v.measured
 
 
 def test_agreement_and_difference():
     results = {"a": all_motions(), "b": all_motions(scale=1.01), "c": all_motions(scale=1.3)}
-    assert rp.judge_agree(results, "b", "a", ["lateral"], rp.SAME,
-                          expect_same=True).verdict == rp.REPRODUCED
-    assert rp.judge_agree(results, "c", "a", ["lateral"], rp.LARGE,
-                          expect_same=False).verdict == rp.REPRODUCED
-    assert rp.judge_agree(results, "b", "a", ["lateral"], rp.LARGE,
-                          expect_same=False).verdict == rp.NOT_REPRODUCED
-    assert rp.normalised_difference(results["c"]["lateral"], results["a"]["lateral"],
-                                    "head", "y") == pytest.approx(0.3, rel=1e-9)
+    assert judges.judge_agree(results, "b", "a", ["lateral"], judges.SAME,
+                              expect_same=True).verdict == judges.REPRODUCED
+    assert judges.judge_agree(results, "c", "a", ["lateral"], judges.LARGE,
+                              expect_same=False).verdict == judges.REPRODUCED
+    assert judges.judge_agree(results, "b", "a", ["lateral"], judges.LARGE,
+                              expect_same=False).verdict == judges.NOT_REPRODUCED
+    assert judges.normalised_difference(results["c"]["lateral"], results["a"]["lateral"],
+                                        "head", "y") == pytest.approx(0.3, rel=1e-9)
 
 
 def test_published_range_and_low_frequency():
     ok = {"default": all_motions(f0=5.0, peak=1.5)}
-    assert rp.judge_head_z_range(ok, ["default"]).verdict == rp.REPRODUCED
-    assert rp.judge_low_frequency(ok).verdict == rp.REPRODUCED
+    assert judges.judge_head_z_range(ok, ["default"]).verdict == judges.REPRODUCED
+    assert judges.judge_low_frequency(ok).verdict == judges.REPRODUCED
     high = {"default": all_motions(f0=5.0, peak=8.0)}
-    assert rp.judge_head_z_range(high, ["default"]).verdict == rp.NOT_REPRODUCED
+    assert judges.judge_head_z_range(high, ["default"]).verdict == judges.NOT_REPRODUCED
     late = {"default": all_motions(f0=8.0, peak=1.5)}
-    assert rp.judge_head_z_range(late, ["default"]).verdict == rp.NOT_REPRODUCED
-    assert rp.judge_low_frequency({"default": all_motions(scale=1.3)}).verdict == \
-        rp.NOT_REPRODUCED
-    p = rp.plausibility(high)
+    assert judges.judge_head_z_range(late, ["default"]).verdict == judges.NOT_REPRODUCED
+    assert judges.judge_low_frequency({"default": all_motions(scale=1.3)}).verdict == \
+        judges.NOT_REPRODUCED
+    p = findings.plausibility(high)
     assert dict(p["checks"])["vertical: every z peak <= 3.0"] is False
-    assert dict(rp.plausibility(ok)["checks"])["vertical: every z peak <= 3.0"] is True
+    assert dict(findings.plausibility(ok)["checks"])["vertical: every z peak <= 3.0"] is True
 
 
 def test_asymmetry_and_time_step():
     sym = {"default": all_motions(out_of_plane=1e-14)}
-    assert rp.judge_asymmetry(sym).verdict == rp.NOT_REPRODUCED
-    assert rp.judge_asymmetry({"default": all_motions(out_of_plane=0.2)}).verdict == \
-        rp.REPRODUCED
+    assert judges.judge_asymmetry(sym).verdict == judges.NOT_REPRODUCED
+    assert judges.judge_asymmetry({"default": all_motions(out_of_plane=0.2)}).verdict == \
+        judges.REPRODUCED
     conv = {"default": all_motions(scale=1.005), "dt_0.5ms": all_motions(scale=1.002),
             "dt_0.2ms": all_motions()}
-    assert rp.judge_timestep_accuracy(conv).verdict == rp.REPRODUCED
+    assert judges.judge_timestep_accuracy(conv).verdict == judges.REPRODUCED
     moved = {"default": all_motions(scale=1.2), "dt_0.5ms": all_motions(scale=1.1),
              "dt_0.2ms": all_motions()}
-    assert rp.judge_timestep_accuracy(moved).verdict == rp.NOT_REPRODUCED
+    assert judges.judge_timestep_accuracy(moved).verdict == judges.NOT_REPRODUCED
 
 
 def test_every_finding_gives_a_verdict():
-    results = {v.name: all_motions(scale=1 + 0.01 * i) for i, v in enumerate(rp.VARIANTS)}
-    rows = rp.evaluate_findings(results)
-    assert len(rows) == len(rp.FINDINGS)
-    assert {r["verdict"] for r in rows} <= set(rp.VERDICTS)
+    results = {v.name: all_motions(scale=1 + 0.01 * i) for i, v in enumerate(variants.VARIANTS)}
+    rows = findings.evaluate_findings(results)
+    assert len(rows) == len(findings.FINDINGS)
+    assert {r["verdict"] for r in rows} <= set(judges.VERDICTS)
     assert len({r["key"] for r in rows}) == len(rows)
     # No simulation at all: nothing to compare, nothing claimed.
-    empty = rp.evaluate_findings({})
-    assert all(r["verdict"] == rp.NOT_CHECKABLE for r in empty)
+    empty = findings.evaluate_findings({})
+    assert all(r["verdict"] == judges.NOT_CHECKABLE for r in empty)
 
 
 def test_spectrum_of_a_known_linear_system():
@@ -150,7 +153,7 @@ def test_spectrum_of_a_known_linear_system():
     seg = np.zeros((n, 3, 6))
     seg[:, 0, 2] = 2.0 * u                                # head z = 2 u
     seg[1:, 1, 0] = 0.5 * u[:-1]                          # trunk x = 0.5 u delayed a sample
-    s = rp.spectrum_from_records(u, seg, fs, segment_s=10.0)
+    s = spectra.spectrum_from_records(u, seg, fs, segment_s=10.0)
     assert s.freqs[0] == pytest.approx(0.1)
     np.testing.assert_allclose(s.channel("head", "z"), 2.0, rtol=1e-9)
     np.testing.assert_allclose(s.channel("head", "z", "coherence"), 1.0, rtol=1e-9)
@@ -169,9 +172,9 @@ def test_quick_reproduce_writes_the_document(tmp_path):
     assert "## Plausible transmissibility at the thesis's values" in text
     assert "Mirakhorlo" in text and "not available here" in text
     rows = [line for line in text.splitlines() if re.match(r"\| \d+ \| ", line)]
-    assert len(rows) == len(rp.FINDINGS)
+    assert len(rows) == len(findings.FINDINGS)
     for line in rows:
-        assert any(f"**{v}**" in line for v in rp.VERDICTS), line
+        assert any(f"**{v}**" in line for v in judges.VERDICTS), line
     # Findings this run can decide are decided; those needing other variants are not.
     by_claim = {r.split(" | ")[2]: r for r in rows}
     assert "**not checkable here**" in by_claim[
@@ -188,10 +191,10 @@ def test_quick_reproduce_writes_the_document(tmp_path):
 
 def test_coherence_range_and_cli_registration():
     results = {"a": all_motions(coherence=0.9), "b": all_motions(coherence=0.99)}
-    (lo, lo_where), (hi, hi_where) = rp.coherence_range(results)
+    (lo, lo_where), (hi, hi_where) = findings.coherence_range(results)
     assert lo == pytest.approx(0.9) and lo_where.startswith("a, ")
     assert hi == pytest.approx(0.99) and hi_where.startswith("b, ")
-    assert rp.coherence_range({}) is None
+    assert findings.coherence_range({}) is None
     from mjx_shm.cli import build_parser
 
     args = build_parser().parse_args(["reproduce", "--quick", "--out", "x.md"])
