@@ -1,27 +1,15 @@
 """Every corner of every Table 3-5 / 4-1 grid (with the thesis's other values, thesis_grid) runs
 stably at the default 1 ms step; and `mjx-shm simulate` -> `mjx-shm gains` works end to end."""
 
-import concurrent.futures as cf
 import itertools
-import multiprocessing
 
 import numpy as np
 import pandas as pd
 
 from mjx_shm import cli
 from mjx_shm.model import names, params
+from mjx_shm.simulate import native, rollout, signal
 from mjx_shm.sweep.config import load_config
-
-
-def _run(args):
-    theta, motion = args
-    from mjx_shm.simulate import mujoco_c, rollout, signal
-
-    sim = mujoco_c.CSimulator(rollout.SimConfig(settle_time=0.5))
-    sig = signal.random_vibration(duration=2.0, seed=0, fade_in=0.3,
-                                  axis=names.motion_axis_letter(motion))
-    r = sim.simulate(theta, sig)
-    return bool(r.diverged[0]), float(np.abs(r.segments).max())
 
 
 def test_grid_corners_are_stable():
@@ -37,8 +25,15 @@ def test_grid_corners_are_stable():
             jobs.append((theta, g.motion))
             labels.append(f"{g.motion} {g.stiffness.name}={s} {g.damping.name}={d}")
     assert len(jobs) == 64
-    with cf.ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
-        results = list(pool.map(_run, jobs))
+    # The native backend (equal to MuJoCo C to round-off, tests/test_native.py): all 64 rows
+    # in one batch over the cores.
+    sim = native.NativeSimulator(rollout.SimConfig(settle_time=0.5), threads=2)
+    signals = [signal.random_vibration(duration=2.0, seed=0, fade_in=0.3,
+                                       axis=names.motion_axis_letter(m)) for m in names.MOTIONS]
+    which = [names.MOTIONS.index(m) for _, m in jobs]
+    segs, diverged, _ = sim.simulate_rows(np.stack([t for t, _ in jobs]), signals, which)
+    sim.close()
+    results = [(bool(d), float(np.abs(s).max())) for d, s in zip(diverged, segs)]
     bad = [(lab, r) for lab, r in zip(labels, results) if r[0] or not r[1] < 0.3]
     assert not bad, bad
     assert max(r[1] for r in results) > 1e-3          # they moved

@@ -1,9 +1,9 @@
 """Gains converge as the time step shrinks (thesis Sec 6.3; the CI-sized bench/timestep_study.py).
 
 thesis_grid is shaken by the same 12 s random vibration (0.5-12 Hz; the multisine is a
-continuous function of time, sampled at each dt) at dt = 1 ms, 0.5 ms and 0.2 ms on the MuJoCo C
-backend, and the required gains (`names.REQUIRED_DOFS`) of head, trunk and pelvis are compared
-over 0.5-8 Hz (Welch, 4 s segments: 0.25 Hz bins). The error measure is the rms over channels
+continuous function of time, sampled at each dt) at dt = 1 ms, 0.5 ms and 0.2 ms on the native
+backend (equal to MuJoCo C to round-off, tests/test_native.py), and the required gains
+(`names.REQUIRED_DOFS`) of head, trunk and pelvis are compared over 0.5-8 Hz (Welch, 4 s segments: 0.25 Hz bins). The error measure is the rms over channels
 and bins of |G_dt - G_0.2ms| / G_0.2ms.
 
 Measured on the 2-core developer machine (mujoco 4.0.1, these exact settings):
@@ -25,7 +25,7 @@ import pytest
 
 from mjx_shm.model import names, params
 from mjx_shm.response import spectra
-from mjx_shm.simulate import mujoco_c, rollout, signal
+from mjx_shm.simulate import native, rollout, signal
 
 TIMESTEPS = (1e-3, 5e-4, 2e-4)
 SEEDS = {"lateral": 1, "vertical": 2}          # as the evaluator's signal_seed 0 + offset
@@ -38,7 +38,7 @@ def _gains(motion: str, dt: float) -> tuple[np.ndarray, np.ndarray]:
     theta = params.get_set("thesis_grid").to_array()
     sig = signal.random_vibration(duration=DURATION, dt=dt, f_lo=F_LO, seed=SEEDS[motion],
                                   axis=names.motion_axis_letter(motion))
-    sim = mujoco_c.CSimulator(rollout.SimConfig(timestep=dt, settle_time=2.0))
+    sim = native.NativeSimulator(rollout.SimConfig(timestep=dt, settle_time=2.0), threads=1)
     resp = sim.simulate(theta, sig)
     assert not resp.diverged[0]
     g = spectra.gains_for_responses(np.asarray(resp.platform), np.asarray(resp.segments),
