@@ -3,8 +3,9 @@
 thesis_grid is shaken by the same 12 s random vibration (0.5-12 Hz; the multisine is a
 continuous function of time, sampled at each dt) at dt = 1 ms, 0.5 ms and 0.2 ms on the native
 backend (equal to MuJoCo C to round-off, tests/test_native.py), and the required gains
-(`names.REQUIRED_DOFS`) of head, trunk and pelvis are compared over 0.5-8 Hz (Welch, 4 s segments: 0.25 Hz bins). The error measure is the rms over channels
-and bins of |G_dt - G_0.2ms| / G_0.2ms.
+(`names.REQUIRED_DOFS`) of head, trunk and pelvis are compared over 0.5-8 Hz (Welch, 4 s
+segments: 0.25 Hz bins). The error measure is the rms over channels and bins of
+|G_dt - G_0.2ms| / G_0.2ms.
 
 Measured on the 2-core developer machine (mujoco 4.0.1, these exact settings):
 
