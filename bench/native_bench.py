@@ -45,7 +45,7 @@ def _cpu_name() -> str:
 def c_step_us(cfg, theta, n_steps: int) -> float:
     """Per-step wall time of the reference backend's step (contacts included)."""
     csim = mujoco_c.CSimulator(cfg)
-    m = native.NativeSimulator(cfg, threads=1).row_model(theta)   # the row's model, as C's
+    m = csim.model_for(theta)
     d = mujoco.MjData(m)
     k, c = (np.asarray(x, float) for x in params.contact_coefficients(theta))
     z = np.zeros((csim.geom.n_pairs, 3))
@@ -60,7 +60,7 @@ def c_step_us(cfg, theta, n_steps: int) -> float:
 
 def rollout_step_us(cfg, theta, n_steps: int) -> float:
     """Per-step wall time of `mujoco.rollout` on the scene, one thread (no contact law)."""
-    m = native.NativeSimulator(cfg, threads=1).row_model(theta)
+    m = mujoco_c.CSimulator(cfg).model_for(theta)
     d = mujoco.MjData(m)
     state = np.zeros((1, mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_FULLPHYSICS)))
     mujoco.mj_getState(m, d, state[0], mujoco.mjtState.mjSTATE_FULLPHYSICS)

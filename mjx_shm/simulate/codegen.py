@@ -65,6 +65,19 @@ class Program:
         return literal(x)
 
 
+def _binary(op: str, swap: bool = False):
+    """Expr's arithmetic operator `op` (swap: the reflected form, other op self)."""
+    def method(self, other):
+        return self._bin(op, other, swap)
+    return method
+
+
+def _comparison(op: str):
+    def method(self, other):
+        return self._cmp(op, other)
+    return method
+
+
 class Expr(tree.Traced):
     """A scalar of a traced program: the C expression (a variable or an input) that holds it."""
 
@@ -86,41 +99,12 @@ class Expr(tree.Traced):
         return self.program.let(f"{self.program.value(self)} {op} {self.program.value(other)}",
                                 "int")
 
-    def __add__(self, other):
-        return self._bin("+", other)
-
-    def __radd__(self, other):
-        return self._bin("+", other, True)
-
-    def __sub__(self, other):
-        return self._bin("-", other)
-
-    def __rsub__(self, other):
-        return self._bin("-", other, True)
-
-    def __mul__(self, other):
-        return self._bin("*", other)
-
-    def __rmul__(self, other):
-        return self._bin("*", other, True)
-
-    def __truediv__(self, other):
-        return self._bin("/", other)
-
-    def __rtruediv__(self, other):
-        return self._bin("/", other, True)
-
-    def __gt__(self, other):
-        return self._cmp(">", other)
-
-    def __lt__(self, other):
-        return self._cmp("<", other)
-
-    def __ge__(self, other):
-        return self._cmp(">=", other)
-
-    def __le__(self, other):
-        return self._cmp("<=", other)
+    __add__, __radd__ = _binary("+"), _binary("+", True)
+    __sub__, __rsub__ = _binary("-"), _binary("-", True)
+    __mul__, __rmul__ = _binary("*"), _binary("*", True)
+    __truediv__, __rtruediv__ = _binary("/"), _binary("/", True)
+    __gt__, __lt__ = _comparison(">"), _comparison("<")
+    __ge__, __le__ = _comparison(">="), _comparison("<=")
 
     def __neg__(self):
         return self.program.let(f"-{self.code}")

@@ -10,8 +10,8 @@ simulation.md says why this route and what it measured.
 
 The compiled library is cached under ~/.cache/mjx_shm/native (MJX_SHM_NATIVE_CACHE
 overrides; the compiler is $CC, else cc), keyed by the hash of its source and flags: a new
-model or law compiles once, a few seconds. `available()` says whether a build is possible;
-backend `auto` falls back to MuJoCo C, with a warning naming the reason, where it is not.
+model or law compiles once, a few seconds. Where no build is possible `NativeSimulator` raises
+`NativeUnavailable`, and backend `auto` falls back to MuJoCo C with a warning naming the reason.
 """
 
 from __future__ import annotations
@@ -19,7 +19,6 @@ from __future__ import annotations
 import concurrent.futures as cf
 import copy
 import ctypes
-import functools
 import hashlib
 import importlib.resources
 import logging
@@ -76,7 +75,8 @@ def step_source(tm: tree.TreeModel, geom, law, dt: float, bodies, pelvis: int) -
 
     shm_step(q, v, z, stiff, damp, k, c, px, pv) -> (qn, vn, zn, pose, pelvis): state after
     the step; pose (xpos, xmat of each of `bodies`) and the pelvis position of the state the
-    step started from (what the MuJoCo C backend records after mj_step)."""
+    step started from (what the MuJoCo C backend records after mj_step); shm_pose(q) -> (pose,
+    pelvis) of a state."""
     pairs = [geom.pair(p) for p in range(geom.n_pairs)]
     bodies = [int(b) for b in bodies]
 
@@ -91,14 +91,15 @@ def step_source(tm: tree.TreeModel, geom, law, dt: float, bodies, pelvis: int) -
         return dict(qn=qn, vn=vn, zn=zn, pose=pose_of(kin), pelvis=kin.xpos[pelvis])
 
     def pose(q):
-        return dict(pose=pose_of(tree.kinematics(tm, q)))
+        kin = tree.kinematics(tm, q)
+        return dict(pose=pose_of(kin), pelvis=kin.xpos[pelvis])
 
     n_pose = 12 * len(bodies)
     step_c = codegen.c_function(
         "shm_step", dict(q=(tm.nq,), v=(tm.nv,), z=(geom.n_pairs, 3), stiff=(len(tm.stiffness),),
                          damp=(tm.nv,), k=(geom.n_pairs,), c=(geom.n_pairs,), px=(3,), pv=(3,)),
         step, ("qn", "vn", "zn", "pose", "pelvis"))
-    pose_c = codegen.c_function("shm_pose", dict(q=(tm.nq,)), pose, ("pose",))
+    pose_c = codegen.c_function("shm_pose", dict(q=(tm.nq,)), pose, ("pose", "pelvis"))
     loops = importlib.resources.files("mjx_shm.simulate").joinpath("native_step.c").read_text()
     header = (f"#define SHM_NQ {tm.nq}\n#define SHM_NV {tm.nv}\n#define SHM_NP {geom.n_pairs}\n"
               f"#define SHM_NPOSE {n_pose}\n#define SHM_DT {codegen.literal(dt)}\n")
@@ -143,19 +144,9 @@ def _load(path: Path):
     lib.shm_excite.argtypes = [_DOUBLE_P] * 7 + [i, i, _DOUBLE_P, _DOUBLE_P, _DOUBLE_P, d,
                                                  _DOUBLE_P]
     lib.shm_excite.restype = i
-    lib.shm_pose.argtypes = [_DOUBLE_P, _DOUBLE_P]
+    lib.shm_pose.argtypes = [_DOUBLE_P] * 3
     lib.shm_pose.restype = None
     return lib
-
-
-@functools.lru_cache(maxsize=1)
-def available() -> tuple[bool, str]:
-    """(True, "") if the native backend can be built and run here, else (False, reason)."""
-    try:
-        NativeSimulator()
-    except NativeUnavailable as err:
-        return False, str(err)
-    return True, ""
 
 
 # ---- the simulator ---------------------------------------------------------------------------
@@ -191,53 +182,43 @@ class NativeSimulator(ModelSetup):
         k, c = params_lib.contact_coefficients(np.atleast_2d(thetas), self.fixed)
         return np.asarray(k, dtype=np.float64), np.asarray(c, dtype=np.float64)
 
-    def _settle_row(self, m, k, c):
+    def _settle_row(self, stiff, damp, k, c):
+        """Settled (qpos, friction deflections, settle time) from the model's qpos0."""
         cfg = self.config
-        q = np.array(m.qpos0, dtype=np.float64)
-        v = np.zeros(m.nv)
+        q = np.array(self.base.qpos0, dtype=np.float64)
+        v = np.zeros(self.base.nv)
         z = np.zeros((self.geom.n_pairs, 3))
-        stiff = np.ascontiguousarray(m.jnt_stiffness, dtype=np.float64)
-        damp = np.ascontiguousarray(m.dof_damping + self._settle_damping, dtype=np.float64)
         n_chunks = max(1, int(round(cfg.settle_time / (cfg.settle_chunk * cfg.timestep))))
-        t = self._lib.shm_settle(q, v, z, stiff, damp, k, c, n_chunks, cfg.settle_chunk,
-                                 cfg.settle_tol)
+        t = self._lib.shm_settle(q, v, z, stiff, damp + self._settle_damping, k, c, n_chunks,
+                                 cfg.settle_chunk, cfg.settle_tol)
         return q, z, float(t)
 
-    def pose(self, q) -> tuple[np.ndarray, np.ndarray]:
-        """(xpos (B, 3), xmat (B, 3, 3)) of the response bodies at qpos `q`."""
-        out = np.zeros(12 * len(self._resp_bodies))
-        self._lib.shm_pose(np.ascontiguousarray(q, dtype=np.float64), out)
+    def pose(self, q) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(xpos (B, 3), xmat (B, 3, 3)) of the response bodies and the pelvis position (3,)
+        at qpos `q`."""
+        out, pelvis = np.zeros(12 * len(self._resp_bodies)), np.zeros(3)
+        self._lib.shm_pose(np.ascontiguousarray(q, dtype=np.float64), out, pelvis)
         out = out.reshape(-1, 12)
-        return out[:, :3], out[:, 3:].reshape(-1, 3, 3)
+        return out[:, :3], out[:, 3:].reshape(-1, 3, 3), pelvis
 
     def _row(self, theta, k, c, disp, vel):
         """Segments (T, 3, 6), diverged, settle time of one row; disp, vel (T_steps, 3)."""
         cfg = self.config
         m = self.row_model(theta)
-        q, z, t_settle = self._settle_row(m, k, c)
-        pos0, rot0 = self.pose(q)
-        slot = list(self._resp_bodies).index(self._pelvis) if self._pelvis in self._resp_bodies \
-            else None
-        pelvis0 = (pos0[slot] if slot is not None else self._pelvis_position(q)).copy()
+        stiff = np.ascontiguousarray(m.jnt_stiffness, dtype=np.float64)
+        damp = np.ascontiguousarray(m.dof_damping, dtype=np.float64)
+        q, z, t_settle = self._settle_row(stiff, damp, k, c)
+        pos0, rot0, pelvis0 = self.pose(q)
         n_samples = len(disp) // cfg.substeps
         pose = np.zeros((n_samples, 12 * len(self._resp_bodies)))
-        v = np.zeros(m.nv)
-        status = self._lib.shm_excite(
-            q, v, z, np.ascontiguousarray(m.jnt_stiffness, dtype=np.float64),
-            np.ascontiguousarray(m.dof_damping, dtype=np.float64), k, c, n_samples,
-            cfg.substeps, disp, vel, pelvis0, cfg.max_excursion, pose)
+        status = self._lib.shm_excite(q, np.zeros(m.nv), z, stiff, damp, k, c, n_samples,
+                                      cfg.substeps, disp, vel, pelvis0, cfg.max_excursion, pose)
         if status < 0:
             return np.zeros((n_samples, 3, 6)), True, t_settle
         pose = pose.reshape(n_samples, -1, 12)
         rel = np.einsum("bji,tbjk->tbik", rot0, pose[..., 3:].reshape(n_samples, -1, 3, 3))
         segs = np.concatenate([pose[..., :3] - pos0, cardan_xyz(rel, xp=np)], axis=-1)
         return segs, False, t_settle
-
-    def _pelvis_position(self, q):
-        d = mujoco.MjData(self.base)
-        d.qpos[:] = q
-        mujoco.mj_kinematics(self.base, d)
-        return d.xpos[self._pelvis]
 
     # ---- batches ---------------------------------------------------------------------------
     def simulate_rows(self, thetas, signals, which) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
