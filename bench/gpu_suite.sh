@@ -11,6 +11,11 @@
 #             under XLA's command-buffer variants (~7 min)
 #   fastmath  the cold CLI pass with fast_math off and on, compared node by node; the two
 #             kernels' responses side by side over 10 s (~5 min)
+#   recovery  the identifiability recovery study of 32 hidden sets, all 32 parameters free,
+#             for sweeps/thesis.yaml (docs/identify.md), its wall time and coverage (~5 min)
+#   native    the native CPU backend on all the host's cores (JAX on the CPU) (~1.5 min)
+#   converge  the whole sweeps/thesis.yaml to convergence through the CLI, sequential order,
+#             cold; with ENSEMBLE=K set, simulation.ensemble K (~5 min)
 # Expects mjx_shm importable (PYTHONPATH or an installed package) and python3 with the GPU's
 # JAX. Writes JSON/JSONL records and logs under OUTDIR (bench/README.md lists them).
 set -u
@@ -63,8 +68,34 @@ fastmath)
     timeout 150 python3 bench/fused_bench.py --out "$out/fast_math_ab" --batches 256 \
         --duration 10 --mjx-baseline 0 --fast-math --compare-fast-math 2>&1 | grep -v $F | cut -c1-400
     ;;
+recovery)
+    t0=$(date +%s.%N)
+    timeout 330 python3 -m mjx_shm identify --sweep sweeps/thesis.yaml --free all \
+        --recovery 32 --chunk-size 8192 --out "$out/recovery" 2>&1 | grep -v $F | tail -25
+    t1=$(date +%s.%N)
+    python3 -c "import sys; print('{\"what\": \"recovery_32_all\", \"wall_s\": %.1f}' % (
+        float(sys.argv[2]) - float(sys.argv[1])))" "$t0" "$t1" | tee -a "$out/recovery.jsonl"
+    ;;
+native)
+    JAX_PLATFORMS=cpu timeout 100 python3 bench/native_bench.py --out "$out/native" \
+        --batches 1,16,64 --threads 1,$(nproc) 2>&1 | grep -v $F | tail -20
+    ;;
+converge)
+    sweep=sweeps/thesis.yaml
+    if [ -n "${ENSEMBLE:-}" ]; then
+        sweep=/tmp/thesis_ensemble.yaml
+        sed "s/^  backend: auto/  backend: auto\n  ensemble: $ENSEMBLE/" sweeps/thesis.yaml > $sweep
+    fi
+    t0=$(date +%s.%N)
+    MJX_SHM_JAX_CACHE=off timeout 420 python3 -m mjx_shm sweep $sweep --schedule sequential \
+        --no-progress --no-report --out "$out/converge${ENSEMBLE:-}" 2>&1 | grep -v $F | tail -12
+    t1=$(date +%s.%N)
+    python3 -c "import sys; print('{\"what\": \"converge\", \"ensemble\": \"%s\", \"wall_s\": %.1f}' % (
+        sys.argv[3], float(sys.argv[2]) - float(sys.argv[1])))" "$t0" "$t1" "${ENSEMBLE:-1}" \
+        | tee -a "$out/converge.jsonl"
+    ;;
 *)
-    echo "unknown part: $part (cold, kernels, passes, fastmath)" >&2
+    echo "unknown part: $part (cold, kernels, passes, fastmath, recovery, native, converge)" >&2
     exit 2
     ;;
 esac
