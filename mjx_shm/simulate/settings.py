@@ -8,6 +8,7 @@ simulator's objects when a run needs them.
 from __future__ import annotations
 
 import dataclasses
+import math
 
 from mjx_shm.model import names
 from mjx_shm.simulate import signal as signal_lib
@@ -15,6 +16,22 @@ from mjx_shm.simulate import signal as signal_lib
 # Each motion gets its own random vibration: `signal_seed` + this offset.
 MOTION_SEED_OFFSET: dict[str, int] = {"fore_aft": 0, "lateral": 1, "vertical": 2}
 FADE_IN_S = 1.0         # s: the vibration fades in, so the platform starts at rest
+# Record k of an ensemble: seed + ENSEMBLE_SEED_STRIDE * k. Far above the motions' offsets
+# (0-2) and the identify recovery's hidden sets (stride 10), so no two records share a seed.
+ENSEMBLE_SEED_STRIDE = 1000
+# Welch segment of the responses (s): 0.1 Hz bins; `response.spectra.DEFAULT_SEGMENT_S`,
+# repeated here because that module imports JAX (tests/test_ensemble.py checks they agree).
+WELCH_SEGMENT_S = 10.0
+ENSEMBLE_FIELDS = ("ensemble", "ensemble_transient")
+_TOL = 1e-9             # relative: a length within this of a whole number of samples is one
+
+
+class SettingsError(ValueError):
+    """A bad value of the settings key `key` (e.g. "ensemble"); `problem` says why."""
+
+    def __init__(self, key: str, problem: str):
+        super().__init__(f"simulation.{key}: {problem}")
+        self.key, self.problem = key, problem
 
 
 @dataclasses.dataclass(frozen=True)
@@ -23,7 +40,7 @@ class SimSettings:
 
     Attributes:
       timestep: physics step (s); the thesis's 1 ms (Sec 3.2).
-      duration: excitation length (s).
+      duration: excitation length (s) analysed; with an ensemble, the K records' together.
       sample_rate: rate of the recorded responses (Hz); 1/timestep divided by an integer.
       settle_time: cap on the settling phase (s).
       signal_seed: seed of the random vibration (fore-aft; lateral +1, vertical +2).
@@ -31,6 +48,15 @@ class SimSettings:
         `simulate.backend.make_backend`.
       chunk_size: parameter sets per compiled batch call (batched backends).
       devices: local devices the batch is sharded over (None: all of them).
+      ensemble: K, records per parameter set (docs/signal.md, "Ensembles"): 1 is the
+        thesis's single record of `duration`; K > 1 shakes each set K times side by side,
+        each record `duration / K` analysed after its own transient, the gains pooled over
+        every record's Welch segments.
+      ensemble_transient: s simulated and discarded at the start of each record when K > 1:
+        the 1 s fade-in (`FADE_IN_S`), whose input is not stationary, and a second for the
+        body's response to its still start to die away, so each analysed record is
+        stationary like the bulk of a long record. Ignored when K = 1: the long record
+        analyses its fade-in, as the thesis's did.
     """
 
     timestep: float = 1e-3
@@ -41,6 +67,62 @@ class SimSettings:
     backend: str = "auto"
     chunk_size: int = 64
     devices: int | None = None
+    ensemble: int = 1
+    ensemble_transient: float = 2.0
+
+    def __post_init__(self):
+        problem = self._ensemble_problem()
+        if problem is not None:
+            raise SettingsError(*problem)
+
+    def _ensemble_problem(self) -> tuple[str, str] | None:
+        """(key, why) of an ensemble that cannot be analysed like the long record, or None."""
+        k, tr = self.ensemble, self.ensemble_transient
+        if isinstance(k, bool) or not isinstance(k, int) or k < 1:
+            return "ensemble", f"expected an integer >= 1 (records per parameter set), got {k!r}"
+        if isinstance(tr, bool) or not isinstance(tr, (int, float)) or not (
+                math.isfinite(tr) and tr >= 0):
+            return "ensemble_transient", f"expected a number of seconds >= 0, got {tr!r}"
+        if k == 1:
+            return None
+        fs, record = self.sample_rate, self.duration / k
+        if not _whole(record * fs):
+            return "ensemble", (f"duration {self.duration:g} s / {k} records = {record:.6g} s "
+                                f"is not a whole number of samples at {fs:g} Hz")
+        segment = self.welch_segment_s
+        if round(record * fs) < round(segment * fs):
+            most = int(round(self.duration * fs)) // int(round(segment * fs))
+            return "ensemble", (f"{k} records of {record:.6g} s are shorter than the "
+                                f"{segment:g} s Welch segment of the {self.duration:g} s "
+                                f"record ({1 / segment:g} Hz bins); at most {most} records")
+        if tr and not _whole(tr * fs):
+            return "ensemble_transient", (f"{tr:g} s is not a whole number of samples at "
+                                          f"{fs:g} Hz")
+        if record + tr < FADE_IN_S:
+            return "ensemble", (f"records of {record:g} s + {tr:g} s transient are shorter "
+                                f"than the {FADE_IN_S:g} s fade-in")
+        return None
+
+    @property
+    def welch_segment_s(self) -> float:
+        """Welch segment length (s) of the gains: 10 s (0.1 Hz bins), or half the record
+        where `duration` is shorter; always the long record's, whatever the ensemble."""
+        return min(WELCH_SEGMENT_S, self.duration / 2)
+
+    @property
+    def record_duration(self) -> float:
+        """Analysed length (s) of each record: `duration / ensemble`."""
+        return self.duration / self.ensemble
+
+    @property
+    def transient_samples(self) -> int:
+        """Recorded samples dropped at the start of each record (0 for the long record)."""
+        return 0 if self.ensemble == 1 else int(round(self.ensemble_transient * self.sample_rate))
+
+    def long_record(self) -> SimSettings:
+        """These settings with one long record (ensemble 1): what a synthetic reference, the
+        gradient refinement and the identifiability analysis simulate."""
+        return self if self.ensemble == 1 else dataclasses.replace(self, ensemble=1)
 
     def sim_config(self):
         """The simulator's static settings (`rollout.SimConfig`, which imports JAX)."""
@@ -51,16 +133,43 @@ class SimSettings:
                                  devices=self.devices)
 
     def signal(self, motion: str) -> signal_lib.PlatformSignal:
-        """The platform signal of `motion` (`signal.PlatformSignal`): random vibration along
-        the motion's axis, seeded by `signal_seed` + `MOTION_SEED_OFFSET[motion]`, faded in
-        over `FADE_IN_S`."""
+        """The long record of `motion` (`signal.PlatformSignal`), whatever `ensemble` is:
+        random vibration of `duration` along the motion's axis, seeded by `signal_seed` +
+        `MOTION_SEED_OFFSET[motion]`, faded in over `FADE_IN_S`."""
         return signal_lib.random_vibration(
             duration=self.duration, dt=self.timestep,
             seed=self.signal_seed + MOTION_SEED_OFFSET[motion], fade_in=FADE_IN_S,
             axis=names.motion_axis_letter(motion))
 
+    def record_signals(self, motion: str) -> list[signal_lib.PlatformSignal]:
+        """The K records of `motion`: [`signal(motion)`] for K = 1; for K > 1, record k is
+        random vibration of `duration / K + ensemble_transient`, seeded by `signal_seed` +
+        `MOTION_SEED_OFFSET[motion]` + `ENSEMBLE_SEED_STRIDE` k (record 0: the long
+        record's seed), faded in over `FADE_IN_S`."""
+        if self.ensemble == 1:
+            return [self.signal(motion)]
+        seed = self.signal_seed + MOTION_SEED_OFFSET[motion]
+        return [signal_lib.random_vibration(
+            duration=self.record_duration + self.ensemble_transient, dt=self.timestep,
+            seed=seed + ENSEMBLE_SEED_STRIDE * k, fade_in=FADE_IN_S,
+            axis=names.motion_axis_letter(motion)) for k in range(self.ensemble)]
+
+    def as_dict(self) -> dict:
+        """Every field, without the ensemble's for a long record (K = 1): the cache keys and
+        definition hashes of sweeps written before ensembles existed stay what they were."""
+        d = dataclasses.asdict(self)
+        if self.ensemble == 1:
+            for k in ENSEMBLE_FIELDS:
+                d.pop(k)
+        return d
+
     def physics(self) -> dict:
         """The fields that change the simulated numbers (not where or how they run: backend,
-        chunk size and devices), e.g. for a cache key."""
-        return {k: v for k, v in dataclasses.asdict(self).items()
+        chunk size and devices), e.g. for a cache key; `as_dict` leaves out the ensemble of
+        a long record."""
+        return {k: v for k, v in self.as_dict().items()
                 if k not in ("backend", "chunk_size", "devices")}
+
+
+def _whole(x: float) -> bool:
+    return abs(x - round(x)) <= _TOL * max(1.0, abs(x)) and round(x) >= 1

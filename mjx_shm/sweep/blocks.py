@@ -17,7 +17,7 @@ from mjx_shm.model import names, params as params_lib
 from mjx_shm.search.grid import Axis, GridError, PairGrid
 from mjx_shm.search.loop import SCHEDULES, SearchSettings
 from mjx_shm.search.settings import BAND, MODES as REFINE_MODES, RefineSettings
-from mjx_shm.simulate.settings import FADE_IN_S, SimSettings
+from mjx_shm.simulate.settings import FADE_IN_S, SettingsError, SimSettings
 from mjx_shm.sweep.inputs import (
     MAX_TABLE_FACTOR, ConfigError, Ctx, bundled_set, join_path, load_param_file,
     params_to_vector, table_axis,
@@ -173,7 +173,7 @@ def parse_start(ctx: Ctx, value) -> StartSpec:
 
 
 SIMULATION_KEYS = ("timestep", "duration", "sample_rate", "settle_time", "signal_seed",
-                   "backend")                 # the YAML's `simulation:` block
+                   "backend", "ensemble", "ensemble_transient")  # the `simulation:` block
 BATCH_KEYS = ("chunk_size", "devices")        # the YAML's `batch:` block
 
 
@@ -184,7 +184,7 @@ def parse_simulation(ctx: Ctx, value, batch) -> SimSettings:
     base = SimSettings()
     p = lambda k: f"simulation.{k}"  # noqa: E731
     devices = b.get("devices")
-    spec = SimSettings(
+    values = dict(
         timestep=ctx.number(d.get("timestep", base.timestep), p("timestep"), strict=True),
         duration=ctx.number(d.get("duration", base.duration), p("duration"), strict=True),
         sample_rate=ctx.number(d.get("sample_rate", base.sample_rate), p("sample_rate"),
@@ -196,7 +196,15 @@ def parse_simulation(ctx: Ctx, value, batch) -> SimSettings:
         chunk_size=ctx.number(b.get("chunk_size", CHUNK_SIZE), "batch.chunk_size", low=1,
                               integer=True),
         devices=None if devices is None else ctx.number(devices, "batch.devices", low=1,
-                                                        integer=True))
+                                                        integer=True),
+        ensemble=ctx.number(d.get("ensemble", base.ensemble), p("ensemble"), low=1,
+                            integer=True),
+        ensemble_transient=ctx.number(d.get("ensemble_transient", base.ensemble_transient),
+                                      p("ensemble_transient")))
+    try:                    # SimSettings checks that the ensemble's records can be analysed
+        spec = SimSettings(**values)
+    except SettingsError as err:
+        raise ctx.error(p(err.key), err.problem) from None
     if spec.timestep * spec.sample_rate > 1 + 1e-9:
         raise ctx.error(p("timestep"), f"{spec.timestep:g} s is longer than the sample "
                                        f"interval {1 / spec.sample_rate:g} s (sample_rate "

@@ -71,7 +71,9 @@ class SweepConfig:
         return {
             "reference": ref,
             "start": [float(x) for x in self.start_theta()],
-            "simulation": {k: v for k, v in asdict(self.simulation).items()
+            # as_dict: a long record's ensemble fields left out, so hashes of sweeps
+            # written before ensembles existed are unchanged
+            "simulation": {k: v for k, v in self.simulation.as_dict().items()
                            if k not in ("chunk_size", "devices")},
             "criterion": asdict(self.criterion),
             "pairs": [{"motion": g.motion, g.stiffness.name: list(g.stiffness.values),
