@@ -117,6 +117,10 @@ def identify_at(settings: SimSettings, reference: reference_lib.Reference, theta
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    if settings.ensemble > 1:      # autodiff runs one MJX rollout per motion: long records
+        log.info("identify: long records of %g s, not the sweep's ensemble of %d records "
+                 "(docs/identify.md)", settings.duration, settings.ensemble)
+    settings = settings.long_record()
     theta = np.asarray(theta, dtype=float)
     space = LogSpace.of(ids.params)
     synthetic = bool(reference.synthetic)

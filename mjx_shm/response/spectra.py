@@ -212,15 +212,22 @@ def gains_for_responses(platform: jax.Array, segments: jax.Array, cfg: WelchConf
     """Gains of every response segment and dof to the platform input.
 
     Args:
-      platform: (T,) platform displacement along the excited axis (m).
-      segments: (B, T, 3, 6) responses, `Responses.segments` layout (DESIGN.md).
+      platform: (T,) platform displacement along the excited axis (m), or (K, T): the K
+        records of an ensemble.
+      segments: (B, T, 3, 6) responses, `Responses.segments` layout (DESIGN.md), or
+        (B, K, T, 3, 6) for an ensemble (`rollout.Responses`): then the spectra are
+        pooled over every record's segments (`ensemble_frequency_response`).
       cfg: Welch settings (static).
 
     Returns:
       GainsArrays with freqs (F,) and gain, phase_deg, coherence (B, 3, 6, F).
     """
-    y = jnp.moveaxis(segments, 1, -1)                         # (B, 3, 6, T)
-    freqs, h, coh = frequency_response(platform, y, cfg)
+    if segments.ndim == 5:                                    # an ensemble of K records
+        y = jnp.moveaxis(segments, (1, 2), (-2, -1))          # (B, 3, 6, K, T)
+        freqs, h, coh = ensemble_frequency_response(platform, y, cfg)
+    else:
+        y = jnp.moveaxis(segments, 1, -1)                     # (B, 3, 6, T)
+        freqs, h, coh = frequency_response(platform, y, cfg)
     gain, phase = gain_phase(h)
     return GainsArrays(freqs=freqs, gain=gain, phase_deg=phase, coherence=coh)
 

@@ -151,7 +151,8 @@ class Objective:
 
     Args:
       settings: simulation settings (duration, settle time, sample rate, signal seed; the
-        backend is always MJX here).
+        backend is always MJX here). Always the long record (`SimSettings.long_record`):
+        the gradient runs through one MJX rollout per motion, not an ensemble's K.
       reference: the reference gains.
       motions: seat motions whose criteria are summed.
       criterion: "new" (Eqs 6.1-6.4) or "original" (Eqs 3.2-3.7).
@@ -166,6 +167,7 @@ class Objective:
         for m in motions:
             if m not in names.MOTIONS:
                 raise ValueError(f"unknown motion {m!r}; valid: {', '.join(names.MOTIONS)}")
+        settings = settings.long_record()
         self.settings = settings
         self.motions = tuple(motions)
         self.criterion_name = criterion

@@ -99,6 +99,12 @@ class Responses:
         relative to the settled state (rotations: Cardan x-y-z angles of R_settled^T R(t)).
       diverged: (B,) bool.
       settle_time: (B,) s taken to settle (= cap if it never came to rest).
+
+    An ensemble (`SimSettings.ensemble` K > 1, `simulation.Simulation`) adds a record axis
+    after the batch axis: `segments (B, K, T_k, 3, 6)`, `platform (K, T_k)` (or
+    `(K, T_k, 3)`), `time (T_k,)`, s from each record's start, every record after its
+    discarded transient (T_k = `duration / K` of samples); `diverged (B,)` is True where
+    any of a row's records diverged, `settle_time (B,)` the row's (one settle per set).
     """
 
     time: np.ndarray

@@ -1,7 +1,9 @@
 """Running parameter vectors through a backend: `Simulation` batches (motion, thetas)
 requests for the backend `simulate.backend.make_backend` chose, serves rows it simulated
 ahead (`prefetch`) or recently (small requests) from memory, and judges divergence
-(`simulate.divergence`) the same way for every backend."""
+(`simulate.divergence`) the same way for every backend. With `SimSettings.ensemble` K > 1
+each parameter set is shaken K times side by side in the same batch, one record each
+(docs/signal.md, "Ensembles")."""
 
 from __future__ import annotations
 
@@ -54,10 +56,22 @@ def _varying(thetas: np.ndarray, i: int) -> str:
 def judged(motion: str, thetas: np.ndarray, resp: rollout.Responses,
            warnings=None) -> rollout.Responses:
     """`resp` with `divergence.judge`'s flags; each newly flagged run is named in the log
-    (the backend's own flags are logged too: a diverged row never passes silently)."""
+    (the backend's own flags are logged too: a diverged row never passes silently).
+
+    An ensemble's rows (segments (N, K, T, 3, 6)) are judged record by record: then
+    `resp.diverged` holds the backend's N K flags and `warnings` N K dicts, in row-major
+    order, and a row diverged where any of its records did."""
     dt = float(resp.time[1] - resp.time[0]) if len(resp.time) > 1 else 1.0
-    flags, reasons = divergence.judge(resp.diverged, resp.segments, resp.platform, dt,
-                                      warnings)
+    segs = resp.segments
+    n, k = segs.shape[0], segs.shape[1] if np.ndim(segs) == 5 else 1
+    if k > 1:
+        segs = np.reshape(np.asarray(segs), (n * k,) + segs.shape[2:])   # (N K, T, 3, 6)
+    flags, reasons = divergence.judge(resp.diverged, segs, resp.platform, dt, warnings)
+    if k > 1:
+        reasons = [next((f"record {j + 1} of {k}: {why}" for j, why in
+                         enumerate(reasons[i * k:(i + 1) * k]) if why), None)
+                   for i in range(n)]
+        flags = flags.reshape(n, k).any(axis=1)
     bad = np.flatnonzero(flags)
     for i in bad[:_LOGGED_DIVERGED]:
         where = _varying(thetas, i)
@@ -73,26 +87,45 @@ _LOGGED_DIVERGED = 5           # diverged runs named per request; the rest are c
 
 
 class Simulation:
-    """Runs batches of parameter vectors with the chosen backend; returns `Responses`.
+    """Runs batches of parameter vectors with the chosen backend; returns `Responses`
+    (with `settings.ensemble` K > 1, K records per row: `rollout.Responses`' ensemble layout).
 
     signals: motion -> `signal.PlatformSignal` replacing that motion's random vibration
-    (e.g. a measured platform record); workers: processes of a process-pool backend."""
+    (e.g. a measured platform record; long records only: an ensemble needs the K generated
+    records of `SimSettings.record_signals`); workers: processes of a process-pool backend."""
 
     def __init__(self, settings: SimSettings, workers: int | None = None,
                  signals: dict | None = None):
+        if signals and settings.ensemble > 1:
+            raise ValueError(f"simulation.ensemble {settings.ensemble}: an ensemble shakes "
+                             f"each set with {settings.ensemble} generated random vibrations; "
+                             f"a given signal ({', '.join(signals)}) needs ensemble 1")
         self.settings = settings
         self.config = settings.sim_config()
         self._backend = make_backend(settings.backend, self.config, workers)
-        self._signals = {m: settings.signal(m) for m in names.MOTIONS} | dict(signals or {})
+        self._signals = ({m: settings.record_signals(m) for m in names.MOTIONS}
+                         | {m: [sig] for m, sig in (signals or {}).items()})
         self._pending, self._kept = [], {}       # `prefetch`: rows to add, rows simulated
         self._recent = collections.OrderedDict()  # `_remember`: rows of small requests
 
     def signal(self, motion: str) -> signal_lib.PlatformSignal:
-        return self._signals[motion]
+        """`motion`'s platform signal (record 0 of an ensemble; `signals` has them all)."""
+        return self._signals[motion][0]
+
+    def signals(self, motion: str) -> list[signal_lib.PlatformSignal]:
+        """`motion`'s K records' signals, transients included (one for a long record)."""
+        return list(self._signals[motion])
 
     def record(self, motion: str) -> tuple[np.ndarray, np.ndarray]:
-        """(time, platform displacement) of `motion`'s recorded samples."""
-        return rollout.signal_record(self._signals[motion], self.config.substeps)
+        """(time, platform displacement) of `motion`'s recorded samples: `time (T,)` and
+        `platform` (T,) for a long record; an ensemble's K records after their transients:
+        `time (T_k,)` s from each record's start and `platform (K, T_k)`."""
+        sigs = self._signals[motion]
+        if len(sigs) == 1:
+            return rollout.signal_record(sigs[0], self.config.substeps)
+        drop = self.settings.transient_samples
+        recs = [rollout.signal_record(sig, self.config.substeps) for sig in sigs]
+        return recs[0][0][drop:], np.stack([plat[drop:] for _, plat in recs])
 
     @property
     def backend(self) -> str:
@@ -175,22 +208,36 @@ class Simulation:
 
     def _simulate(self, requests) -> list[rollout.Responses]:
         """One backend batch of every request's rows, each row with its motion's signal
-        (always all three signals: one compiled program for any mix of motions)."""
+        (always all three signals: one compiled program for any mix of motions). With an
+        ensemble of K records, row i of the batch is K rows, i's records side by side
+        (row-major: record k of row i is batch row K i + k, with signal K motion + k of
+        3 K), and each record's first `transient_samples` are dropped."""
         if not requests:
             return []
+        k = self.settings.ensemble
         sizes = [t.shape[0] for _, t in requests]
-        bounds = np.cumsum([0] + sizes)
+        bounds = k * np.cumsum([0] + sizes)                    # batch rows of each request
         thetas = np.concatenate([t for _, t in requests])
         motions = list(names.MOTIONS)
         which = np.concatenate([np.full(n, motions.index(m)) for (m, _), n
                                 in zip(requests, sizes)])
-        batch = self._backend.simulate(thetas, [self._signals[m] for m in motions], which)
+        signals = [sig for m in motions for sig in self._signals[m]]
+        if k > 1:
+            thetas = np.repeat(thetas, k, axis=0)                             # (N K, 32)
+            which = (k * np.repeat(which, k) + np.tile(np.arange(k), len(which)))
+        batch = self._backend.simulate(thetas, signals, which)
+        drop = self.settings.transient_samples
         out = []
         for (m, t), lo, hi in zip(requests, bounds[:-1], bounds[1:]):
             t_rec, plat = self.record(m)
+            segs, settle = batch.segments[lo:hi], batch.settle_time[lo:hi]
+            if k > 1:            # (N K, T, 3, 6) -> (N, K, T_k, 3, 6); same settle per record
+                segs = np.asarray(segs)[:, drop:]
+                segs = np.reshape(segs, (len(t), k) + segs.shape[1:])
+                settle = np.asarray(settle).reshape(len(t), k).max(axis=1)
             out.append(judged(m, t, rollout.Responses(
-                time=t_rec, platform=plat, segments=batch.segments[lo:hi],
-                diverged=batch.diverged[lo:hi], settle_time=batch.settle_time[lo:hi]),
+                time=t_rec, platform=plat, segments=segs, diverged=batch.diverged[lo:hi],
+                settle_time=settle),
                 None if batch.warnings is None else batch.warnings[lo:hi]))
         return out
 

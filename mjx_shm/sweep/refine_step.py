@@ -55,6 +55,10 @@ def refine_after_search(config: SweepConfig, theta0, out: str | Path,
                          f"{rs.motions} and {crit.name!r}")
     log.info("refine: Adam on %s (%s mode), %d iterations x %d start(s), motions %s",
              ", ".join(rs.params), rs.mode, rs.iterations, rs.n_starts, ", ".join(rs.motions))
+    if config.simulation.ensemble > 1:
+        log.info("refine: the objective simulates the %g s long record, not the search's "
+                 "ensemble of %d records (docs/refine.md)", config.simulation.duration,
+                 config.simulation.ensemble)
     result = refine_lib.refine(objective, theta0, rs,
                                on_history=lambda history: write_history(out, history))
     header = (f"Gradient refinement of sweep {config.name!r}: best criterion "
