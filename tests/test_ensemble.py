@@ -22,6 +22,8 @@ import pytest
 import scipy.signal as ss
 import yaml
 
+from mjx_shm import cli
+from mjx_shm.criterion import reference as reference_lib
 from mjx_shm.model import names, params
 from mjx_shm.response import spectra
 from mjx_shm.search import evaluate
@@ -258,6 +260,22 @@ def test_synthetic_reference_is_the_long_record_whatever_the_ensemble(tmp_path, 
 
 
 # ---- (d) bad values ----------------------------------------------------------------------------
+
+def test_reference_synth_from_an_ensemble_sweep_is_the_long_record(tmp_path):
+    """`mjx-shm reference synth --sweep` of a K = 2 sweep writes the long record's gains."""
+    sweep = yaml.safe_load(open("sweeps/demo.yaml"))
+    sweep["simulation"] = {"duration": BASE.duration, "sample_rate": BASE.sample_rate,
+                           "settle_time": BASE.settle_time, "ensemble": 2,
+                           "ensemble_transient": 1.0}
+    (tmp_path / "k2.yaml").write_text(yaml.safe_dump(sweep))
+    out = tmp_path / "ref.parquet"
+    assert cli.main(["reference", "synth", "--sweep", str(tmp_path / "k2.yaml"),
+                     "--out", str(out)]) == 0
+    long = tmp_path / "long.parquet"
+    reference_lib.write_reference(evaluate.synthesize_table(THETA, BASE, 0, 0.05, "thesis_grid")[0],
+                                  long, synthetic=True)
+    assert reference_lib.load_reference(out).table.equals(reference_lib.load_reference(long).table)
+
 
 @pytest.mark.parametrize("values, key, words", [
     ({"ensemble": 0}, "ensemble", "integer >= 1"),

@@ -161,8 +161,8 @@ def _synth(args: argparse.Namespace) -> int:
 
     _logging()
     base = asdict(load_config(args.sweep).simulation) if args.sweep else {}
-    for key in SIMULATION_KEYS:
-        if getattr(args, key) is not None:
+    for key in SIMULATION_KEYS:   # no flags for the ensemble keys: references are long records
+        if getattr(args, key, None) is not None:
             base[key] = getattr(args, key)
     sim = simulation_spec(base, source="command line")
     try:

@@ -126,7 +126,9 @@ def _identify(args: argparse.Namespace) -> int:
                 "same_excitation"):
         if getattr(args, key) is not None:
             spec = replace(spec, **{key: getattr(args, key)})
-    sim = dataclasses.asdict(config.simulation)
+    # identify simulates long records (identify.study.identify_at): an override of the
+    # duration then need not suit the sweep's ensemble
+    sim = dataclasses.asdict(config.simulation.long_record())
     for key in ("duration", "settle_time", "backend"):
         if getattr(args, key) is not None:
             sim[key] = getattr(args, key)
