@@ -175,6 +175,14 @@ def test_ensemble_rows_are_cached_per_parameter_set(monkeypatch):
     np.testing.assert_array_equal(again[0].segments[1], first[0].segments[0])
 
 
+def test_warm_up_compiles_the_ensembles_gains(monkeypatch):
+    monkeypatch.setattr(simulation, "make_backend", lambda *a, **k: _FakeBackend())
+    sim = simulation.Simulation(K2)
+    t_rec, plat = sim.record("lateral")
+    assert plat.shape == (2, t_rec.shape[0]) == (2, 100)
+    assert evaluate.warm_up(sim, "new", [1]).result() == [64]     # [] if it failed
+
+
 # ---- (c) the pooled estimate is SciPy's over every segment -----------------------------------
 
 def _scipy_pooled_gains(platform, segments, welch):
