@@ -295,7 +295,8 @@ def check_reference(file: Path, settings: SimSettings, motions) -> None:
 def build_evaluator(settings: SimSettings, reference, criterion, start: np.ndarray,
                     grid_rows, folder: Path, warm: bool | None = None) -> SimEvaluator:
     """The evaluator of a sweep. One `Simulation` serves the synthetic reference and the
-    search, so its programs compile once.
+    search, so its programs compile once (an ensemble's reference, a long record, runs in a
+    `Simulation` of its own, `synthesize_table`).
 
     Args:
       settings: what to simulate.
