@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 
 from mjx_shm.model import names
 from mjx_shm.simulate import signal as signal_lib
@@ -74,13 +75,16 @@ class SimSettings:
         problem = self._ensemble_problem()
         if problem is not None:
             raise SettingsError(*problem)
+        # plain int and float (a NumPy integer would not go into a JSON cache key)
+        object.__setattr__(self, "ensemble", int(self.ensemble))
+        object.__setattr__(self, "ensemble_transient", float(self.ensemble_transient))
 
     def _ensemble_problem(self) -> tuple[str, str] | None:
         """(key, why) of an ensemble that cannot be analysed like the long record, or None."""
         k, tr = self.ensemble, self.ensemble_transient
-        if isinstance(k, bool) or not isinstance(k, int) or k < 1:
+        if isinstance(k, bool) or not isinstance(k, numbers.Integral) or k < 1:
             return "ensemble", f"expected an integer >= 1 (records per parameter set), got {k!r}"
-        if isinstance(tr, bool) or not isinstance(tr, (int, float)) or not (
+        if isinstance(tr, bool) or not isinstance(tr, numbers.Real) or not (
                 math.isfinite(tr) and tr >= 0):
             return "ensemble_transient", f"expected a number of seconds >= 0, got {tr!r}"
         if k == 1:
