@@ -70,7 +70,7 @@ fastmath)
     ;;
 recovery)
     t0=$(date +%s.%N)
-    timeout 330 python3 -m mjx_shm identify --sweep sweeps/thesis.yaml --free all \
+    timeout ${RECOVERY_TIMEOUT:-330} python3 -m mjx_shm identify --sweep sweeps/thesis.yaml --free all \
         --recovery 32 --chunk-size 8192 --out "$out/recovery" 2>&1 | grep -v $F | tail -25
     t1=$(date +%s.%N)
     python3 -c "import sys; print('{\"what\": \"recovery_32_all\", \"wall_s\": %.1f}' % (
@@ -87,7 +87,7 @@ converge)
         sed "s/^  backend: auto/  backend: auto\n  ensemble: $ENSEMBLE/" sweeps/thesis.yaml > $sweep
     fi
     t0=$(date +%s.%N)
-    MJX_SHM_JAX_CACHE=off timeout 420 python3 -m mjx_shm sweep $sweep --schedule sequential \
+    MJX_SHM_JAX_CACHE=off timeout ${CONVERGE_TIMEOUT:-420} python3 -m mjx_shm sweep $sweep --schedule sequential \
         --no-progress --no-report --out "$out/converge${ENSEMBLE:-}" 2>&1 | grep -v $F | tail -12
     t1=$(date +%s.%N)
     python3 -c "import sys; print('{\"what\": \"converge\", \"ensemble\": \"%s\", \"wall_s\": %.1f}' % (
