@@ -369,3 +369,12 @@ def test_a_diverged_record_makes_its_row_diverged(monkeypatch, caplog):
     z = names.DOFS.index("z")
     assert np.isfinite(g.gain[1][..., band]).all()
     np.testing.assert_allclose(g.gain[1, :, z][:, band], 0.5, rtol=1e-12)
+
+
+def test_a_backend_chunk_holds_every_record_of_its_parameter_sets():
+    # chunk_size counts parameter sets: an ensemble's K records of a chunk run in the same
+    # compiled batch, side by side (one chain of steps), not in K chunks one after another
+    assert BASE.sim_config().chunk_size == BASE.chunk_size
+    assert K2.sim_config().chunk_size == 2 * BASE.chunk_size
+    k4 = SimSettings(chunk_size=256, ensemble=4)
+    assert k4.sim_config().chunk_size == 1024

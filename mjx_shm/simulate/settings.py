@@ -47,7 +47,9 @@ class SimSettings:
       signal_seed: seed of the random vibration (fore-aft; lateral +1, vertical +2).
       backend: `names.BACKENDS` (auto, mjx, fused, mujoco); chosen by
         `simulate.backend.make_backend`.
-      chunk_size: parameter sets per compiled batch call (batched backends).
+      chunk_size: parameter sets per compiled batch call (batched backends); an ensemble's
+        backend batch holds their K records each (`sim_config`), so a grid that fits one
+        chunk as a long record still runs as one chain of steps.
       devices: local devices the batch is sharded over (None: all of them).
       ensemble: K, records per parameter set (docs/signal.md, "Ensembles"): 1 is the
         thesis's single record of `duration`; K > 1 shakes each set K times side by side,
@@ -129,11 +131,14 @@ class SimSettings:
         return self if self.ensemble == 1 else dataclasses.replace(self, ensemble=1)
 
     def sim_config(self):
-        """The simulator's static settings (`rollout.SimConfig`, which imports JAX)."""
+        """The simulator's static settings (`rollout.SimConfig`, which imports JAX). Its chunk
+        is `chunk_size` x `ensemble` rows: the records of one parameter set run side by side,
+        never one chunk after another (that would lengthen the chain an ensemble shortens)."""
         from mjx_shm.simulate import rollout
 
         return rollout.SimConfig(timestep=self.timestep, sample_rate=self.sample_rate,
-                                 settle_time=self.settle_time, chunk_size=self.chunk_size,
+                                 settle_time=self.settle_time,
+                                 chunk_size=self.chunk_size * self.ensemble,
                                  devices=self.devices)
 
     def signal(self, motion: str) -> signal_lib.PlatformSignal:
