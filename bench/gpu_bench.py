@@ -40,7 +40,7 @@ def bench_mjx(batch: int, duration: float, unroll: int, dtype: str):
     th = _thetas(batch)
     t0 = time.perf_counter()
     settled, ts = sim.settle(th)
-    jax.block_until_ready(settled.qpos)
+    jax.block_until_ready(settled)
     t_settle_first = time.perf_counter() - t0
     sig = signal.random_vibration(duration=duration, axis="x", fade_in=0.2)
     t0 = time.perf_counter()
@@ -74,12 +74,12 @@ def step_cost(batch: int):
     d0 = mjx.make_data(sim.mx)
 
     def one(theta):
-        mx = sim._model_for(theta)
-        k, c = sim._contact_coeffs(theta)
+        mx = sim.model_for(theta)
+        k, c = sim.contact_params(theta)
         z0 = jnp.zeros((sim.geom.n_pairs, 3), d0.qpos.dtype)
         return sim.physics_step(mx, d0, z0, k, c, jnp.zeros(3), jnp.zeros(3))[0].qpos
 
-    with rollout._mjx_promotion():
+    with jax.numpy_rank_promotion("allow"):   # MJX relies on implicit promotion
         compiled = jax.jit(jax.vmap(one)).lower(th).compile()
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost

@@ -65,7 +65,7 @@ def _worker(args):
 
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     import gpu_bench
-    from mjx_shm.simulate import distributed, rollout, signal
+    from mjx_shm.simulate import rollout, signal
 
     dev = jax.devices()[0]
     out = Path(args.out)
@@ -80,12 +80,7 @@ def _worker(args):
                 th = gpu_bench._thetas(batch)
                 settled, _ = sim.settle(th)
                 sig = signal.random_vibration(duration=0.1, axis="x", fade_in=0.02)
-                rep = lambda x: distributed.replicate(x, None)   # noqa: E731
-                with rollout._mjx_promotion():
-                    text = sim._excite_rows_jit.lower(
-                        sim._put(th), settled, rep(sig.displacement[None]),
-                        rep(sig.velocity[None]), rep(np.array([[1.0, 0.0, 0.0]])),
-                        sim._put(np.zeros(batch, dtype=np.int32))).compile().as_text()
+                text = sim.excitation_program_text(th, settled, [sig], np.zeros(batch, int))
                 k = scan_body_kernels(text)
                 row.update(launches_per_step=k.get("launches"),
                            by_opcode=json.dumps(k.get("by_opcode", {})))

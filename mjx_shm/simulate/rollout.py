@@ -397,6 +397,21 @@ class Simulator(ModelSetup):
             div.append(distributed.to_host(dv)[:keep])
         return np.concatenate(segs), np.concatenate(div)
 
+    def excitation_program_text(self, thetas, settled, signals, which) -> str:
+        """The compiled excitation program of one chunk of `thetas` (the same arguments as
+        `excite_rows`, at most one chunk of rows), as the backend's HLO text: what a
+        benchmark reads to count the kernels launched per physics step."""
+        which = check_rows(signals, which)
+        disp, vel = (distributed.replicate(x, self._sharding)
+                     for x in stacked_translation(signals))
+        _, block, keep = next(self._chunks(thetas))
+        sub = jax.tree_util.tree_map(lambda x: pad_rows(x[:keep], block.shape[0]), settled)
+        idx = np.pad(which[:keep], (0, block.shape[0] - keep), mode="edge")
+        with _mjx_promotion():
+            sub = jax.tree_util.tree_map(self._put, sub)
+            return self._excite_rows_jit.lower(self._put(block), sub, disp, vel,
+                                               self._put(idx)).compile().as_text()
+
     def signal_record(self, signal) -> tuple[np.ndarray, np.ndarray]:
         """(time, platform displacement) at the recorded samples, as `excite` returns them."""
         return signal_record(signal, self.config.substeps)
