@@ -14,6 +14,8 @@
 #   recovery  the identifiability recovery study of 32 hidden sets, all 32 parameters free,
 #             for sweeps/thesis.yaml (docs/identify.md), its wall time and coverage (~5 min)
 #   native    the native CPU backend on all the host's cores (JAX on the CPU) (~1.5 min)
+#   warm      one sequential thesis pass, compiled first (bench/thesis_pass.py), with the
+#             long record and with ensemble 4 (~4 min)
 #   converge  the whole sweeps/thesis.yaml to convergence through the CLI, sequential order,
 #             cold; with ENSEMBLE=K set, simulation.ensemble K (~5 min)
 # Expects mjx_shm importable (PYTHONPATH or an installed package) and python3 with the GPU's
@@ -80,6 +82,12 @@ native)
     JAX_PLATFORMS=cpu timeout 100 python3 bench/native_bench.py --out "$out/native" \
         --batches 1,16,64 --threads 1,$(nproc) 2>&1 | grep -v $F | tail -20
     ;;
+warm)
+    for k in 1 4; do
+        timeout 200 python3 bench/thesis_pass.py --out "$out/warm" --schedules sequential \
+            --ensemble $k --tag _k$k 2>&1 | grep -v $F | tail -2 | cut -c1-600
+    done
+    ;;
 converge)
     sweep=sweeps/thesis.yaml
     if [ -n "${ENSEMBLE:-}" ]; then
@@ -95,7 +103,7 @@ converge)
         | tee -a "$out/converge.jsonl"
     ;;
 *)
-    echo "unknown part: $part (cold, kernels, passes, fastmath, recovery, native, converge)" >&2
+    echo "unknown part: $part (cold, kernels, passes, fastmath, recovery, native, warm, converge)" >&2
     exit 2
     ;;
 esac

@@ -35,6 +35,8 @@ def main():
     ap.add_argument("--schedules", default="sequential,concurrent")
     ap.add_argument("--duration", type=float, help="override simulation.duration (s)")
     ap.add_argument("--backend", help="override simulation.backend (mjx, fused, ...)")
+    ap.add_argument("--ensemble", type=int, help="override simulation.ensemble (records "
+                    "per parameter set, docs/signal.md)")
     ap.add_argument("--tag", default="", help="suffix of the output file name")
     ap.add_argument("--rows", default="",
                     help="e.g. 97,128,129,256: time one compiled round of that many rows "
@@ -52,8 +54,12 @@ def main():
     if args.backend:
         config = dataclasses.replace(config, simulation=dataclasses.replace(
             config.simulation, backend=args.backend))
+    if args.ensemble:
+        config = dataclasses.replace(config, simulation=dataclasses.replace(
+            config.simulation, ensemble=args.ensemble))
     out_file = args.out / f"thesis_pass{args.tag}.json"
     info.update(duration_s=config.simulation.duration, chunk_size=config.simulation.chunk_size,
+                ensemble=config.simulation.ensemble,
                 nodes=config.n_nodes)
     t0 = time.perf_counter()
     ev = runner.build_default_evaluator(config)    # simulates the SYNTHETIC reference
@@ -74,10 +80,10 @@ def main():
         for n in (int(x) for x in args.rows.split(",")):
             th = config.start_theta()[None] * rng.uniform(0.9, 1.1, (n, 1))
             which = np.arange(n) % 3
-            t0 = time.perf_counter()
-            ev.sim._run_batched(th, which)
-            t_sim = time.perf_counter() - t0
             reqs = [(m, th[which == i]) for i, m in enumerate(names.MOTIONS)]
+            t0 = time.perf_counter()
+            ev.sim.run_many(reqs)
+            t_sim = time.perf_counter() - t0
             t0 = time.perf_counter()
             ev.evaluate_many(reqs)
             t_eval = time.perf_counter() - t0
