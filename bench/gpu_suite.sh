@@ -12,7 +12,9 @@
 #   fastmath  the cold CLI pass with fast_math off and on, compared node by node; the two
 #             kernels' responses side by side over 10 s (~5 min)
 #   recovery  the identifiability recovery study of 32 hidden sets, all 32 parameters free,
-#             for sweeps/thesis.yaml (docs/identify.md), its wall time and coverage (~5 min)
+#             for sweeps/thesis.yaml (docs/identify.md), its wall time and coverage (~5 min);
+#             central differences of 0.02 in u (RECOVERY_STEP): the GPU simulates in float32,
+#             where the default 1e-3 would difference round-off
 #   native    the native CPU backend on all the host's cores (JAX on the CPU) (~1.5 min)
 #   warm      one sequential thesis pass, compiled first (bench/thesis_pass.py), with the
 #             long record and with ensemble 4 (~4 min)
@@ -73,7 +75,8 @@ fastmath)
 recovery)
     t0=$(date +%s.%N)
     timeout ${RECOVERY_TIMEOUT:-330} python3 -m mjx_shm identify --sweep sweeps/thesis.yaml --free all \
-        --recovery 32 --chunk-size 8192 --out "$out/recovery" 2>&1 | grep -v $F | tail -25
+        --recovery 32 --chunk-size 8192 --step ${RECOVERY_STEP:-0.02} --out "$out/recovery" \
+        2>&1 | grep -v $F | tail -25
     t1=$(date +%s.%N)
     python3 -c "import sys; print('{\"what\": \"recovery_32_all\", \"wall_s\": %.1f}' % (
         float(sys.argv[2]) - float(sys.argv[1])))" "$t0" "$t1" | tee -a "$out/recovery.jsonl"
