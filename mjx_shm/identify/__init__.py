@@ -6,6 +6,7 @@ Modules, in pipeline order:
   residuals.py    the criterion's weighted residuals per motion, segment, dof and frequency
   jacobian.py     batched central-difference and forward-mode autodiff Jacobians, their comparison
   information.py  J^T J, its eigen-decomposition, standard errors, 95 % intervals, labels
+  excitation.py   the intervals' excitation term: the model with other excitation seeds
   recovery.py     hidden sets -> SYNTHETIC references -> batched Levenberg-Marquardt fits -> coverage
   figures.py      sensitivity heat map, correlation matrix, interval bars (matplotlib)
   study.py        the whole analysis at one parameter set, written to a folder (identify.parquet)

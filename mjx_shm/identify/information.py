@@ -1,13 +1,32 @@
 """What the data determine: the Gauss-Newton information of a least-squares fit in u.
 
 With weighted residuals r (R,) and their Jacobian J (R, P) in the log coordinates u
-(space.py), the Gauss-Newton information is I = J^T J / sigma^2 and the covariance of the
-fitted u is C = sigma^2 (J^T J)^+ (pseudo-inverse: directions with no information get no
+(space.py), the Gauss-Newton information is I = J^T J / sigma^2 and the noise-only covariance
+of the fitted u is sigma^2 (J^T J)^+ (pseudo-inverse: directions with no information get no
 variance from it and are flagged instead). sigma^2 is the residual noise variance:
   * "residuals": RSS / (R - P), from the fit's own residuals (the default), or
   * "coherence": per channel from the reference's coherence (`residuals.coherence_sigma`);
     J and r are then whitened by it and sigma = 1.
-Standard errors se_i = sqrt(C_ii); 95 % intervals u_i +- 1.96 se_i, mapped back to theta.
+
+The excitation term (optional, `Excitation`; docs/identify.md, "The excitation term"). The
+model's and the reference's gains are Welch estimates from different random-vibration
+records: their difference has a part that is smooth and correlated across frequency, which
+the independent-noise model above ignores. Given M draws d_m (M, R) of that part (the model's
+residuals at u with other excitation seeds minus those with its own, excitation.py), a
+linearised parametric bootstrap over excitations:
+  A = (J^T J)^+ J^T,  delta_u_m = -A d_m,
+  C_exc = scale / M sum_m delta_u_m delta_u_m^T,
+  sigma_n^2 = max(0, RSS - scale / M sum_m ||(I - J A) d_m||^2) / (R - P)
+    (the noise left once the excitation's expected part of the RSS is taken out; with a
+    given sigma or coherence the noise level is kept as given),
+  C = sigma_n^2 (J^T J)^+ + C_exc.
+`scale` is 1 where the reference is a model realisation with its own excitation (d_m is then
+distributed as model-minus-reference), 0.5 for a measured reference (only the model's record
+is a realisation). With no draws, or d_m = 0, C is the noise-only covariance exactly.
+
+Standard errors se_i = sqrt(C_ii); 95 % intervals u_i +- 1.96 se_i, mapped back to theta;
+correlations and labels from C. The information matrix, its eigen-decomposition and the
+eigen half widths stay the noise-only ones (J^T J / sigma^2, sigma from the whole RSS).
 
 Labels (thresholds in u, i.e. in factors of theta + offset):
   determined          1.96 se < log 2   (the 95 % interval lies within a factor 2 either way)
@@ -34,19 +53,55 @@ LABELS = ("determined", "weakly determined", "not determined")
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
+class Excitation:
+    """Draws of the excitation's part of the residuals (module docstring).
+
+    Attributes:
+      d: (M, R) residuals at the analysed point with M other excitation seeds minus those
+        with the model's own (0 where a channel is not finite in both).
+      scale: 1 for a synthetic reference with its own excitation, 0.5 for a measured one.
+    """
+
+    d: np.ndarray
+    scale: float
+
+    def __post_init__(self):
+        d = np.asarray(self.d, dtype=float)
+        if d.ndim != 2 or not np.isfinite(d).all():
+            raise ValueError(f"Excitation: d must be a finite (M, R) array, got shape {d.shape}")
+        if not (np.isfinite(self.scale) and self.scale >= 0):
+            raise ValueError(f"Excitation: scale must be >= 0, got {self.scale!r}")
+        object.__setattr__(self, "d", d)
+        object.__setattr__(self, "scale", float(self.scale))
+
+    @property
+    def draws(self) -> int:
+        return self.d.shape[0]
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
 class Identifiability:
     """Gauss-Newton analysis at one point.
 
     Attributes:
       names: (P,) parameter names.
       u: (P,) point in log coordinates; theta: (P,) its values.
-      sigma: residual noise standard deviation used (1 if whitened).
+      sigma: residual noise standard deviation of the information (1 if whitened): from the
+        whole RSS, as without the excitation term.
       information: (P, P) J^T J / sigma^2.
       eigvals: (P,) eigenvalues of `information`, descending; eigvecs: (P, P) columns.
-      covariance: (P, P) in u; se: (P,); correlation: (P, P) (nan where se is 0 or inf).
+      covariance: (P, P) in u, noise and excitation terms; se: (P,);
+        correlation: (P, P) (nan where se is 0 or inf).
       lower, upper: (P,) 95 % interval in theta (clipped at 0 for dampings).
       label: (P,) one of LABELS.
       dof: R - P, the residual degrees of freedom.
+      sigma_noise: sigma_n, the noise left beside the excitation term (= sigma without it).
+      covariance_noise: (P, P) sigma_n^2 (J^T J)^+; covariance_excitation: (P, P) C_exc.
+      se_noise, se_excitation: (P,) square roots of their diagonals (se^2 is their sum).
+      se_noise_only: (P,) the intervals' se without the excitation term (sigma^2 (J^T J)^+).
+      excitation_draws: M (0: no excitation term); excitation_scale: its scale.
+      excitation_shift: (P,) mean of delta_u_m: how far the fit would move on average were
+        the model's record another (minus it: the model's own record's part of the error).
     """
 
     names: tuple[str, ...]
@@ -63,12 +118,33 @@ class Identifiability:
     upper: np.ndarray
     label: tuple[str, ...]
     dof: int
+    sigma_noise: float
+    covariance_noise: np.ndarray
+    covariance_excitation: np.ndarray
+    se_noise: np.ndarray
+    se_excitation: np.ndarray
+    se_noise_only: np.ndarray
+    excitation_draws: int
+    excitation_scale: float
+    excitation_shift: np.ndarray
+
+    @property
+    def excitation_share(self) -> np.ndarray:
+        """(P,) the excitation term's part of each variance, se_excitation^2 / se^2 (nan where
+        se is 0 or inf)."""
+        ok = np.isfinite(self.se) & (self.se > 0)
+        return np.where(ok, self.se_excitation**2 / np.where(ok, self.se, 1.0)**2, np.nan)
 
     def table(self) -> pd.DataFrame:
-        """One row per parameter: value, se in u, 95 % interval, label."""
+        """One row per parameter: value, se in u (and its noise and excitation parts, and the
+        noise-only se), 95 % interval, label."""
         return pd.DataFrame({"param": list(self.names), "value": self.theta, "u": self.u,
                              "se_u": self.se, "ci95_lower": self.lower,
-                             "ci95_upper": self.upper, "label": list(self.label)})
+                             "ci95_upper": self.upper, "label": list(self.label),
+                             "se_u_noise": self.se_noise, "se_u_excitation": self.se_excitation,
+                             "se_u_noise_only": self.se_noise_only,
+                             "excitation_share": self.excitation_share,
+                             "excitation_draws": self.excitation_draws})
 
     def eigen_table(self) -> pd.DataFrame:
         """One row per eigen-direction: eigenvalue, 1.96/sqrt(eigenvalue) (the 95 % half width
@@ -98,7 +174,8 @@ def label_of(se: np.ndarray, eigvals: np.ndarray, eigvecs: np.ndarray) -> tuple[
 
 
 def analyse(jac: np.ndarray, r: np.ndarray, space: LogSpace, u: np.ndarray,
-            sigma: float | np.ndarray | None = None) -> Identifiability:
+            sigma: float | np.ndarray | None = None,
+            excitation: Excitation | None = None) -> Identifiability:
     """Gauss-Newton identifiability at u.
 
     Args:
@@ -107,16 +184,22 @@ def analyse(jac: np.ndarray, r: np.ndarray, space: LogSpace, u: np.ndarray,
       space: the parameters' coordinates.
       u: (P,) the point.
       sigma: None: from the residuals (`noise_sigma`); a float: that noise level; (R,):
-        per-channel noise (e.g. from coherence), used to whiten J and r.
+        per-channel noise (e.g. from coherence), used to whiten J, r and the draws.
+      excitation: draws of the excitation's part of the residuals (`Excitation`), or None
+        for the noise-only analysis.
     """
     jac, r, u = (np.asarray(x, dtype=float) for x in (jac, r, u))
     n_r, p = jac.shape
     if r.shape != (n_r,) or u.shape != (p,) or p != space.size:
         raise ValueError(f"analyse: expected jac (R, {space.size}), r (R,), u ({space.size},); "
                          f"got {jac.shape}, {r.shape}, {u.shape}")
+    d = None if excitation is None or excitation.draws == 0 else excitation.d   # (M, R)
+    if d is not None and d.shape[1] != n_r:
+        raise ValueError(f"analyse: excitation draws have {d.shape[1]} residuals, not {n_r}")
     if sigma is not None and np.ndim(sigma) == 1:
         w = 1.0 / np.asarray(sigma, dtype=float)                       # (R,)
         jac, r, s = jac * w[:, None], r * w, 1.0
+        d = None if d is None else d * w[None, :]
     else:
         s = noise_sigma(r, p) if sigma is None else float(sigma)
     jtj = jac.T @ jac                                                  # (P, P)
@@ -126,19 +209,38 @@ def analyse(jac: np.ndarray, r: np.ndarray, space: LogSpace, u: np.ndarray,
     eigvals, eigvecs = eigvals[order], eigvecs[:, order]
     keep = eigvals > EIG_RTOL * max(float(eigvals[0]), 1e-300)
     inv = (eigvecs[:, keep] / eigvals[keep]) @ eigvecs[:, keep].T       # (P, P) pseudo-inverse
-    cov = inv
-    var = np.diag(cov).copy()
+    cov_exc, noise_ratio, shift = np.zeros((p, p)), 1.0, np.zeros(p)
+    if d is not None and excitation.scale > 0:
+        a = (inv / s**2) @ jac.T                                       # (P, R) (J^T J)^+ J^T
+        du = -d @ a.T                                                  # (M, P)
+        shift = du.mean(axis=0)                                        # (P,)
+        cov_exc = excitation.scale / len(d) * (du.T @ du)              # (P, P)
+        if sigma is None:    # the noise left once the excitation's part of the RSS is out
+            rss = float(np.sum(r**2))
+            # (I - J A) d_m = d_m + J delta_u_m: the draws' part the fit leaves in the RSS
+            exc_rss = excitation.scale / len(d) * float(np.sum((d + du @ jac.T)**2))
+            noise_ratio = max(0.0, rss - exc_rss) / rss if rss > 0 else 0.0
+    cov_noise = inv * noise_ratio                                      # sigma_n^2 (J^T J)^+
+    cov = cov_noise + cov_exc
     # A parameter in the null space has no finite variance: inf, not the pseudo-inverse's 0.
     in_null = (np.abs(eigvecs[:, ~keep]) > LOAD_MIN).any(axis=1)
-    se = np.where(in_null, np.inf, np.sqrt(np.maximum(var, 0.0)))
+    root = lambda c: np.sqrt(np.maximum(np.diag(c), 0.0))               # noqa: E731
+    se = np.where(in_null, np.inf, root(cov))
     with np.errstate(invalid="ignore", divide="ignore"):
-        d = np.sqrt(np.maximum(var, 0.0))
-        corr = cov / np.outer(d, d)
-    corr = np.where(np.outer(np.isfinite(se) & (d > 0), np.isfinite(se) & (d > 0)), corr, np.nan)
+        sd = root(cov)
+        corr = cov / np.outer(sd, sd)
+    corr = np.where(np.outer(np.isfinite(se) & (sd > 0), np.isfinite(se) & (sd > 0)), corr,
+                    np.nan)
     half = Z95 * se
     lo = np.where(np.isfinite(half), space.to_theta(u - np.where(np.isfinite(half), half, 0)),
                   space.lower)
     hi = np.where(np.isfinite(half), space.to_theta(u + np.where(np.isfinite(half), half, 0)),
                   space.upper)
-    return Identifiability(space.names, u, space.to_theta(u), float(s), info, eigvals, eigvecs,
-                           cov, se, corr, lo, hi, label_of(se, eigvals, eigvecs), n_r - p)
+    return Identifiability(
+        space.names, u, space.to_theta(u), float(s), info, eigvals, eigvecs, cov, se, corr,
+        lo, hi, label_of(se, eigvals, eigvecs), n_r - p,
+        sigma_noise=float(s * np.sqrt(noise_ratio)), covariance_noise=cov_noise,
+        covariance_excitation=cov_exc, se_noise=np.where(in_null, np.inf, root(cov_noise)),
+        se_excitation=root(cov_exc), se_noise_only=np.where(in_null, np.inf, root(inv)),
+        excitation_draws=0 if d is None else len(d),
+        excitation_scale=0.0 if d is None else excitation.scale, excitation_shift=shift)

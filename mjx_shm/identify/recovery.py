@@ -12,6 +12,14 @@ fits cost about what one does). At each fitted point the Gauss-Newton intervals 
 are the prediction; the study reports, per fit and parameter, hidden and recovered values, the
 error in Table 3-5 grid steps and in %, and whether the predicted 95 % interval covers the
 hidden value. Coverage near 95 % means the intervals can be trusted for that design.
+
+The intervals include the excitation term (information.py, excitation.py): at each fitted
+point the model is simulated with M other excitation seeds (`RecoverySettings.excitation_draws`,
+auto: 8, or none with `same_excitation`), all N x M x motions rows in one batch; fit k's draws
+use seeds signal_seed + 5 + 10 j for j = (k + 1) M, ..., (k + 2) M - 1 (never a reference's
+signal_seed + 10 (k + 1), nor the draws of another fit or of the analysis at the sweep's
+result). The table keeps the noise-only intervals of the same fits beside them
+(`se_u_noise_only`, `covered_noise_only`).
 """
 
 from __future__ import annotations
@@ -24,18 +32,16 @@ import numpy as np
 import pandas as pd
 
 from mjx_shm.criterion import reference as reference_lib
-from mjx_shm.identify import information, jacobian, residuals as residuals_lib
+from mjx_shm.identify import excitation as excitation_lib, information, jacobian
+from mjx_shm.identify import residuals as residuals_lib
 from mjx_shm.identify.space import LogSpace
-from mjx_shm.search import evaluate, objective
-from mjx_shm.simulate.backend import resolve_backend
+from mjx_shm.search import evaluate
 from mjx_shm.simulate.settings import SimSettings
-from mjx_shm.simulate.simulation import Simulation, judged
-from mjx_shm.simulate import rollout
-from mjx_shm.simulate.backend import make_backend
+from mjx_shm.simulate.simulation import Simulation
 
 log = logging.getLogger(__name__)
 
-SEED_STRIDE = 10          # hidden set k's excitation: signal_seed + SEED_STRIDE * (k + 1)
+SEED_STRIDE = excitation_lib.SEED_STRIDE   # hidden set k: signal_seed + SEED_STRIDE (k + 1)
 LAMBDA0 = 1e-2            # Levenberg-Marquardt damping at the start (relative to diag J^T J)
 CONVERGED_RTOL = 1e-3     # a fit converged if its RSS <= the hidden set's RSS x (1 + this)
 MAX_STEP = 0.5            # largest change of any u in one iteration (a factor e^0.5 = 1.65)
@@ -54,6 +60,8 @@ class RecoverySettings:
       margin: hidden sets are drawn this fraction of each u range inside the bounds.
       same_excitation: every reference with the fit's own random vibration (noise is then the
         only difference between model and reference: a check of the intervals alone).
+      excitation_draws: M draws of the excitation term per fit; None: auto (8, or 0 with
+        `same_excitation`, whose excitation term is 0).
     """
 
     n: int = 8
@@ -63,11 +71,18 @@ class RecoverySettings:
     step: float = jacobian.STEP
     margin: float = 0.1
     same_excitation: bool = False
+    excitation_draws: int | None = None
 
     def __post_init__(self):
-        if self.n < 1 or self.iterations < 0 or self.noise < 0 or self.step <= 0:
-            raise ValueError(f"RecoverySettings: n >= 1, iterations >= 0, noise >= 0 and "
-                             f"step > 0 needed, got {self}")
+        if (self.n < 1 or self.iterations < 0 or self.noise < 0 or self.step <= 0
+                or (self.excitation_draws is not None and self.excitation_draws < 0)):
+            raise ValueError(f"RecoverySettings: n >= 1, iterations >= 0, noise >= 0, "
+                             f"step > 0 and excitation_draws >= 0 needed, got {self}")
+
+    @property
+    def relation(self) -> str:
+        """The references' excitation against the fits' (`excitation.RELATIONS`)."""
+        return "same" if self.same_excitation else "own"
 
 
 def hidden_references(settings: SimSettings, space: LogSpace, base, rs: RecoverySettings,
@@ -92,42 +107,15 @@ def hidden_references(settings: SimSettings, space: LogSpace, base, rs: Recovery
 
 def synthetic_references(settings: SimSettings, thetas, motions, noise: float, noise_seeds,
                          signal_seeds) -> list:
-    """SYNTHETIC references of N sets, all simulated in ONE backend batch: set k with the
-    random vibration of `signal_seeds[k]` (fixed-length settle), its gains times
+    """SYNTHETIC references of N sets, all simulated in ONE backend batch
+    (`excitation.seeded_responses`; MuJoCo C: in this process, one after another): set k with
+    the random vibration of `signal_seeds[k]` (fixed-length settle), its gains times
     (1 + noise N(0, 1)) drawn with `noise_seeds[k]` (`evaluate.noisy_gains_table`).
-    None for a set that diverged. With the MuJoCo C backend: in this process, one after
-    another (`objective.synthetic_reference`, the same engine and settle)."""
-    if resolve_backend(settings.backend, settings.devices) == "mujoco":
-        # MuJoCo C in this process, one set after another: no worker pool to start (the
-        # pool's start-up costs more than a few short references on a CPU).
-        return [_in_process_reference(dataclasses.replace(settings, signal_seed=s), theta,
-                                      motions, noise, n) for theta, n, s
-                in zip(thetas, noise_seeds, signal_seeds)]
-    fixed = jacobian.FixedSettleSettings(**dataclasses.asdict(settings))
-    backend = make_backend(settings.backend, fixed.sim_config())
-    signals, rows, which = [], [], []
-    for theta, seed in zip(thetas, signal_seeds):
-        s_k = dataclasses.replace(settings, signal_seed=seed)
-        for m in motions:
-            rows.append(theta)
-            which.append(len(signals))
-            signals.append(s_k.signal(m))
-    try:
-        batch = backend.simulate(np.stack(rows), signals, np.asarray(which))
-    finally:
-        backend.close()
-    substeps = fixed.sim_config().substeps
+    None for a set that diverged."""
+    responses = excitation_lib.seeded_responses(settings, thetas, signal_seeds, motions)
     welch = evaluate.welch_for(settings)
     out = []
-    for k, theta in enumerate(thetas):
-        resp = {}
-        for j, m in enumerate(motions):
-            i = k * len(motions) + j
-            t_rec, plat = rollout.signal_record(signals[i], substeps)
-            resp[m] = judged(m, theta[None], rollout.Responses(
-                time=t_rec, platform=plat, segments=batch.segments[i:i + 1],
-                diverged=batch.diverged[i:i + 1], settle_time=batch.settle_time[i:i + 1]),
-                None if batch.warnings is None else batch.warnings[i:i + 1])
+    for k, resp in enumerate(responses):
         try:
             df = evaluate.noisy_gains_table(resp.__getitem__, motions, welch, noise_seeds[k],
                                             noise, f"hidden set {k}")
@@ -140,14 +128,6 @@ def synthetic_references(settings: SimSettings, thetas, motions, noise: float, n
             table=table, synthetic=True,
             meta={"note": "SYNTHETIC: recovery study (mjx_shm.identify)"}))
     return out
-
-
-def _in_process_reference(settings, theta, motions, noise, seed):
-    try:
-        return objective.synthetic_reference(settings, theta, motions, noise=noise, seed=seed)
-    except ValueError as err:                  # the hidden set diverged
-        log.warning("recovery: %s", err)
-        return None
 
 
 def grouped_residuals(sim: Simulation, layouts, space: LogSpace, base):
@@ -222,8 +202,10 @@ def fit_many(fn_points, fn_rows, space: LogSpace, u_start, iterations: int,
 
 
 def recovery_table(space: LogSpace, u_hidden, u_fit, analyses) -> pd.DataFrame:
-    """One row per fit and parameter: hidden, recovered, errors, predicted interval, covered.
-    A failed fit (analysis None) has its rows with failed = True and no interval."""
+    """One row per fit and parameter: hidden, recovered, errors, predicted interval, covered;
+    the se's parts (`se_u_noise`, `se_u_excitation`) and the noise-only interval's se and
+    coverage (`se_u_noise_only`, `covered_noise_only`). A failed fit (analysis None) has its
+    rows with failed = True and no interval."""
     rows = []
     for k, (uh, uf, an) in enumerate(zip(u_hidden, u_fit, analyses)):
         th, tf = space.to_theta(uh), space.to_theta(uf)
@@ -240,32 +222,46 @@ def recovery_table(space: LogSpace, u_hidden, u_fit, analyses) -> pd.DataFrame:
                 "error_u": uf[i] - uh[i], "se_u": an.se[i],
                 "ci95_lower": an.lower[i], "ci95_upper": an.upper[i],
                 "covered": bool(abs(uf[i] - uh[i]) <= half), "label": an.label[i],
-                "failed": False, "synthetic": True})
+                "se_u_noise": an.se_noise[i], "se_u_excitation": an.se_excitation[i],
+                "se_u_noise_only": an.se_noise_only[i],
+                "shift_u_excitation": an.excitation_shift[i],
+                "covered_noise_only": bool(abs(uf[i] - uh[i])
+                                           <= information.Z95 * an.se_noise_only[i]),
+                "excitation_draws": an.excitation_draws, "failed": False, "synthetic": True})
     return pd.DataFrame(rows)
 
 
 def coverage(table: pd.DataFrame) -> pd.DataFrame:
     """Per parameter and overall: fraction of fits whose 95 % interval covers the hidden value
-    (failed fits left out)."""
+    (failed fits left out), the same for the noise-only intervals, and the rms of
+    error_u / se_u of both (1 where the intervals are right and the errors normal)."""
     table = table[~table["failed"].astype(bool)]
-    per = table.groupby("param", sort=False)["covered"].agg(["mean", "size"]).reset_index()
-    per.columns = ["param", "coverage", "fits"]
-    total = pd.DataFrame({"param": ["all"], "coverage": [table["covered"].mean()],
-                          "fits": [len(table)]})
-    out = pd.concat([per, total], ignore_index=True)
-    if "converged" in table:           # the same among the fits that reached the minimum
-        conv = table[table["converged"].astype(bool)]
-        out["coverage_converged"] = [conv[conv["param"] == p]["covered"].mean() if p != "all"
-                                     else conv["covered"].mean() for p in out["param"]]
-        out["fits_converged"] = [int((conv["param"] == p).sum()) if p != "all" else len(conv)
-                                 for p in out["param"]]
-    return out
+    groups = [(p, table[table["param"] == p]) for p in dict.fromkeys(table["param"])]
+    groups.append(("all", table))
+    rms = lambda e, se: float(np.sqrt(np.mean((e / se)**2))) if len(e) else np.nan  # noqa: E731
+    rows = []
+    for p, sub in groups:
+        row = {"param": p, "coverage": sub["covered"].mean(), "fits": len(sub)}
+        if "covered_noise_only" in sub:
+            row["coverage_noise_only"] = sub["covered_noise_only"].mean()
+            row["rms_z"] = rms(sub["error_u"], sub["se_u"])
+            row["rms_z_noise_only"] = rms(sub["error_u"], sub["se_u_noise_only"])
+        if "converged" in sub:          # the same among the fits that reached the minimum
+            conv = sub[sub["converged"].astype(bool)]
+            row["coverage_converged"] = conv["covered"].mean()
+            row["fits_converged"] = len(conv)
+            if "covered_noise_only" in conv:
+                row["coverage_noise_only_converged"] = conv["covered_noise_only"].mean()
+        rows.append(row)
+    return pd.DataFrame(rows)
 
 
 def recovery_study(settings: SimSettings, space: LogSpace, base, rs: RecoverySettings,
                    motions, criterion: str = "new", band=evaluate.BAND, g_ref=None,
                    simulation: Simulation | None = None) -> dict:
-    """The whole study (module docstring). Returns {"table", "coverage", "history", "wall_s"}."""
+    """The whole study (module docstring). Returns {"table", "coverage", "history", "wall_s",
+    "reference_s", "excitation_s", "n_dropped", "n_failed", "excitation" (M, scale, why),
+    "draw_seeds" (per fit, those used)}."""
     t0 = time.perf_counter()
     u_hidden, layouts, _ = hidden_references(settings, space, base, rs, motions, criterion,
                                              band, g_ref)
@@ -282,8 +278,21 @@ def recovery_study(settings: SimSettings, space: LogSpace, base, rs: RecoverySet
     finally:
         if simulation is None:
             sim.close()
-    analyses = [None if failed[k] else information.analyse(jac[k], r[k], space, u_fit[k])
-                for k in range(n)]
+    t1 = time.perf_counter()
+    n_draws, scale, why = excitation_lib.resolve(rs.excitation_draws, rs.relation)
+    log.info("recovery: excitation term %s", why)
+    draws = [None] * n
+    ok = np.flatnonzero(~failed)
+    if n_draws and len(ok):
+        seeds = np.array([excitation_lib.draw_seeds(settings.signal_seed, n_draws,
+                                                    first=(k + 1) * n_draws) for k in ok])
+        for k, dr in zip(ok, excitation_lib.draw_differences(
+                settings, [layouts[k] for k in ok], space, base, u_fit[ok], seeds, scale)):
+            draws[k] = dr
+    t_exc = time.perf_counter() - t1
+    analyses = [None if failed[k] else information.analyse(
+        jac[k], r[k], space, u_fit[k], excitation=None if draws[k] is None
+        else draws[k].excitation) for k in range(n)]
     if failed.any():
         log.warning("recovery: %d of %d fits failed (a Jacobian simulation diverged)",
                     int(failed.sum()), n)
@@ -296,7 +305,10 @@ def recovery_study(settings: SimSettings, space: LogSpace, base, rs: RecoverySet
     table["converged"] = table["rss_fit"] <= table["rss_hidden"] * (1.0 + CONVERGED_RTOL)
     cov = coverage(table)
     wall = time.perf_counter() - t0
-    log.info("recovery: %d fits in %.0f s (references %.0f s); coverage of 95 %% intervals %.2f",
-             n, wall, t_ref, float(cov["coverage"].iloc[-1]))
+    log.info("recovery: %d fits in %.0f s (references %.0f s, excitation draws %.0f s); "
+             "coverage of 95 %% intervals %.2f (noise-only intervals %.2f)", n, wall, t_ref,
+             t_exc, float(cov["coverage"].iloc[-1]), float(cov["coverage_noise_only"].iloc[-1]))
     return {"table": table, "coverage": cov, "history": history, "wall_s": wall,
-            "reference_s": t_ref, "n_dropped": rs.n - n, "n_failed": int(failed.sum())}
+            "reference_s": t_ref, "excitation_s": t_exc, "n_dropped": rs.n - n,
+            "n_failed": int(failed.sum()), "excitation": (n_draws, scale, why),
+            "draw_seeds": [None if d is None else d.seeds for d in draws]}

@@ -3,7 +3,9 @@
 `identify_at` simulates the residuals and their Jacobian at theta (central differences, and
 autodiff when asked), runs the Gauss-Newton analysis and writes:
 
-  identify.parquet              one row per free parameter: value, se in u, 95 % interval, label
+  identify.parquet              one row per free parameter: value, se in u (and its noise and
+                                excitation parts, the noise-only se), 95 % interval, label
+  identify_excitation.parquet   the excitation term's draws: signal seed, sums of squares
   identify_eigen.parquet        eigenvalues and eigenvectors of J^T J / sigma^2
   identify_correlation.parquet  correlation matrix (long: param, other, correlation)
   identify_sensitivity.parquet  rms |dr/du| per parameter and channel (motion/segment/dof)
@@ -26,7 +28,8 @@ import numpy as np
 import pandas as pd
 
 from mjx_shm.criterion import reference as reference_lib
-from mjx_shm.identify import figures, information, jacobian as jacobian_lib, recovery as recovery_lib
+from mjx_shm.identify import excitation as excitation_lib, figures, information
+from mjx_shm.identify import jacobian as jacobian_lib, recovery as recovery_lib
 from mjx_shm.identify import residuals as residuals_lib
 from mjx_shm.identify.space import LogSpace
 from mjx_shm.model import names
@@ -54,6 +57,8 @@ class IdentifySettings:
       jacobian: "central", "autodiff" (forward mode through MJX) or "both" (and compare).
       step: central-difference step in u.
       sigma: "residuals" (RSS / (R - P)) or "coherence" (from the reference's coherence).
+      excitation_draws: M draws of the excitation term (excitation.py); None: auto (8 where
+        the reference's excitation differs from the model's, 0 where it is the same).
       recovery: a `RecoverySettings`, or None for no recovery study.
     """
 
@@ -64,6 +69,7 @@ class IdentifySettings:
     jacobian: str = "central"
     step: float = jacobian_lib.STEP
     sigma: str = "residuals"
+    excitation_draws: int | None = None
     recovery: recovery_lib.RecoverySettings | None = None
 
     def __post_init__(self):
@@ -74,6 +80,9 @@ class IdentifySettings:
             raise ValueError(f"sigma must be one of {', '.join(SIGMA_SOURCES)}, got {self.sigma!r}")
         if not self.params:
             raise ValueError("identify: no free parameters")
+        if self.excitation_draws is not None and self.excitation_draws < 0:
+            raise ValueError(f"excitation_draws must be >= 0 or None (auto), got "
+                             f"{self.excitation_draws}")
         bad = [m for m in self.motions if m not in names.MOTIONS]
         if bad or not self.motions:
             raise ValueError(f"unknown motion(s) {bad}; valid: {', '.join(names.MOTIONS)}")
@@ -113,7 +122,8 @@ def identify_at(settings: SimSettings, reference: reference_lib.Reference, theta
 
     base_recovery: (32,) start and fixed values of the recovery fits (default: theta).
     Returns {"analysis": Identifiability, "summary": DataFrame, "compare": DataFrame or None,
-    "recovery": dict or None, "wall_s": {...}}.
+    "recovery": dict or None, "excitation": {"draws", "scale", "why", "relation", "seeds",
+    "table"}, "wall_s": {...}}.
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -155,6 +165,18 @@ def identify_at(settings: SimSettings, reference: reference_lib.Reference, theta
                             "%g (relative) for %s", jacobian_lib.AGREE_RTOL,
                             ", ".join(f"{p} ({d:.2g})" for p, d in zip(bad["param"],
                                                                         bad["rel_diff"])))
+        t1 = time.perf_counter()
+        relation = excitation_lib.reference_relation(reference, settings)
+        n_draws, scale, why = excitation_lib.resolve(ids.excitation_draws, relation)
+        log.info("identify: excitation term %s", why)
+        draws = None
+        if n_draws:
+            draws = excitation_lib.draw_differences(
+                settings, [lay], space, theta, u0[None],
+                [excitation_lib.draw_seeds(settings.signal_seed, n_draws)], scale)[0]
+            if draws is None:
+                raise ValueError("identify: the model diverged at this parameter set")
+            wall["excitation_s"] = time.perf_counter() - t1
         rec = None
         if ids.recovery is not None:
             base = theta if base_recovery is None else np.asarray(base_recovery, dtype=float)
@@ -166,12 +188,19 @@ def identify_at(settings: SimSettings, reference: reference_lib.Reference, theta
              if ids.sigma == "coherence" else None)
     if ids.sigma == "coherence" and sigma is None:
         log.warning("identify: the reference has no coherence; noise from the residuals")
-    an = information.analyse(jac, r0, space, u0, sigma)
+    an = information.analyse(jac, r0, space, u0, sigma,
+                             excitation=None if draws is None else draws.excitation)
     summary = an.table()
     summary["criterion"] = ids.criterion
     summary["sigma"] = an.sigma
+    summary["sigma_noise"] = an.sigma_noise
     summary["residuals"] = lay.size
+    summary["excitation_scale"] = an.excitation_scale
     _write(summary, out / SUMMARY, synthetic)
+    exc_table = None
+    if draws is not None:
+        exc_table = excitation_lib.excitation_table(draws, jac)
+        _write(exc_table, out / "identify_excitation.parquet", synthetic)
     _write(an.eigen_table(), out / "identify_eigen.parquet", synthetic)
     corr = pd.DataFrame([{"param": a, "other": b, "correlation": an.correlation[i, j]}
                          for i, a in enumerate(space.names) for j, b in enumerate(space.names)])
@@ -193,32 +222,59 @@ def identify_at(settings: SimSettings, reference: reference_lib.Reference, theta
         figures.recovery_scatter(rec["table"], plots / "identify_recovery.png")
         wall["recovery_s"] = rec["wall_s"]
     wall["total_s"] = time.perf_counter() - t0
+    exc = {"draws": n_draws, "scale": scale, "why": why, "relation": relation,
+           "seeds": () if draws is None else draws.seeds, "table": exc_table}
     (out / REPORT).write_text("\n".join(report_lines(an, summary, cmp, rec, synthetic, ids,
-                                                     wall)) + "\n")
+                                                     wall, exc)) + "\n")
     log.info("identify: %d parameters, %d residuals, sigma %.3g: %s -> %s", space.size, lay.size,
              an.sigma, ", ".join(f"{lab}: {list(summary['label']).count(lab)}"
                                  for lab in information.LABELS), out)
-    return {"analysis": an, "summary": summary, "compare": cmp, "recovery": rec, "wall_s": wall}
+    return {"analysis": an, "summary": summary, "compare": cmp, "recovery": rec,
+            "excitation": exc, "wall_s": wall}
 
 
 def _g(x) -> str:
     return f"{x:.4g}" if np.isfinite(x) else "inf"
 
 
-def report_lines(an, summary, cmp, rec, synthetic: bool, ids: IdentifySettings, wall) -> list[str]:
+def _share(an) -> float:
+    """The excitation term's part of the total variance, tr(C_exc) / tr(C) over the
+    parameters with a finite se (nan where there are none)."""
+    ok = np.isfinite(an.se)
+    total = float(np.sum(an.se[ok]**2))
+    return float(np.sum(an.se_excitation[ok]**2)) / total if total > 0 else np.nan
+
+
+def excitation_line(an, exc: dict | None) -> str:
+    """One sentence: the excitation term's draws and how much of the variance it is."""
+    if exc is None or not an.excitation_draws:
+        why = "off" if exc is None else exc["why"]
+        return f"Excitation term: {why}; the intervals are the noise-only ones."
+    share = an.excitation_share
+    per = ", ".join(f"{n} {v:.0%}" for n, v in zip(an.names, share) if np.isfinite(v))
+    return (f"Excitation term: {exc['why']} (signal seeds {', '.join(map(str, exc['seeds']))})"
+            f"; it is {_share(an):.0%} of the variance ({per}); the noise left beside it, "
+            f"sigma_n, is {an.sigma_noise:.4g} (sigma of the whole RSS {an.sigma:.4g}).")
+
+
+def report_lines(an, summary, cmp, rec, synthetic: bool, ids: IdentifySettings, wall,
+                 exc: dict | None = None) -> list[str]:
     """The markdown section (also embedded in a sweep's report.md)."""
     tag = " (SYNTHETIC reference)" if synthetic else ""
     md = [f"## Identifiability{tag}", "",
           f"Gauss-Newton analysis at the parameter set below, {ids.criterion} criterion's "
           f"weighted residuals ({int(summary['residuals'].iloc[0])} of them over "
           f"{', '.join(ids.motions)}), Jacobian by {ids.jacobian} in u = log(theta + offset) "
-          f"(docs/identify.md); noise sigma {an.sigma:.4g} from the {ids.sigma}. Labels: "
+          f"(docs/identify.md); noise sigma {an.sigma:.4g} from the {ids.sigma}. The intervals "
+          f"include the excitation term where it is on. Labels: "
           f"determined if the 95 % interval is within a factor 2 (1.96 se_u < log 2), weakly "
-          f"if within a factor 10, else not determined.", "",
-          "| parameter | value | se (log) | 95 % interval | label |", "|---|---|---|---|---|"]
-    md += [f"| {r.param} | {r.value:.4g} | {_g(r.se_u)} | {r.ci95_lower:.4g} - "
-           f"{r.ci95_upper:.4g} | {r.label} |" for r in summary.itertuples()]
-    md += ["", "Eigenvalues of the information matrix (largest first): "
+          f"if within a factor 10, else not determined.", "", excitation_line(an, exc), "",
+          "| parameter | value | se (log) | se, noise only | 95 % interval | label |",
+          "|---|---|---|---|---|---|"]
+    md += [f"| {r.param} | {r.value:.4g} | {_g(r.se_u)} | {_g(r.se_u_noise_only)} | "
+           f"{r.ci95_lower:.4g} - {r.ci95_upper:.4g} | {r.label} |"
+           for r in summary.itertuples()]
+    md += ["", "Eigenvalues of the information matrix (largest first; noise only): "
            + ", ".join(f"{v:.3g}" for v in an.eigvals) + ".", "",
            f"![sensitivity]({PLOTS}/identify_sensitivity.png)",
            f"![correlation]({PLOTS}/identify_correlation.png)",
@@ -241,15 +297,19 @@ def report_lines(an, summary, cmp, rec, synthetic: bool, ids: IdentifySettings, 
                f"{ids.recovery.iterations} Levenberg-Marquardt iterations each, "
                f"{rec['wall_s']:.0f} s; {rec['n_dropped']} hidden sets dropped (their "
                f"simulation diverged), {rec['n_failed']} fits failed (a Jacobian simulation "
-               f"diverged). Coverage of the predicted 95 % intervals (a fit's interval "
-               f"covers the hidden value):", "",
-               "| parameter | coverage | fits | coverage, converged fits | converged fits | "
-               "median abs error (grid steps) |", "|---|---|---|---|---|---|"]
+               f"diverged). Excitation term at each fitted point: {rec['excitation'][2]}. "
+               f"Coverage of the predicted 95 % intervals (a fit's interval covers the hidden "
+               f"value), with the excitation term and, for the same fits, without it (noise "
+               f"only); rms of error / se (1 for right intervals):", "",
+               "| parameter | coverage | noise only | fits | rms error/se | noise only | "
+               "coverage, converged fits | converged fits | median abs error (grid steps) |",
+               "|---|---|---|---|---|---|---|---|---|"]
         t = rec["table"]
         for r in cov.itertuples():
             sub = t[~t["failed"].astype(bool)]
             sub = sub if r.param == "all" else sub[sub["param"] == r.param]
-            md.append(f"| {r.param} | {r.coverage:.2f} | {r.fits} | "
+            md.append(f"| {r.param} | {r.coverage:.2f} | {r.coverage_noise_only:.2f} | "
+                      f"{r.fits} | {r.rms_z:.2f} | {r.rms_z_noise_only:.2f} | "
                       f"{r.coverage_converged:.2f} | {r.fits_converged} | "
                       f"{np.nanmedian(np.abs(sub['error_grid_steps'])):.3g} |")
         md += ["", "A fit counts as converged when its sum of squares is at most the hidden "

@@ -112,6 +112,9 @@ class IdentifySpec:
       recovery: hidden sets of a recovery study (0: none); noise, seed, iterations: its
         synthetic references' noise, the draws' seed, Levenberg-Marquardt iterations;
         same_excitation: references with the fit's own excitation (noise the only difference).
+      excitation_draws: M simulations with other excitation seeds for the intervals'
+        excitation term (mjx_shm.identify.excitation); None ("auto" in YAML): 8 where the
+        reference's excitation differs from the model's, 0 where it is the same.
     """
 
     params: tuple[str, ...] = ()
@@ -124,6 +127,7 @@ class IdentifySpec:
     seed: int = 0
     iterations: int = 6
     same_excitation: bool = False
+    excitation_draws: int | None = None
 
     def free_params(self, pairs) -> tuple[str, ...]:
         """`params`, or the parameters of `pairs` in order (each once)."""
@@ -372,7 +376,7 @@ def parse_identify(ctx: Ctx, value) -> IdentifySpec | None:
         return None
     d = ctx.mapping({} if value is True else value, "identify",
                     ("params", "motions", "jacobian", "step", "sigma", "recovery", "noise",
-                     "seed", "iterations", "same_excitation"))
+                     "seed", "iterations", "same_excitation", "excitation_draws"))
     base = IdentifySpec()
     free = d.get("params", [])
     if not isinstance(free, list):
@@ -400,4 +404,15 @@ def parse_identify(ctx: Ctx, value) -> IdentifySpec | None:
         iterations=ctx.number(d.get("iterations", base.iterations), "identify.iterations",
                               integer=True),
         same_excitation=ctx.boolean(d.get("same_excitation", base.same_excitation),
-                                    "identify.same_excitation"))
+                                    "identify.same_excitation"),
+        excitation_draws=_excitation_draws(ctx, d.get("excitation_draws", "auto")))
+
+
+def _excitation_draws(ctx: Ctx, value) -> int | None:
+    """`identify.excitation_draws`: "auto" (None) or an integer >= 0."""
+    if value == "auto" or value is None:
+        return None
+    if isinstance(value, str):
+        raise ctx.error("identify.excitation_draws", f"expected auto or an integer >= 0, "
+                                                     f"got {value!r}")
+    return ctx.number(value, "identify.excitation_draws", integer=True)

@@ -44,14 +44,16 @@ def identify_after_search(config, theta, out: str | Path, reference=None,
         reference = sweep_reference(config.reference, settings, out)
     rs = (recovery.RecoverySettings(n=spec.recovery, noise=spec.noise, seed=spec.seed,
                                     iterations=spec.iterations, step=spec.step,
-                                    same_excitation=spec.same_excitation)
+                                    same_excitation=spec.same_excitation,
+                                    excitation_draws=spec.excitation_draws)
           if spec.recovery > 0 else None)
     ids = study.IdentifySettings(params=spec.free_params(config.pairs), motions=spec.motions,
                                  criterion=config.criterion.name, g_ref=config.criterion.g_ref,
                                  jacobian=spec.jacobian, step=spec.step, sigma=spec.sigma,
-                                 recovery=rs)
-    log.info("identify: %d parameters (%s), jacobian %s%s -> %s", len(ids.params),
-             ", ".join(ids.params), ids.jacobian,
+                                 excitation_draws=spec.excitation_draws, recovery=rs)
+    log.info("identify: %d parameters (%s), jacobian %s, excitation draws %s%s -> %s",
+             len(ids.params), ", ".join(ids.params), ids.jacobian,
+             "auto" if ids.excitation_draws is None else ids.excitation_draws,
              f", recovery study of {rs.n} hidden sets" if rs else "", out)
     return study.identify_at(settings, reference, np.asarray(theta, dtype=float), ids, out,
                              base_recovery=config.start_theta())
@@ -85,12 +87,28 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=int, help="recovery draws' seed")
     p.add_argument("--same-excitation", action="store_true", default=None,
                    help="recovery references with the fit's own excitation (noise only)")
+    p.add_argument("--excitation-draws", type=_draws, metavar="M",
+                   help="simulations with other excitation seeds for the intervals' excitation "
+                        "term, or 'auto' (default: 8 where the reference's excitation differs "
+                        "from the model's, 0 where it is the same)")
     p.add_argument("--duration", type=float, help="override simulation.duration (s)")
     p.add_argument("--settle-time", type=float, help="override simulation.settle_time (s)")
     p.add_argument("--backend", help="override simulation.backend")
     p.add_argument("--chunk-size", type=int, help="override batch.chunk_size (rows per "
                                                   "compiled batch call on a GPU)")
     p.set_defaults(func=_identify)
+
+
+def _draws(text: str) -> str | int:
+    if text == "auto":
+        return text
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected auto or an integer >= 0, got {text!r}")
+    return value
 
 
 def _theta(config, given: str | None) -> tuple[np.ndarray, str]:
@@ -126,6 +144,9 @@ def _identify(args: argparse.Namespace) -> int:
                 "same_excitation"):
         if getattr(args, key) is not None:
             spec = replace(spec, **{key: getattr(args, key)})
+    if args.excitation_draws is not None:
+        spec = replace(spec, excitation_draws=(None if args.excitation_draws == "auto"
+                                               else args.excitation_draws))
     # identify simulates long records (identify.study.identify_at): an override of the
     # duration then need not suit the sweep's ensemble
     sim = dataclasses.asdict(config.simulation.long_record())
@@ -151,5 +172,7 @@ def _identify(args: argparse.Namespace) -> int:
         cov = res["recovery"]["coverage"]
         print(f"recovery study (SYNTHETIC references): coverage of 95 % intervals "
               f"{float(cov['coverage'].iloc[-1]):.2f} over {int(cov['fits'].iloc[-1])} "
-              f"parameter fits")
+              f"parameter fits (noise-only intervals "
+              f"{float(cov['coverage_noise_only'].iloc[-1]):.2f}; excitation term "
+              f"{res['recovery']['excitation'][2]})")
     return 0
