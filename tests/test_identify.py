@@ -22,6 +22,7 @@ import numpy as np
 import pandas as pd
 import pyarrow.parquet as pq
 import pytest
+from scipy import stats
 import yaml
 
 from mjx_shm import cli
@@ -62,7 +63,8 @@ def test_gauss_newton_covariance_is_linear_least_squares():
     np.testing.assert_allclose(an.se, np.sqrt(np.diag(cov_ref)), rtol=1e-7)
     d = np.sqrt(np.diag(cov_ref))
     np.testing.assert_allclose(an.correlation, cov_ref / np.outer(d, d), atol=1e-7)
-    half = information.Z95 * an.se
+    # the classical regression interval: Student's t with n - p dof (sigma from the residuals)
+    half = stats.t.ppf(0.975, len(y) - 3) * an.se
     np.testing.assert_allclose(an.lower, np.exp(u_hat - half), rtol=1e-7)   # offset 0: stiffnesses
     np.testing.assert_allclose(an.upper, np.exp(u_hat + half), rtol=1e-7)
     # a given sigma replaces the residual estimate; per-channel sigma whitens

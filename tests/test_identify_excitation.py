@@ -21,6 +21,7 @@ import json
 import numpy as np
 import pandas as pd
 import pytest
+from scipy import stats
 
 from mjx_shm.criterion import reference as reference_lib
 from mjx_shm.identify import excitation, information, recovery, study
@@ -32,7 +33,7 @@ from mjx_shm.sweep.config import ConfigError, parse_config
 
 _TOLERANCE = 1e-10          # linear algebra against numpy's lstsq
 _MC_TOLERANCE = 0.06        # relative: mean analysed covariance over 4000 replications
-_COVERAGE_RANGE = (0.90, 0.99)   # 400 fits x 2 parameters with the excitation term
+_COVERAGE_RANGE = (0.91, 0.99)   # 400 fits x 2 parameters with the excitation term (t quantiles)
 _UNDERCOVER = 0.85          # the noise-only intervals of the same fits stay below this
 
 TINY_SIM = {"timestep": 0.001, "duration": 2.0, "sample_rate": 50.0, "settle_time": 0.3,
@@ -75,7 +76,11 @@ def test_analyse_excitation_term_is_the_formula():
                                    atol=_TOLERANCE)
         sd = np.sqrt(np.diag(cov))
         np.testing.assert_allclose(an.correlation, cov / np.outer(sd, sd), atol=1e-9)
-        np.testing.assert_allclose(an.upper, np.exp(u + information.Z95 * an.se)
+        # Welch-Satterthwaite degrees of freedom of se^2 = noise (R - P dof) + excitation (M)
+        v_n, v_e = np.diag(s2n * np.linalg.inv(jac.T @ jac)), np.diag(c_exc)
+        nu = (v_n + v_e)**2 / (v_n**2 / (n_r - 3) + v_e**2 / m)
+        np.testing.assert_allclose(an.quantile, stats.t.ppf(0.975, nu), rtol=1e-12)
+        np.testing.assert_allclose(an.upper, np.exp(u + an.quantile * an.se)
                                    - space.offset, rtol=1e-9)
         # the noise-only analysis is untouched: sigma from the whole RSS, the old se
         np.testing.assert_allclose(an.sigma**2, r @ r / (n_r - 3), rtol=1e-12)
@@ -273,3 +278,15 @@ def test_study_simulates_distinct_draws_and_widens_intervals(tmp_path):
         ids, excitation_draws=None), tmp_path / "same")
     assert res["excitation"]["draws"] == 0
     assert not (tmp_path / "same" / "identify_excitation.parquet").exists()
+
+
+def test_t_quantile_limits():
+    # excitation only, M draws: Student's t with M dof; exact noise level and no draws: the
+    # normal quantile; noise only from residuals: t with R - P dof
+    assert information.t_quantile(np.zeros(1), np.ones(1), np.inf, 8)[0] == pytest.approx(
+        stats.t.ppf(0.975, 8), rel=1e-12)
+    assert information.t_quantile(np.ones(1), np.zeros(1), np.inf, 0)[0] == information.Z95
+    assert information.t_quantile(np.ones(1), np.zeros(1), 20, 0)[0] == pytest.approx(
+        stats.t.ppf(0.975, 20), rel=1e-12)
+    # an infinite se (a parameter with no information) keeps the normal quantile
+    assert information.t_quantile(np.array([np.inf]), np.zeros(1), 20, 8)[0] == information.Z95

@@ -24,8 +24,11 @@ linearised parametric bootstrap over excitations:
 distributed as model-minus-reference), 0.5 for a measured reference (only the model's record
 is a realisation). With no draws, or d_m = 0, C is the noise-only covariance exactly.
 
-Standard errors se_i = sqrt(C_ii); 95 % intervals u_i +- 1.96 se_i, mapped back to theta;
-correlations and labels from C. The information matrix, its eigen-decomposition and the
+Standard errors se_i = sqrt(C_ii); 95 % intervals u_i +- q_i se_i, mapped back to theta,
+with q_i Student's t quantile for the Welch-Satterthwaite degrees of freedom of se_i^2
+(`t_quantile`: R - P for a noise level from the residuals, M for the excitation term; 1.96
+where the noise level is given and there is no excitation term); correlations and labels
+from C. The information matrix, its eigen-decomposition and the
 eigen half widths stay the noise-only ones (J^T J / sigma^2, sigma from the whole RSS).
 
 Labels (thresholds in u, i.e. in factors of theta + offset):
@@ -127,6 +130,7 @@ class Identifiability:
     excitation_draws: int
     excitation_scale: float
     excitation_shift: np.ndarray
+    quantile: np.ndarray
 
     @property
     def excitation_share(self) -> np.ndarray:
@@ -163,12 +167,34 @@ def noise_sigma(r: np.ndarray, n_params: int) -> float:
     return float(np.sqrt(np.sum(r**2) / max(r.size - n_params, 1)))
 
 
-def label_of(se: np.ndarray, eigvals: np.ndarray, eigvecs: np.ndarray) -> tuple[str, ...]:
-    """LABELS per parameter (module docstring)."""
+def t_quantile(se_noise: np.ndarray, se_excitation: np.ndarray, dof_noise: float,
+               draws: int) -> np.ndarray:
+    """(P,) two-sided 95 % quantiles of the intervals: Student's t with the Welch-Satterthwaite
+    degrees of freedom of a variance that is the sum of the noise part (dof_noise: R - P where
+    sigma comes from the residuals, inf where it is given) and the excitation part (estimated
+    from `draws` draws, so `draws` degrees of freedom). Z95 where both are exact (inf dof).
+
+    Why: with C_exc estimated from 8 draws, normal-quantile intervals of an excitation-dominated
+    parameter behave like t with ~8 dof and cover ~93 %, not 95 %."""
+    from scipy import stats
+
+    v_n, v_e = np.asarray(se_noise, float)**2, np.asarray(se_excitation, float)**2
+    with np.errstate(invalid="ignore", divide="ignore"):
+        den = (v_n**2 / dof_noise if np.isfinite(dof_noise) else 0.0) \
+            + (v_e**2 / draws if draws > 0 else 0.0)
+        nu = np.where(den > 0, (v_n + v_e)**2 / np.where(den > 0, den, 1.0), np.inf)
+    nu = np.where(np.isfinite(v_n + v_e), nu, np.inf)
+    return np.where(np.isfinite(nu), stats.t.ppf(0.975, np.where(np.isfinite(nu), nu, 1.0)),
+                    Z95)
+
+
+def label_of(se: np.ndarray, eigvals: np.ndarray, eigvecs: np.ndarray,
+             quantile: np.ndarray | float = Z95) -> tuple[str, ...]:
+    """LABELS per parameter (module docstring); `quantile`: the intervals' (P,) t quantiles."""
     top = float(np.max(eigvals)) if eigvals.size else 0.0
     null = eigvals <= EIG_RTOL * max(top, 1e-300)                       # (P,) directions
     in_null = (np.abs(eigvecs[:, null]) > LOAD_MIN).any(axis=1)        # (P,) parameters
-    half = Z95 * se
+    half = quantile * se
     out = np.where(half < DETERMINED, LABELS[0], np.where(half < WEAKLY, LABELS[1], LABELS[2]))
     return tuple(np.where(in_null | ~np.isfinite(half), LABELS[2], out))
 
@@ -231,16 +257,19 @@ def analyse(jac: np.ndarray, r: np.ndarray, space: LogSpace, u: np.ndarray,
         corr = cov / np.outer(sd, sd)
     corr = np.where(np.outer(np.isfinite(se) & (sd > 0), np.isfinite(se) & (sd > 0)), corr,
                     np.nan)
-    half = Z95 * se
+    q = t_quantile(root(cov_noise), root(cov_exc), n_r - p if sigma is None else np.inf,
+                   0 if d is None else len(d))
+    half = q * se
     lo = np.where(np.isfinite(half), space.to_theta(u - np.where(np.isfinite(half), half, 0)),
                   space.lower)
     hi = np.where(np.isfinite(half), space.to_theta(u + np.where(np.isfinite(half), half, 0)),
                   space.upper)
     return Identifiability(
         space.names, u, space.to_theta(u), float(s), info, eigvals, eigvecs, cov, se, corr,
-        lo, hi, label_of(se, eigvals, eigvecs), n_r - p,
+        lo, hi, label_of(se, eigvals, eigvecs, q), n_r - p,
         sigma_noise=float(s * np.sqrt(noise_ratio)), covariance_noise=cov_noise,
         covariance_excitation=cov_exc, se_noise=np.where(in_null, np.inf, root(cov_noise)),
         se_excitation=root(cov_exc), se_noise_only=np.where(in_null, np.inf, root(inv)),
         excitation_draws=0 if d is None else len(d),
-        excitation_scale=0.0 if d is None else excitation.scale, excitation_shift=shift)
+        excitation_scale=0.0 if d is None else excitation.scale, excitation_shift=shift,
+        quantile=q)

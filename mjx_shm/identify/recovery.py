@@ -214,7 +214,7 @@ def recovery_table(space: LogSpace, u_hidden, u_fit, analyses) -> pd.DataFrame:
                       "failed": True, "synthetic": True} for i, name in enumerate(space.names)]
             continue
         for i, name in enumerate(space.names):
-            half = information.Z95 * an.se[i]
+            half = an.quantile[i] * an.se[i]
             rows.append({
                 "fit": k, "param": name, "hidden": th[i], "recovered": tf[i],
                 "error_grid_steps": (tf[i] - th[i]) / space.step[i],
