@@ -22,8 +22,11 @@ venv: $(STAMP)
 sweep: $(STAMP)
 	$(BIN)/mjx-shm sweep $(SWEEP)
 
+# Tests in TEST_WORKERS processes (pytest-xdist): most of the suite's time is single-threaded
+# XLA compilation, so two workers on two cores take about two thirds of the serial time.
+TEST_WORKERS ?= 2
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS)
 
 # MJX against MuJoCo C on this machine (bench/RESULTS.md); on a GPU use larger BATCHES.
 BATCHES ?= 1,8
