@@ -33,7 +33,9 @@ import jax.numpy as jnp
 import jax.scipy.signal as jsig
 import numpy as np
 
-DEFAULT_SEGMENT_S = 10.0   # s: 0.1 Hz resolution
+from mjx_shm.simulate.settings import WELCH_SEGMENT_S
+
+DEFAULT_SEGMENT_S = WELCH_SEGMENT_S   # s: 0.1 Hz resolution (one value with SimSettings')
 DEFAULT_OVERLAP = 0.5      # fraction of a segment
 _DETRENDS = ("constant", "linear", "none")
 

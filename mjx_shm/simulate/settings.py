@@ -20,8 +20,8 @@ FADE_IN_S = 1.0         # s: the vibration fades in, so the platform starts at r
 # Record k of an ensemble: seed + ENSEMBLE_SEED_STRIDE * k. Far above the motions' offsets
 # (0-2) and the identify recovery's hidden sets (stride 10), so no two records share a seed.
 ENSEMBLE_SEED_STRIDE = 1000
-# Welch segment of the responses (s): 0.1 Hz bins; `response.spectra.DEFAULT_SEGMENT_S`,
-# repeated here because that module imports JAX (tests/test_ensemble.py checks they agree).
+# Welch segment of the responses (s): 0.1 Hz bins. Defined here, in a module without JAX, so
+# that settings can check an ensemble's records; `response.spectra.DEFAULT_SEGMENT_S` is it.
 WELCH_SEGMENT_S = 10.0
 ENSEMBLE_FIELDS = ("ensemble", "ensemble_transient")
 _TOL = 1e-9             # relative: a length within this of a whole number of samples is one
@@ -145,10 +145,7 @@ class SimSettings:
         """The long record of `motion` (`signal.PlatformSignal`), whatever `ensemble` is:
         random vibration of `duration` along the motion's axis, seeded by `signal_seed` +
         `MOTION_SEED_OFFSET[motion]`, faded in over `FADE_IN_S`."""
-        return signal_lib.random_vibration(
-            duration=self.duration, dt=self.timestep,
-            seed=self.signal_seed + MOTION_SEED_OFFSET[motion], fade_in=FADE_IN_S,
-            axis=names.motion_axis_letter(motion))
+        return self._vibration(motion, self.duration, 0)
 
     def record_signals(self, motion: str) -> list[signal_lib.PlatformSignal]:
         """The K records of `motion`: [`signal(motion)`] for K = 1; for K > 1, record k is
@@ -157,11 +154,17 @@ class SimSettings:
         record's seed), faded in over `FADE_IN_S`."""
         if self.ensemble == 1:
             return [self.signal(motion)]
-        seed = self.signal_seed + MOTION_SEED_OFFSET[motion]
-        return [signal_lib.random_vibration(
-            duration=self.record_duration + self.ensemble_transient, dt=self.timestep,
-            seed=seed + ENSEMBLE_SEED_STRIDE * k, fade_in=FADE_IN_S,
-            axis=names.motion_axis_letter(motion)) for k in range(self.ensemble)]
+        return [self._vibration(motion, self.record_duration + self.ensemble_transient,
+                                ENSEMBLE_SEED_STRIDE * k) for k in range(self.ensemble)]
+
+    def _vibration(self, motion: str, duration: float, seed_offset: int
+                   ) -> signal_lib.PlatformSignal:
+        """Random vibration of `duration` s along `motion`'s axis, seeded by `signal_seed` +
+        `MOTION_SEED_OFFSET[motion]` + `seed_offset`, faded in over `FADE_IN_S`."""
+        return signal_lib.random_vibration(
+            duration=duration, dt=self.timestep,
+            seed=self.signal_seed + MOTION_SEED_OFFSET[motion] + seed_offset,
+            fade_in=FADE_IN_S, axis=names.motion_axis_letter(motion))
 
     def as_dict(self) -> dict:
         """Every field, without the ensemble's for a long record (K = 1): the cache keys and

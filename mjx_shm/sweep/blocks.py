@@ -340,6 +340,26 @@ def parse_loop(ctx: Ctx, value) -> SearchSettings:
         schedule=ctx.string(d.get("schedule", base.schedule), "loop.schedule", SCHEDULES))
 
 
+def _param_list(ctx: Ctx, d: dict, block: str) -> tuple[str, ...]:
+    """`block.params`: a list of distinct parameter names (empty if absent)."""
+    free = d.get("params", [])
+    if not isinstance(free, list):
+        raise ctx.error(f"{block}.params", "expected a list of parameter names")
+    free = tuple(ctx.param(v, f"{block}.params[{i}]") for i, v in enumerate(free))
+    if len(set(free)) != len(free):
+        raise ctx.error(f"{block}.params", "a parameter is listed twice")
+    return free
+
+
+def _motion_list(ctx: Ctx, d: dict, block: str, default) -> tuple[str, ...]:
+    """`block.motions`: a non-empty list of motions (`default` if absent)."""
+    motions = d.get("motions", list(default))
+    if not isinstance(motions, list) or not motions:
+        raise ctx.error(f"{block}.motions", "expected a non-empty list of motions")
+    return tuple(ctx.string(v, f"{block}.motions[{i}]", names.MOTIONS)
+                 for i, v in enumerate(motions))
+
+
 def parse_refine(ctx: Ctx, value, pairs) -> RefineSettings | None:
     if value is None or value is False:
         return None
@@ -347,17 +367,8 @@ def parse_refine(ctx: Ctx, value, pairs) -> RefineSettings | None:
                     ("params", "motions", "iterations", "learning_rate", "mode", "starts",
                      "spread", "seed"))
     base = default_refine(pairs)
-    free = d.get("params", [])
-    if not isinstance(free, list):
-        raise ctx.error("refine.params", "expected a list of parameter names")
-    free = tuple(ctx.param(v, f"refine.params[{i}]") for i, v in enumerate(free))
-    if len(set(free)) != len(free):
-        raise ctx.error("refine.params", "a parameter is listed twice")
-    motions = d.get("motions", list(base.motions))
-    if not isinstance(motions, list) or not motions:
-        raise ctx.error("refine.motions", "expected a non-empty list of motions")
-    motions = tuple(ctx.string(v, f"refine.motions[{i}]", names.MOTIONS)
-                    for i, v in enumerate(motions))
+    free = _param_list(ctx, d, "refine")
+    motions = _motion_list(ctx, d, "refine", base.motions)
     return RefineSettings(
         params=free or free_params(pairs), motions=motions,
         iterations=ctx.number(d.get("iterations", base.iterations), "refine.iterations",
@@ -378,20 +389,11 @@ def parse_identify(ctx: Ctx, value) -> IdentifySpec | None:
                     ("params", "motions", "jacobian", "step", "sigma", "recovery", "noise",
                      "seed", "iterations", "same_excitation", "excitation_draws"))
     base = IdentifySpec()
-    free = d.get("params", [])
-    if not isinstance(free, list):
-        raise ctx.error("identify.params", "expected a list of parameter names")
-    free = tuple(ctx.param(v, f"identify.params[{i}]") for i, v in enumerate(free))
-    if len(set(free)) != len(free):
-        raise ctx.error("identify.params", "a parameter is listed twice")
+    free = _param_list(ctx, d, "identify")
     unbounded = [n for n in free if n not in params_lib.GRID_TABLE]
     if unbounded:
         raise ctx.error("identify.params", f"no Table 3-5 bounds for {unbounded}")
-    motions = d.get("motions", list(base.motions))
-    if not isinstance(motions, list) or not motions:
-        raise ctx.error("identify.motions", "expected a non-empty list of motions")
-    motions = tuple(ctx.string(v, f"identify.motions[{i}]", names.MOTIONS)
-                    for i, v in enumerate(motions))
+    motions = _motion_list(ctx, d, "identify", base.motions)
     return IdentifySpec(
         params=free, motions=motions,
         jacobian=ctx.string(d.get("jacobian", base.jacobian), "identify.jacobian",
