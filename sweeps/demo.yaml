@@ -1,5 +1,9 @@
-# A small, fast sweep (minutes on 2 CPU cores): three 3x3 grids, one per seat motion,
-# short simulations, two passes. For the full procedure see sweeps/thesis.yaml.
+# A small, fast sweep (about a minute on 2 CPU cores): six parameters, one stiffness and one
+# damping per seat motion, fitted all at once by the default strategy (least squares in log
+# space inside the grids' ranges, docs/search.md), then the identifiability analysis at the
+# answer (which values the data determine: report.md's opening, params.yaml's comments).
+# Short simulations. The thesis's own pair-wise procedure: sweeps/thesis.yaml, or
+# `--strategy pairwise` here.
 name: demo
 
 # SYNTHETIC reference: gains simulated from the thesis's outcome set (Table 4-1) plus 5 %
@@ -36,8 +40,14 @@ pairs:
       Swx: {values: [500, 2000, 10000]}
       Dwx: {lower: 0, upper: 20, resolution: 10}
 
-# Both tolerances off, so both passes always run (the second shows the loop's effect).
-loop: {max_passes: 2, abs_tol: null, rel_tol: null, refine: false}
+# The grids give each parameter's range (the fit's bounds); with `--strategy pairwise` they are
+# searched node by node, two passes (both tolerances off, so the second shows the loop).
+loop:
+  strategy: least_squares
+  least_squares: {iterations: 12, starts: 1, noise_draws: 4}
+  max_passes: 2
+  abs_tol: null
+  rel_tol: null
 
-batch: {chunk_size: 10}        # one 3x3 grid plus its incumbent per chunk
+batch: {chunk_size: 16}        # one Jacobian's 13 rows (or a 3x3 grid plus its incumbent)
 output: results/demo

@@ -50,8 +50,11 @@ pairs:
   - {motion: lateral, params: [Snx, Dnx], grid: table}
   - {motion: lateral, params: [Snz, Dnz], grid: table}
 
-# Sec 6.1: repeat all grids until the total criterion changes by less than 1 %.
-loop: {max_passes: 5, abs_tol: null, rel_tol: 0.01, refine: false}
+# Sec 6.1: repeat all grids until the total criterion changes by less than 1 %. The thesis's
+# own procedure, kept as it is for reproducing the thesis: on references with a known answer
+# it stops at a pair-wise minimum (bench/RECOVERY.md); `--strategy least_squares` (a new
+# sweep's default) fits every parameter at once.
+loop: {strategy: pairwise, max_passes: 5, abs_tol: null, rel_tol: 0.01, refine: false}
 
 # One chunk holds the largest grid (Snz/Dnz: 140 nodes + incumbent) and the largest round of
 # the concurrent schedule (253 rows); on a GPU a step costs about the same from batch 64 to

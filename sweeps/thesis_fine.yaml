@@ -56,7 +56,8 @@ pairs:
   - {motion: lateral, params: [Snz, Dnz], grid: {table: 10}}
 
 # Sec 6.1: repeat all grids until the total criterion changes by less than 1 %.
-loop: {max_passes: 5, abs_tol: null, rel_tol: 0.01, refine: false, schedule: concurrent}
+loop: {strategy: pairwise, max_passes: 5, abs_tol: null, rel_tol: 0.01, refine: false,
+       schedule: concurrent}
 
 # Large chunks: at this size the GPU is throughput-bound (12-13.5 M steps/s from batch
 # 16,384 on an H100); a concurrent round holds 7,000-19,500 rows.

@@ -29,5 +29,5 @@ def small_sweep(name: str, max_passes: int, **extra) -> dict:
             {"motion": "lateral", "params": ["Swx", "Dwx"],
              "grid": {"Swx": {"values": [500, 10000]}, "Dwx": {"values": [0, 10, 20]}}},
         ],
-        "loop": {"max_passes": max_passes, "rel_tol": None},
+        "loop": {"strategy": "pairwise", "max_passes": max_passes, "rel_tol": None},
     }

@@ -28,7 +28,8 @@ SWEEP = {
     "criterion": "new",
     "pairs": [{"motion": "vertical", "params": ["Sp", "Ds"],
                "grid": {"Sp": {"values": [80000, 95000]}, "Ds": {"values": [0, 750]}}}],
-    "loop": {"max_passes": 1},
+    "loop": {"strategy": "pairwise", "max_passes": 1},
+    "identify": False,
     "batch": {"chunk_size": 4},         # one trajectory per device
 }
 

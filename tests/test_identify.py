@@ -27,8 +27,9 @@ import yaml
 
 from mjx_shm import cli
 from mjx_shm.criterion import criteria
-from mjx_shm.identify import information, jacobian, recovery, residuals
-from mjx_shm.identify.space import LogSpace
+from mjx_shm.criterion import residuals
+from mjx_shm.identify import information, jacobian, recovery
+from mjx_shm.search.space import LogSpace
 from mjx_shm.model import names, params as params_lib
 from mjx_shm.search import objective as objective_lib
 from mjx_shm.simulate.settings import SimSettings
@@ -246,7 +247,7 @@ TINY_SWEEP = {
     "criterion": "new",
     "pairs": [{"motion": "vertical", "params": ["Sp", "Ds"],
                "grid": {"Sp": {"values": [80000, 95000]}, "Ds": {"values": [750]}}}],
-    "loop": {"max_passes": 1, "abs_tol": None, "rel_tol": None},
+    "loop": {"strategy": "pairwise", "max_passes": 1, "abs_tol": None, "rel_tol": None},
     "batch": {"chunk_size": 4},
     "identify": {"motions": ["vertical"]},
 }

@@ -25,7 +25,7 @@ from scipy import stats
 
 from mjx_shm.criterion import reference as reference_lib
 from mjx_shm.identify import excitation, information, recovery, study
-from mjx_shm.identify.space import LogSpace
+from mjx_shm.search.space import LogSpace
 from mjx_shm.model import params as params_lib
 from mjx_shm.simulate import settings as settings_lib
 from mjx_shm.simulate.settings import SimSettings

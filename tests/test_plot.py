@@ -32,7 +32,7 @@ DEF = {
         {"motion": "lateral", "params": ["Swx", "Dwx"],
          "grid": {"Swx": {"values": [500, 10000]}, "Dwx": {"values": [0, 10, 20]}}},
     ],
-    "loop": {"max_passes": 2, "rel_tol": None},
+    "loop": {"strategy": "pairwise", "max_passes": 2, "rel_tol": None},
 }
 TARGET = {"Sp": 100000, "Ds": 750, "Swy": 20000, "Dwy": 25, "Swx": 500, "Dwx": 10}
 MOTION_OF = {"Sp": "vertical", "Ds": "vertical", "Swy": "fore_aft", "Dwy": "fore_aft",

@@ -211,7 +211,8 @@ def test_sweep_with_refine_section_end_to_end(objective, tmp_path):
                        "backend": "mujoco"},
         "pairs": [{"motion": "vertical", "params": ["Sp", "Ds"],
                    "grid": {"Sp": {"values": [80000, 95000]}, "Ds": {"values": [750]}}}],
-        "loop": {"max_passes": 1},
+        "loop": {"strategy": "pairwise", "max_passes": 1},
+        "identify": False,
         "refine": {"motions": ["vertical"], "iterations": 2, "learning_rate": 0.1},
         "output": str(tmp_path / "out"),
     }

@@ -31,7 +31,7 @@ DEF = {
         {"motion": "lateral", "params": ["Swx", "Dwx"],
          "grid": {"Swx": {"values": [500, 10000]}, "Dwx": {"values": [0, 10, 20]}}},
     ],
-    "loop": {"max_passes": 3, "rel_tol": None},
+    "loop": {"strategy": "pairwise", "max_passes": 3, "rel_tol": None},
 }
 TARGET = {"Sp": 95000, "Ds": 750, "Sto": 40000, "Dsb": 1600, "Swx": 500, "Dwx": 0}
 MOTION_OF = {"Sp": "vertical", "Ds": "vertical", "Sto": "fore_aft", "Dsb": "fore_aft",

@@ -23,7 +23,7 @@ BASE = {
                   "Ds": {"lower": 0, "upper": 1500, "resolution": 750}}},
         {"motion": "fore_aft", "stiffness": "Sto", "damping": "Dsb", "grid": "table"},
     ],
-    "loop": {"max_passes": 2, "rel_tol": None},
+    "loop": {"strategy": "pairwise", "max_passes": 2, "rel_tol": None},
 }
 TABLE_3_3 = ["Swt/Dwt", "Sp/Ds", "Sth/Dss", "Shy/Dhy", "Swy/Dwy", "Stry/Dtry", "Sto/Dsb",
              "Sny/Dny", "Swx/Dwx", "Swz/Dwz", "Strx/Dtrx", "Strz/Dtrz", "Shx/Dhx", "Shz/Dhz",
@@ -170,7 +170,7 @@ def test_definition_hash():
     c = parse_config(BASE)
     h = c.definition_hash()
     assert with_overrides(c, output="elsewhere", max_passes=7).definition_hash() == h
-    assert parse_config(edit(name="other", loop={"max_passes": 9})).definition_hash() == h
+    assert parse_config(edit(name="other", loop={"strategy": "pairwise", "max_passes": 9})).definition_hash() == h
     assert parse_config(edit(pairs__0__grid__Ds__upper=2250)).definition_hash() != h
     assert parse_config(edit(criterion="original")).definition_hash() != h
     assert parse_config(edit(simulation__duration=13.0)).definition_hash() != h
@@ -192,14 +192,15 @@ def test_finer_table_grids_keep_the_table_nodes(tmp_path):
 
 
 def test_schedule(tmp_path):
-    c = load_config(write(tmp_path, edit(loop={"schedule": "concurrent"}), "ok.yaml"))
+    c = load_config(write(tmp_path, edit(loop={"strategy": "pairwise", "schedule": "concurrent"}),
+                          "ok.yaml"))
     assert c.loop.schedule == "concurrent"
     base = parse_config(BASE)
     assert base.loop.schedule == "sequential"
     # the schedule changes the search path, so it changes the definition hash
     assert c.definition_hash() != base.definition_hash()
     assert with_overrides(base, schedule="concurrent").definition_hash() == c.definition_hash()
-    clash = edit(loop={"schedule": "concurrent"})
+    clash = edit(loop={"strategy": "pairwise", "schedule": "concurrent"})
     clash["pairs"].append({"motion": "lateral", "params": ["Sp", "Ds"], "grid": "table"})
     with pytest.raises(ConfigError, match="loop.schedule: .*Sp is searched in both"):
         load_config(write(tmp_path, clash))
@@ -212,3 +213,35 @@ def test_thesis_fine_sweep():
     for f, c in zip(fine.pairs, coarse.pairs):
         assert set(c.stiffness.values) <= set(f.stiffness.values)
         assert set(c.damping.values) <= set(f.damping.values)
+
+
+def test_strategy_default_settings_and_hash():
+    """A new sweep fits by least squares unless it names the pair-wise search; the strategy's
+    path-deciding settings are in the definition hash, its iteration limit is not, and a
+    pair-wise sweep's hash is the one it had before strategies existed."""
+    ls = parse_config(edit(loop={}))
+    assert ls.strategy == "least_squares" and ls.least_squares.starts == 1
+    pw = parse_config(BASE)
+    assert pw.strategy == "pairwise" and pw.least_squares is None
+    assert "strategy" not in pw.definition()
+    assert ls.definition_hash() != pw.definition_hash()
+    more = parse_config(edit(loop={"least_squares": {"iterations": 40}}))
+    assert more.least_squares.iterations == 40
+    assert more.definition_hash() == ls.definition_hash()
+    starts = parse_config(edit(loop={"least_squares": {"starts": 3}}))
+    assert starts.definition_hash() != ls.definition_hash()
+    assert with_overrides(pw, strategy="least_squares").definition_hash() == ls.definition_hash()
+    assert with_overrides(ls, strategy="pairwise").definition_hash() == pw.definition_hash()
+
+
+@pytest.mark.parametrize("loop, match", [
+    ({"strategy": "grid"}, r"loop.strategy: unknown value 'grid'"),
+    ({"strategy": "pairwise", "least_squares": {"starts": 2}},
+     r"loop.least_squares: settings of the least_squares strategy, but loop.strategy is pairwise"),
+    ({"least_squares": {"starts": 0}}, r"loop.least_squares: least_squares: starts out of range"),
+    ({"least_squares": {"start": 2}}, r"loop.least_squares.start: unknown key; did you mean 'starts'"),
+    ({"least_squares": {"starts": 1.5}}, r"loop.least_squares.starts: expected an integer"),
+])
+def test_strategy_errors_name_the_key(loop, match):
+    with pytest.raises(ConfigError, match=match):
+        parse_config(edit(loop=loop))

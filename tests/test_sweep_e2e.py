@@ -46,7 +46,8 @@ SWEEP = {
          "grid": {"Sto": {"lower": 20000, "upper": 40000, "resolution": 20000},
                   "Dsb": {"lower": 800, "upper": 1600, "resolution": 800}}},
     ],
-    "loop": {"max_passes": 2, "abs_tol": None, "rel_tol": None},
+    "loop": {"strategy": "pairwise", "max_passes": 2, "abs_tol": None, "rel_tol": None},
+    "identify": False,
     "batch": {"chunk_size": 10},
 }
 

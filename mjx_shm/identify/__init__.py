@@ -2,8 +2,9 @@
 confidence intervals and recovery studies of a fit.
 
 Modules, in pipeline order:
-  space.py        log coordinates of the 32 parameters (log-offset for dampings), Table 3-5 bounds
-  residuals.py    the criterion's weighted residuals per motion, segment, dof and frequency
+  (the criterion's weighted residuals are `mjx_shm.criterion.residuals`, the log coordinates
+  of the parameters with their Table 3-5 bounds `mjx_shm.search.space`: the sweep's
+  least-squares fit uses both too)
   jacobian.py     batched central-difference and forward-mode autodiff Jacobians, their comparison
   information.py  J^T J, its eigen-decomposition, standard errors, 95 % intervals, labels
   excitation.py   the intervals' excitation term: the model with other excitation seeds

@@ -35,8 +35,9 @@ import numpy as np
 import pandas as pd
 
 from mjx_shm.criterion import reference as reference_lib
-from mjx_shm.identify import information, jacobian, residuals as residuals_lib
-from mjx_shm.identify.space import LogSpace
+from mjx_shm.criterion import residuals as residuals_lib
+from mjx_shm.identify import information, jacobian
+from mjx_shm.search.space import LogSpace
 from mjx_shm.search import evaluate
 from mjx_shm.simulate import rollout
 from mjx_shm.simulate.backend import make_backend, resolve_backend

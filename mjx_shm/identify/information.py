@@ -45,7 +45,7 @@ import dataclasses
 import numpy as np
 import pandas as pd
 
-from mjx_shm.identify.space import LogSpace
+from mjx_shm.search.space import LogSpace
 
 Z95 = 1.959963984540054       # two-sided 95 % normal quantile
 DETERMINED = np.log(2.0)      # 1.96 se below this: "determined"

@@ -24,8 +24,8 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
-from mjx_shm.identify import residuals as residuals_lib
-from mjx_shm.identify.space import LogSpace
+from mjx_shm.criterion import residuals as residuals_lib
+from mjx_shm.search.space import LogSpace
 from mjx_shm.model import names
 from mjx_shm.response import spectra
 from mjx_shm.search import evaluate, objective

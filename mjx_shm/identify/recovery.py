@@ -33,8 +33,8 @@ import pandas as pd
 
 from mjx_shm.criterion import reference as reference_lib
 from mjx_shm.identify import excitation as excitation_lib, information, jacobian
-from mjx_shm.identify import residuals as residuals_lib
-from mjx_shm.identify.space import LogSpace
+from mjx_shm.criterion import residuals as residuals_lib
+from mjx_shm.search.space import LogSpace
 from mjx_shm.search import evaluate
 from mjx_shm.simulate.settings import SimSettings
 from mjx_shm.simulate.simulation import Simulation

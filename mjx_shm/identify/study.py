@@ -30,8 +30,8 @@ import pandas as pd
 from mjx_shm.criterion import reference as reference_lib
 from mjx_shm.identify import excitation as excitation_lib, figures, information
 from mjx_shm.identify import jacobian as jacobian_lib, recovery as recovery_lib
-from mjx_shm.identify import residuals as residuals_lib
-from mjx_shm.identify.space import LogSpace
+from mjx_shm.criterion import residuals as residuals_lib
+from mjx_shm.search.space import LogSpace
 from mjx_shm.model import names
 from mjx_shm.response import table as table_lib
 from mjx_shm.search import evaluate

@@ -38,6 +38,19 @@ PLOTS, REPORT = "plots", "report.md"
 _OUR_PNGS = ("gains_*.png", "surface_p*_s*_*.png", "criterion_history.png",
              "refine_history.png")
 IDENTIFY = "identify_report.md"  # mjx_shm.identify.study.REPORT (its figures are in plots/)
+IDENTIFY_TABLE = "identify.parquet"  # mjx_shm.identify.study.SUMMARY
+LABELS = ("determined", "weakly determined", "not determined")   # identify.information.LABELS
+
+# What each criterion measures (docs/response.md), for the report's opening.
+CRITERION_TEXT = {
+    "new": "the new criterion (Eqs 6.1-6.4): per seat motion, the root mean square over the "
+           "three segments and the band's frequencies of (G_model - G_ref) / sqrt(G_ref), "
+           "summed over the motions. 0 is a perfect match; with a reference of relative noise "
+           "e it is about e x sqrt(mean gain) per motion at the true parameters",
+    "original": "the thesis's criterion (Eqs 3.2-3.7): per seat motion, the root mean square "
+                "over frequency of the gains' errors relative to G_rel, weighted down above "
+                "1 Hz by 1/f^2, summed over the motions. 0 is a perfect match",
+}
 
 
 def surface_name(pass_index: int, step: int, pair: str) -> str:
@@ -212,6 +225,63 @@ def _passes(out: Path, nodes: pd.DataFrame) -> pd.DataFrame:
     return df
 
 
+def _determined_section(out: Path, manifest: dict, crit_name: str, synthetic: bool) -> list[str]:
+    """The report's opening: what the data determine (identify.parquet at the answer), what
+    the criterion measures, the noise a move had to beat, and whether a SYNTHETIC known
+    answer was within the sweep's reach."""
+    md = ["## What the data determine", ""]
+    table = out / IDENTIFY_TABLE
+    if table.is_file():
+        summary = pd.read_parquet(table)
+        for label in LABELS:
+            rows = summary[summary["label"] == label]
+            listed = ", ".join(f"{r.param} ({_fmt(r.ci95_lower)} .. {_fmt(r.ci95_upper)})"
+                               for r in rows.itertuples()) or "none"
+            md.append(f"- **{label}** ({len(rows)}): {listed}")
+        md += ["", "Intervals are 95 % Gauss-Newton intervals at the answer (section "
+               "Identifiability below); a parameter that is not determined keeps a value the "
+               "data do not support over its neighbours: read it as unknown.", ""]
+    else:
+        md += ["_No identifiability analysis in this folder (`identify: false`, or the sweep "
+               "has not finished): every value below is reported with the same, unknown, "
+               "confidence._", ""]
+    fit = manifest.get("fit", {})
+    md += [f"- Criterion: {CRITERION_TEXT.get(crit_name, crit_name or 'unknown')}."]
+    if fit:
+        md.append(f"- Strategy: {fit.get('strategy')} ({fit.get('starts', 1)} start(s)), stop "
+                  f"{fit.get('stop_reason')}; the criterion's estimation noise at the answer "
+                  f"(other excitation draws): {_fmt(fit.get('noise'))}. Moves that did not "
+                  f"beat it were undone: "
+                  f"{', '.join(fit.get('kept_at_start', [])) or 'none'} kept at the start.")
+    elif manifest:
+        md.append("- Strategy: pairwise (the thesis's two-parameter grid search).")
+    unreachable = _unreachable(out, manifest) if synthetic else []
+    if unreachable:
+        md.append(f"- The SYNTHETIC reference's known answer is out of this sweep's reach: "
+                  f"{len(unreachable)} parameters it does not tune differ from the answer "
+                  f"set and stay at the start ({', '.join(unreachable[:8])}"
+                  f"{', ...' if len(unreachable) > 8 else ''}), so a criterion of 0 cannot be "
+                  f"reached and the tuned values absorb the difference.")
+    return md + [""]
+
+
+def _unreachable(out: Path, manifest: dict) -> list[str]:
+    """Parameters that no pair tunes and whose start values differ from the synthetic
+    reference's known answer set."""
+    known = known_answer(out, manifest)
+    passes = out / PASSES
+    if known is None or not passes.is_file():
+        return []
+    first = pd.read_parquet(passes).sort_values("pass").iloc[0]
+    tuned = set(manifest.get("fit", {}).get("free", []))
+    nodes = out / NODES
+    if nodes.is_file():
+        pairs = pd.read_parquet(nodes, columns=["pair"])["pair"].unique()
+        tuned |= {n for p in pairs for n in str(p).split("/")}
+    return [n for n, v in known[1].items()
+            if n not in tuned and n in first and not np.isclose(first[n], v)]
+
+
 def _save(fig, path: Path) -> None:
     fig.savefig(path, dpi=110)
 
@@ -269,7 +339,11 @@ def make_report(out_dir: str | Path, *, surfaces: str = "all", all_dofs: bool = 
            f"- Diverged: {int(nodes['diverged'].astype(bool).sum())} rows "
            f"({int(grid_rows['diverged'].astype(bool).sum())} grid rows)", ""]
 
+    md += _determined_section(out, manifest, crit_name, synthetic)
+
     tuned = list(dict.fromkeys(n for pair in grid_rows["pair"].unique() for n in pair.split("/")))
+    if not tuned:                          # a fitting strategy: its free parameters
+        tuned = list(manifest.get("fit", {}).get("free", []))
     if len(passes) and tuned:
         from mjx_shm.model.params import PARAM_UNITS
 

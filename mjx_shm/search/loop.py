@@ -404,7 +404,11 @@ def _step_result(grid: PairGrid, thetas: np.ndarray, crit: np.ndarray, div: np.n
         n_evaluated=n_eval, n_skipped=len(keys) - n_eval, records=records)
 
 
-def _pass_end(evaluator, fingerprint, theta, motions, cache, pass_index, previous_total):
+def pass_end(evaluator: Evaluator, fingerprint: str, theta: np.ndarray, motions, cache: NodeCache,
+             pass_index: int, previous_total: float | None) -> tuple[PassSummary, int]:
+    """Every motion's criterion at `theta` (one simulation batch, cached rows skipped): the
+    `PassSummary` of pass `pass_index` and how many rows were evaluated. Used by every
+    strategy to record its passes."""
     records, criteria, n_eval = [], {}, 0
     # All motions in one simulation batch.
     many = _evaluate_many(evaluator, fingerprint, [(m, theta[None, :]) for m in motions], cache)
@@ -465,7 +469,7 @@ def search(evaluator: Evaluator, start_theta: np.ndarray, pairs: Sequence[PairGr
     motions = tuple(dict.fromkeys(g.motion for g in pairs))
     grids = list(pairs)
 
-    summary, n_eval = _pass_end(evaluator, fp, theta, motions, cache, 0, None)
+    summary, n_eval = pass_end(evaluator, fp, theta, motions, cache, 0, None)
     passes, steps = [summary], []
     n_evaluated, n_skipped = n_eval, len(motions) - n_eval
     if on_pass_done:
@@ -496,7 +500,7 @@ def search(evaluator: Evaluator, start_theta: np.ndarray, pairs: Sequence[PairGr
                     theta = res.theta_after
                     done(res)
         previous = passes[-1].total
-        summary, n_eval = _pass_end(evaluator, fp, theta, motions, cache, p, previous)
+        summary, n_eval = pass_end(evaluator, fp, theta, motions, cache, p, previous)
         n_evaluated += n_eval
         n_skipped += len(motions) - n_eval
         passes.append(summary)

@@ -157,7 +157,8 @@ def judge(diverged, segments, platform, sample_dt: float, warnings=None,
     checked = check_responses(segments, platform, sample_dt, limits)
     for i in range(len(flags)):
         why = warnings_reason(warnings[i]) if warnings is not None else None
-        why = reasons[i] or why or checked[i]
+        # the engine's warnings name the cause (the backend flags such a run too)
+        why = why or reasons[i] or checked[i]
         if why is not None:
             flags[i], reasons[i] = True, why
     return flags, reasons

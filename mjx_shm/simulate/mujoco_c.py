@@ -12,7 +12,7 @@ import mujoco
 import numpy as np
 
 from mjx_shm.model import params as params_lib
-from mjx_shm.simulate import contact, signal as signal_lib
+from mjx_shm.simulate import contact, divergence, signal as signal_lib
 from mjx_shm.simulate.rollout import (ModelSetup, Responses, SimConfig, cardan_xyz,
                                       signal_record)
 
@@ -36,6 +36,8 @@ class CSimulator(ModelSetup):
             out["xfrc"] = contact.to_xfrc(geom, out["force"], out["point"], xipos, xp=jnp)
             return out
 
+        self.last_warnings: dict[str, int] = {}    # engine warnings of the last `simulate`
+        self.last_reason: str | None = None         # why it diverged (`divergence.judge`)
         self._contact_step = jax.jit(contact_step)
         self._contact_fast = jax.jit(lambda *a: (lambda o: (o["xfrc"], o["bristle"]))(
             contact_step(*a)))
@@ -98,6 +100,16 @@ class CSimulator(ModelSetup):
         `comfort.ride.RideSignal` too): anything `signal.translation` reads. `platform` is
         (n,) for a one-axis signal, (n, 3) for a combined one (`rollout.Responses`).
 
+        Divergence is judged here by the rule every backend's runs are judged by
+        (`divergence.judge`), whoever calls (the process pool, tests, the reproduction): a
+        non-finite state, a pelvis excursion beyond `max_excursion`, any of MuJoCo's reset
+        warnings (`divergence.RESET_WARNINGS`, counted on this run's MjData, kept in
+        `last_warnings`), or responses no seated body makes (`divergence.check_responses`);
+        `last_reason` says which. The engine resets an unstable state to the default pose and
+        carries on, and from MuJoCo 4.2 on an unstable run can stay finite and within the
+        excursion bound, so the flag cannot rest on the state alone. A diverged run's
+        segments are zeros.
+
         contact_log: if a list, each recorded sample appends the contact normal forces (P,)
         (N, `names.CONTACT_PAIRS` order) at the sample's last step; the first entry is the
         settled state's. How the seat carries the body, e.g. whether the torso stays on the
@@ -127,7 +139,7 @@ class CSimulator(ModelSetup):
                 s_last = i * cfg.substeps + cfg.substeps - 1
                 contact_log.append(self.contact_state(
                     m, d, z, k, c, disp[s_last], vel[s_last])["normal_force"])
-            if (not np.all(np.isfinite(d.qpos)) or
+            if (not np.all(np.isfinite(d.qpos)) or divergence.engine_warnings(d) or
                     np.linalg.norm(d.xpos[self._pelvis] - pelvis0) > cfg.max_excursion):
                 diverged = True
                 segs[:] = 0.0
@@ -135,7 +147,13 @@ class CSimulator(ModelSetup):
             rel = np.einsum("bji,bjk->bik", rot0, d.xmat[bodies].reshape(-1, 3, 3))
             segs[i, :, :3] = d.xpos[bodies] - pos0
             segs[i, :, 3:] = cardan_xyz(rel, xp=np)
+        self.last_warnings = divergence.engine_warnings(d)
         time, plat = signal_record(signal, cfg.substeps)
+        dt = float(time[1] - time[0]) if len(time) > 1 else 1.0
+        flags, reasons = divergence.judge([diverged], segs[None], plat, dt, [self.last_warnings])
+        diverged, self.last_reason = bool(flags[0]), reasons[0]
+        if diverged:
+            segs[:] = 0.0
         return Responses(time=time, platform=plat, segments=segs[None],
                          diverged=np.array([diverged]), settle_time=np.array([t_settle]))
 

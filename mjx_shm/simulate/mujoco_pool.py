@@ -14,7 +14,7 @@ import time
 import jax
 import numpy as np
 
-from mjx_shm.simulate import divergence, rollout
+from mjx_shm.simulate import rollout
 from mjx_shm.simulate.backend import Batch, CpuBackend
 
 _log = logging.getLogger(__name__)
@@ -123,26 +123,12 @@ def _worker_init(config: rollout.SimConfig, parent: int | None = None):
 
     mujoco.set_mju_user_warning(_mujoco_message)
 
-    class Watched(mujoco_c.CSimulator):
-        """Keeps the run's MjData (created by `settle`, stepped by `simulate`) so that its
-        warning counters can be read after the run."""
-
-        def settle(self, *args, **kwargs):
-            out = super().settle(*args, **kwargs)
-            # whatever else settle returns (its signature is the simulator's business)
-            found = [x for x in (out if isinstance(out, tuple) else (out,))
-                     if isinstance(x, mujoco.MjData)]
-            self.last_data = found[0] if found else None
-            return out
-
-    _WORKER["sim"] = Watched(config)
+    _WORKER["sim"] = mujoco_c.CSimulator(config)
 
 
 def _worker_run(args):
     """One row: (segments (T, 3, 6), diverged, settle time, warning counters)."""
     theta, sig = args
     sim = _WORKER["sim"]
-    sim.last_data = None
     r = sim.simulate(theta, sig)
-    warnings = {} if sim.last_data is None else divergence.engine_warnings(sim.last_data)
-    return r.segments[0], bool(r.diverged[0]), float(r.settle_time[0]), warnings
+    return r.segments[0], bool(r.diverged[0]), float(r.settle_time[0]), sim.last_warnings

@@ -7,6 +7,7 @@ Every key is documented in docs/sweeps.md.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Mapping
@@ -15,6 +16,7 @@ import numpy as np
 
 from mjx_shm.model import names, params as params_lib
 from mjx_shm.search.grid import Axis, GridError, PairGrid
+from mjx_shm.search.least_squares import LeastSquaresSettings
 from mjx_shm.search.loop import SCHEDULES, SearchSettings
 from mjx_shm.search.settings import BAND, MODES as REFINE_MODES, RefineSettings
 from mjx_shm.simulate.settings import FADE_IN_S, SettingsError, SimSettings
@@ -322,9 +324,38 @@ def parse_pair(ctx: Ctx, value, path: str) -> PairGrid:
                     _axis(ctx, b, axes[b], join_path(gpath, b)))
 
 
+LOOP_KEYS = ("max_passes", "abs_tol", "rel_tol", "refine", "refine_factor", "schedule",
+             "strategy", "least_squares")
+STRATEGIES = ("least_squares", "pairwise")   # the first is a new sweep's default (docs/sweeps.md)
+LEAST_SQUARES_KEYS = tuple(f.name for f in dataclasses.fields(LeastSquaresSettings))
+
+
+def parse_strategy(ctx: Ctx, value) -> tuple[str, LeastSquaresSettings | None]:
+    """`loop.strategy` and, for least_squares, `loop.least_squares` (its settings)."""
+    d = ctx.mapping(value or {}, "loop", LOOP_KEYS)
+    strategy = ctx.string(d.get("strategy", STRATEGIES[0]), "loop.strategy", STRATEGIES)
+    block = d.get("least_squares")
+    if strategy != "least_squares":
+        if block is not None:
+            raise ctx.error("loop.least_squares", f"settings of the least_squares strategy, "
+                                                  f"but loop.strategy is {strategy}")
+        return strategy, None
+    b = ctx.mapping(block or {}, "loop.least_squares", LEAST_SQUARES_KEYS)
+    base = LeastSquaresSettings()
+    kinds = {f.name: f.type for f in dataclasses.fields(LeastSquaresSettings)}
+    values = {}
+    for key in LEAST_SQUARES_KEYS:
+        integer = kinds[key] in ("int", int)
+        values[key] = ctx.number(b.get(key, getattr(base, key)), f"loop.least_squares.{key}",
+                                 integer=integer)
+    try:
+        return strategy, LeastSquaresSettings(**values)
+    except ValueError as err:
+        raise ctx.error("loop.least_squares", str(err)) from None
+
+
 def parse_loop(ctx: Ctx, value) -> SearchSettings:
-    d = ctx.mapping(value or {}, "loop", ("max_passes", "abs_tol", "rel_tol", "refine",
-                                          "refine_factor", "schedule"))
+    d = ctx.mapping(value or {}, "loop", LOOP_KEYS)
     base = SearchSettings()
     factor = ctx.number(d.get("refine_factor", base.refine_factor), "loop.refine_factor",
                         strict=True)

@@ -10,6 +10,8 @@ import sys
 import threading
 from pathlib import Path
 
+from mjx_shm.console import log_to_stderr
+
 
 # Steps the primary process runs on a finished sweep's output folder, unless --no-report: the
 # plot stage adds its report here when it registers its commands (plot/commands.py), so the
@@ -30,6 +32,10 @@ def register(subparsers) -> None:
     # loop.SCHEDULES, spelled out: importing the search here would load NumPy for every command
     p.add_argument("--schedule", choices=("sequential", "concurrent"),
                    help="override loop.schedule (concurrent: the motions' chains side by side)")
+    # blocks.STRATEGIES, spelled out for the same reason
+    p.add_argument("--strategy", choices=("least_squares", "pairwise"),
+                   help="override loop.strategy (pairwise: the thesis's two-parameter grid "
+                        "search; least_squares: every parameter at once, the default)")
     p.add_argument("--force", action="store_true",
                    help="accept more grid nodes per pass than max_nodes (default 1,000,000)")
     p.add_argument("--no-progress", action="store_true",
@@ -42,6 +48,31 @@ def register(subparsers) -> None:
     d.add_argument("--num-processes", type=int, metavar="N", help="processes in the run")
     d.add_argument("--process-id", type=int, metavar="I", help="this process, 0..N-1")
     p.set_defaults(func=_sweep, before_jax=_distributed)
+
+    r = subparsers.add_parser(
+        "recover", help="recovery study through the sweep itself: hidden sets, SYNTHETIC "
+                        "references, the sweep's search on each",
+        description="Draw N hidden parameter sets (every parameter the sweep tunes at a random "
+                    "node of its grid, the others at the start set's values), make SYNTHETIC "
+                    "references of them (noise-free with the fit's excitation, noise-free "
+                    "with another excitation, noisy with another excitation), run the sweep's "
+                    "search on each and report how close it came (docs/search.md).")
+    r.add_argument("--sweep", required=True, help="sweep definition (pairs, grids, simulation, "
+                                                  "criterion, strategy)")
+    r.add_argument("--hidden", type=int, default=8, metavar="N", help="hidden sets (default 8)")
+    r.add_argument("--seed", type=int, default=0, help="seed of the hidden nodes (default 0)")
+    r.add_argument("--noise", type=float, default=0.05,
+                   help="relative gain noise of the noisy condition (default 0.05)")
+    r.add_argument("--conditions", default="same,other,noisy",
+                   help="comma-separated: same, other, noisy (default all three)")
+    r.add_argument("--strategies", help="comma-separated strategies to compare (default: the "
+                                        "sweep's own), e.g. least_squares,pairwise")
+    r.add_argument("--no-labels", action="store_true",
+                   help="skip the identifiability analysis at each hidden set (its labels)")
+    r.add_argument("--no-identify", action="store_true",
+                   help="skip the analysis at each fit's answer (the intervals' coverage)")
+    r.add_argument("--out", help="output folder (default: <the sweep's output>/recovery)")
+    r.set_defaults(func=_recover)
 
     f = subparsers.add_parser(
         "refine", help="gradient refinement alone, with a sweep YAML's settings",
@@ -71,10 +102,7 @@ def register(subparsers) -> None:
 
 
 def _logging() -> None:
-    if not logging.getLogger().handlers:
-        # wall-clock stamps: a batch job's log then shows where its time went
-        logging.basicConfig(level=logging.INFO, format="%(asctime)s.%(msecs)03d %(message)s",
-                            datefmt="%H:%M:%S")
+    log_to_stderr()
 
 
 def _distributed(args: argparse.Namespace) -> None:
@@ -114,12 +142,13 @@ def _sweep(args: argparse.Namespace) -> int:
 
     _logging()
     config = with_overrides(load_config(args.file, force=args.force), output=args.out,
-                            max_passes=args.max_passes, schedule=args.schedule)
+                            max_passes=args.max_passes, schedule=args.schedule,
+                            strategy=args.strategy)
     import jax                    # already started by the CLI (jax.distributed or not)
 
     primary = jax.process_index() == 0
     if not primary:               # one voice: the others only warn
-        logging.getLogger().setLevel(logging.WARNING)
+        log_to_stderr(logging.WARNING)
     # tqdm's bars are escape sequences in a redirected log: bars only on a terminal
     progress = primary and not args.no_progress and sys.stderr.isatty()
     with terminate_on_sigterm(), logging_redirect_tqdm():
@@ -130,6 +159,26 @@ def _sweep(args: argparse.Namespace) -> int:
                 step(config.output)
             except ImportError as err:
                 logging.getLogger(__name__).info("no report (%s)", err)
+    return 0
+
+
+def _recover(args: argparse.Namespace) -> int:
+    from mjx_shm.sweep.config import load_config
+    from mjx_shm.sweep.recovery import RecoverySpec, recover
+
+    _logging()
+    config = load_config(args.sweep)
+    split = lambda text: tuple(x.strip() for x in text.split(",") if x.strip())  # noqa: E731
+    spec = RecoverySpec(hidden=args.hidden, seed=args.seed, noise=args.noise,
+                        conditions=split(args.conditions),
+                        strategies=split(args.strategies) if args.strategies
+                        else (config.strategy,),
+                        labels=not args.no_labels, identify=not args.no_identify)
+    out = Path(args.out) if args.out else config.output / "recovery"
+    res = recover(config, spec, out)
+    print((out / "recovery.md").read_text(), end="")
+    print(f"wrote {out / 'recovery_sets.parquet'} and {out / 'recovery_params.parquet'} "
+          f"(SYNTHETIC references, {len(res['sets'])} fits)")
     return 0
 
 

@@ -19,13 +19,14 @@ import numpy as np
 
 from mjx_shm.model import params as params_lib
 from mjx_shm.search.grid import PairGrid
+from mjx_shm.search.least_squares import LeastSquaresSettings
 from mjx_shm.search.loop import SearchSettings, check_concurrent
 from mjx_shm.search.settings import RefineSettings
 from mjx_shm.simulate.settings import SimSettings
 from mjx_shm.sweep.blocks import (
-    BATCH_KEYS, CHUNK_SIZE, SIMULATION_KEYS, CriterionSpec, IdentifySpec, ReferenceSpec,
-    StartSpec, default_refine, parse_criterion, parse_identify, parse_loop, parse_pair,
-    parse_reference, parse_refine, parse_simulation, parse_start,
+    BATCH_KEYS, CHUNK_SIZE, SIMULATION_KEYS, STRATEGIES, CriterionSpec, IdentifySpec,
+    ReferenceSpec, StartSpec, default_refine, parse_criterion, parse_identify, parse_loop,
+    parse_pair, parse_reference, parse_refine, parse_simulation, parse_start, parse_strategy,
 )
 from mjx_shm.sweep.inputs import (
     MAX_NODES, MAX_YAML_BYTES, ConfigError, Ctx, load_param_file, read_yaml,
@@ -52,7 +53,12 @@ class SweepConfig:
     output: Path = Path("results")
     source: Path | None = None
     refine: RefineSettings | None = None      # gradient refinement after the search
-    identify: IdentifySpec | None = None      # identifiability analysis after the search
+    # identifiability analysis after the search: on unless `identify: false`
+    identify: IdentifySpec | None = field(default_factory=IdentifySpec)
+    # the search strategy (`loop.strategy`): "least_squares" (with its settings) or the
+    # thesis's "pairwise" search (`loop`'s passes)
+    strategy: str = STRATEGIES[0]
+    least_squares: LeastSquaresSettings | None = field(default_factory=LeastSquaresSettings)
 
     @property
     def n_nodes(self) -> int:
@@ -80,7 +86,17 @@ class SweepConfig:
                        g.damping.name: list(g.damping.values), "order": list(g.names)}
                       for g in self.pairs],
             "refine": [self.loop.refine, self.loop.refine_factor if self.loop.refine else None],
-        } | ({"schedule": self.loop.schedule} if self.loop.schedule != "sequential" else {})
+        } | ({"schedule": self.loop.schedule} if self.loop.schedule != "sequential" else {}) \
+          | self._strategy_definition()
+
+    def _strategy_definition(self) -> dict[str, Any]:
+        """The strategy, where it is not the pair-wise search (so hashes of pair-wise sweeps
+        written before strategies existed are unchanged); its stopping setting (iterations)
+        left out, as max_passes is."""
+        if self.strategy == "pairwise":
+            return {}
+        ls = {k: v for k, v in asdict(self.least_squares).items() if k != "iterations"}
+        return {"strategy": {"name": self.strategy, **ls}}
 
     def definition_hash(self) -> str:
         text = json.dumps(self.definition(), sort_keys=True)
@@ -140,7 +156,8 @@ def parse_config(data: Any, source: str | Path = "<sweep>",
         output=Path(ctx.string(d.get("output", f"results/{name}"), "output")),
         source=Path(source) if base_dir is not None else None,
         refine=parse_refine(ctx, d.get("refine"), pairs),
-        identify=parse_identify(ctx, d.get("identify")))
+        identify=parse_identify(ctx, d.get("identify", True)),
+        **dict(zip(("strategy", "least_squares"), parse_strategy(ctx, d.get("loop")))))
     if config.loop.schedule == "concurrent":
         try:
             check_concurrent(config.pairs)
@@ -162,9 +179,17 @@ def load_config(path: str | Path, force: bool = False) -> SweepConfig:
 
 
 def with_overrides(config: SweepConfig, *, output: str | Path | None = None,
-                   max_passes: int | None = None, schedule: str | None = None) -> SweepConfig:
+                   max_passes: int | None = None, schedule: str | None = None,
+                   strategy: str | None = None) -> SweepConfig:
     """`config` with CLI overrides (output and max_passes keep the definition hash; a
-    schedule changes the search path, so it changes the hash: give it its own output)."""
+    schedule or strategy changes the search path, so it changes the hash: give it its own
+    output). A strategy named here takes its default settings."""
+    if strategy is not None:
+        if strategy not in STRATEGIES:
+            raise ValueError(f"unknown strategy {strategy!r} (valid: {', '.join(STRATEGIES)})")
+        if strategy != config.strategy:
+            config = replace(config, strategy=strategy, least_squares=(
+                LeastSquaresSettings() if strategy == "least_squares" else None))
     if output is not None:
         config = replace(config, output=Path(output))
     if max_passes is not None:

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mjx_shm.console import log_to_stderr
 from mjx_shm.sweep.config import IdentifySpec
 
 log = logging.getLogger(__name__)
@@ -129,9 +130,7 @@ def _identify(args: argparse.Namespace) -> int:
     from mjx_shm.model import names
     from mjx_shm.sweep.config import load_config, simulation_spec
 
-    if not logging.getLogger().handlers:
-        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s",
-                            datefmt="%H:%M:%S")
+    log_to_stderr()
     config = load_config(args.sweep)
     spec = config.identify or IdentifySpec()
     if args.free:

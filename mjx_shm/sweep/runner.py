@@ -13,6 +13,9 @@ from pathlib import Path
 
 from mjx_shm.search.loop import Evaluator, SearchResult, search
 from mjx_shm.sweep.config import SweepConfig
+from mjx_shm.sweep.fitting import fit_sweep
+from mjx_shm.sweep.identify_step import identify_after_search
+from mjx_shm.sweep.refine_step import refine_after_search
 from mjx_shm.sweep.lock import FolderLock
 from mjx_shm.sweep.store import (ResultStore, check_output, clean_temp_files, has_results,
                                  move_aside)
@@ -199,22 +202,26 @@ def _run(config, evaluator, store, start, out, progress, refine_objective) -> Se
     log.info("sweep %r: %d pairs, %d nodes per pass, up to %d passes -> %s%s", config.name,
              len(config.pairs), config.n_nodes, config.loop.max_passes, out,
              f" (resuming: {len(cache)} evaluations stored)" if len(cache) else "")
-    result = search(store.counting(evaluator), start, config.pairs, config.loop, cache=cache,
-                    on_grid_done=store.add_step, on_pass_done=store.add_pass,
-                    progress=progress)
+    if config.strategy == "pairwise":
+        result = search(store.counting(evaluator), start, config.pairs, config.loop,
+                        cache=cache, on_grid_done=store.add_step, on_pass_done=store.add_pass,
+                        progress=progress)
+    else:
+        result = fit_sweep(config, store.counting(evaluator), store, start, cache,
+                           config.least_squares)
     store.finish(result)
     write_gains(evaluator, result, out)
     if config.refine is not None:     # optional gradient refinement (docs/refine.md)
-        from mjx_shm.sweep.refine_step import refine_after_search   # lazy: heavy (JAX)
-
         refined = refine_after_search(config, result.theta, out,
                                       reference=getattr(evaluator, "reference", None),
                                       objective=refine_objective)
-    if config.identify is not None:   # optional identifiability analysis (docs/identify.md)
-        from mjx_shm.sweep.identify_step import identify_after_search   # lazy: heavy (JAX)
-
+    reference = getattr(evaluator, "reference", None)
+    if config.identify is not None and reference is not None:
+        # the identifiability analysis at the answer (docs/identify.md); `identify: false`
+        # turns it off. Evaluators without a reference (test fakes) have nothing to analyse.
         theta = refined.theta if config.refine is not None else result.theta
-        identify_after_search(config, theta, out, reference=getattr(evaluator, "reference", None))
+        analysis = identify_after_search(config, theta, out, reference=reference)
+        store.annotate_params(analysis["summary"])
     last = result.passes[-1]
     log.info("done after pass %d (%s): total criterion %.6g; %d nodes evaluated, %d skipped "
              "(already stored or repeated) -> %s", last.pass_index, result.stop_reason,

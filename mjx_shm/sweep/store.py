@@ -39,6 +39,8 @@ REFINE_HISTORY, REFINED_PARAMS = "refine.parquet", "params_refined.yaml"   # `re
 NODE_COLUMNS = ("pass", "step", "pair", "motion", "node", *names.PARAM_NAMES,
                 "criterion_name", "criterion", "diverged", "chosen", "is_incumbent", "key")
 _NODE_ID = ["pass", "step", "node", "motion"]   # a row's place in the (deterministic) run
+# mjx_shm.identify.information.LABELS (the store does not import the analysis)
+IDENTIFY_LABELS = ("determined", "weakly determined", "not determined")
 
 
 class SweepMismatch(ValueError):
@@ -88,6 +90,10 @@ def params_yaml(theta: np.ndarray, header: Iterable[str] = ()) -> str:
     from mjx_shm.model.params import Params   # lazy, like the rest of the model package
 
     return Params.from_array(np.asarray(theta, dtype=float)).to_yaml(header="\n".join(header))
+
+
+def _num(v: float) -> str:
+    return f"{float(v):.4g}"
 
 
 # --- Atomic writes. ------------------------------------------------------------------
@@ -287,6 +293,21 @@ class ResultStore:
     def save_definition(self, text: str) -> None:
         _write_text(self.out / DEFINITION, text)
 
+    def save_text(self, name: str, text: str) -> None:
+        """A strategy's own file in the folder (e.g. its resumable state), written atomically."""
+        _write_text(self.out / name, text)
+
+    def stored_pass_thetas(self) -> np.ndarray:
+        """(K, 32) the parameters of the passes found in the folder, in pass order."""
+        if self._old_passes.empty:
+            return np.zeros((0, len(names.PARAM_NAMES)))
+        old = self._old_passes.sort_values("pass")
+        return old[list(names.PARAM_NAMES)].to_numpy(dtype=float)
+
+    def note_fit(self, info: dict) -> None:
+        """What a fitting strategy reports beside its passes (manifest key `fit`)."""
+        self._write_manifest(fit=info)
+
     # Hooks of `search` (also called for steps served from the cache: rows are replaced
     # by identity, so a replayed prefix never duplicates or drops stored rows).
     def add_step(self, step: StepResult) -> None:
@@ -326,6 +347,31 @@ class ResultStore:
         _write_text(self.out / PARAMS, params_yaml(result.theta, header))
         self._write_manifest(status="finished", stop_reason=result.stop_reason,
                              passes_done=last.pass_index)
+
+    def annotate_params(self, summary: pd.DataFrame) -> None:
+        """params.yaml again, each analysed parameter's line with its 95 % interval and label
+        from the identifiability analysis (`summary`: identify.parquet's rows) as a comment;
+        it still loads as the same parameter set (`Params.from_yaml`)."""
+        path = self.out / PARAMS
+        if not path.is_file():
+            return
+        rows = {r.param: r for r in summary.itertuples()}
+        lines = []
+        for line in path.read_text().splitlines():
+            name = line.split(":", 1)[0].strip() if ":" in line and not line.startswith("#") \
+                else None
+            r = rows.get(name)
+            if r is not None:
+                line += (f"; 95 % interval {_num(r.ci95_lower)} .. {_num(r.ci95_upper)}, "
+                         f"{r.label}")
+            elif name in names.PARAM_INDEX:
+                line += "; not analysed (not tuned)"
+            lines.append(line)
+        counts = summary["label"].value_counts()
+        lines.insert(next(i for i, x in enumerate(lines) if not x.startswith("#")),
+                     "# Identifiability at this set (identify.parquet): " + ", ".join(
+                         f"{int(counts.get(lab, 0))} {lab}" for lab in IDENTIFY_LABELS))
+        _write_text(path, "\n".join(lines) + "\n")
 
     def mark_interrupted(self) -> None:
         self._write_manifest(status="interrupted")

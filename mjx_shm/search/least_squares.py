@@ -1,0 +1,378 @@
+"""The least-squares strategy: every free parameter at once, by batched Levenberg-Marquardt in
+the log coordinates u of `space.LogSpace`, inside the grids' ranges (docs/search.md).
+
+Why: the thesis's pair-wise search (`loop.search`) moves two parameters at a time, and stops
+where no single pair improves its motion's criterion, a pair-wise minimum: on noise-free
+references made by the model at hidden grid nodes, it ends with most parameters off their
+nodes (bench/RECOVERY.md). The parameters of one motion are coupled across pairs (the trunk's
+and the pelvis's stiffnesses both set the vertical resonance), so the minimum is found only by
+moving them together.
+
+The problem is one batched function, as in optimistix (`Problem`): rows u (M, P), each
+belonging to one of N fits, -> the criterion's weighted residuals (`criterion.residuals`),
+the sweep's own criterion and a divergence flag, every row of every fit in one simulation
+batch. The strategy never simulates, never writes files, and says why each fit stopped.
+
+One iteration, for every active fit at once:
+  1. residuals r and their Jacobian J at u, by central differences (2P + 1 rows per fit);
+  2. the Levenberg-Marquardt step du = -(J^T J + lam diag(J^T J))^-1 J^T r, each coordinate
+     capped at `max_step`, and clipped to the bounds;
+  3. the step is taken where the sum of squares drops (lam / 3), else refused (lam x 4).
+A fit stops ("converged") when a taken step lowered its criterion by less than `ftol` of it
+(or, while polishing, by less than its noise, below), "stalled" after `patience` refused steps in a row, "diverged" when its Jacobian's
+simulations diverged, or at `iterations` ("iterations"). Its answer is the point of lowest
+criterion it visited.
+
+Moves must beat noise. `Problem.noise` gives, per fit, the criterion's estimation noise at
+its point (the standard deviation of the criterion over other excitation draws). After the
+iterations (`gate`), each parameter that moved is put back at its start value, all of them in
+one batch: a parameter whose return raises the criterion by no more than `noise_factor` x
+noise is not determined by the data, and stays at its start; the rest are polished with
+`polish` more iterations. With noise 0 (a problem without draws) nothing is put back.
+
+Multi-start: the given start and `starts - 1` points drawn uniformly in u (seeded), side by
+side in the same batches; the fit with the lowest criterion wins.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from typing import Callable, NamedTuple, Protocol
+
+import numpy as np
+
+from mjx_shm.search.space import LogSpace
+
+log = logging.getLogger(__name__)
+
+STOP_REASONS = ("converged", "stalled", "iterations", "diverged")
+DIAG_FLOOR = 1e-6           # smallest Marquardt scale, relative to the largest (`lm_step`)
+
+
+@dataclasses.dataclass(frozen=True)
+class LeastSquaresSettings:
+    """Settings of the strategy (YAML `loop:` with `strategy: least_squares`).
+
+    Attributes:
+      iterations: most Levenberg-Marquardt iterations per fit.
+      step: central-difference step in u (0.02: 2 % of a stiffness; large enough that the
+        settling's discrete stop and float32 round-off stay below the difference).
+      lambda0: damping at the start, relative to diag(J^T J).
+      max_step: largest change of any u in one step (0.5: a factor e^0.5 = 1.65).
+      patience: refused steps in a row after which a fit stops.
+      ftol: a taken step that lowers the criterion by less than this fraction ends the fit.
+      starts: fits from the start point plus `starts - 1` random ones.
+      seed: draws of the random starts.
+      noise_draws: excitation draws for the criterion's noise per fit (0: no noise rule).
+      noise_factor: a move must beat this many times the noise.
+      polish: iterations after the gate over the parameters kept.
+    """
+
+    iterations: int = 12
+    step: float = 0.02
+    lambda0: float = 1e-2
+    max_step: float = 0.5
+    patience: int = 2
+    ftol: float = 1e-3
+    starts: int = 1
+    seed: int = 0
+    noise_draws: int = 4
+    noise_factor: float = 1.0
+    polish: int = 2
+
+    def __post_init__(self):
+        checks = {"iterations": self.iterations >= 1, "step": self.step > 0,
+                  "lambda0": self.lambda0 > 0, "max_step": self.max_step > 0,
+                  "patience": self.patience >= 1, "ftol": self.ftol >= 0,
+                  "starts": self.starts >= 1,
+                  "noise_draws": self.noise_draws >= 0, "noise_factor": self.noise_factor >= 0,
+                  "polish": self.polish >= 0}
+        bad = [k for k, ok in checks.items() if not ok]
+        if bad:
+            raise ValueError(f"least_squares: {', '.join(bad)} out of range "
+                             f"(iterations, patience, starts >= 1; step, lambda0, max_step > 0; "
+                             f"ftol, noise_draws, noise_factor, polish >= 0)")
+
+
+class Evaluation(NamedTuple):
+    """One batch of rows.
+
+    residuals: (M, R) weighted residuals (nan where diverged).
+    criterion: (M,) the sweep's total criterion (+inf where diverged).
+    diverged: (M,) bool.
+    """
+
+    residuals: np.ndarray
+    criterion: np.ndarray
+    diverged: np.ndarray
+
+
+class Problem(Protocol):
+    """What the strategy fits: N fits of the same free parameters (`space`)."""
+
+    space: LogSpace
+
+    def evaluate(self, u: np.ndarray, fit: np.ndarray) -> Evaluation:
+        """Rows u (M, P) of fits `fit` (M,) ints, all in one simulation batch."""
+        ...
+
+    def noise(self, u: np.ndarray) -> np.ndarray:
+        """(N,) the criterion's estimation noise at each fit's point u (N, P); 0 where unknown."""
+        ...
+
+
+class FitState(NamedTuple):
+    """The strategy's state after an iteration (data only: a run is stored and resumed from it).
+
+    u: (N, P) current points; rss, criterion: (N,) at u; lam: (N,) damping;
+    refused: (N,) refused steps in a row; stop: N reasons, "" while active;
+    best_u: (N, P), best_criterion: (N,): the lowest criterion visited;
+    iteration: iterations done.
+    """
+
+    u: np.ndarray
+    rss: np.ndarray
+    criterion: np.ndarray
+    lam: np.ndarray
+    refused: np.ndarray
+    stop: tuple[str, ...]
+    best_u: np.ndarray
+    best_criterion: np.ndarray
+    iteration: int
+
+
+@dataclasses.dataclass(frozen=True)
+class FitResult:
+    """Outcome of `fit`.
+
+    u: (N, P) each fit's answer; criterion: (N,) at it; stop: N reasons (`STOP_REASONS`);
+    best: index of the winning fit; noise: (N,) the criterion's noise at each answer;
+    kept_at_start: per fit, the parameters put back at their start values by the gate;
+    history: one `FitState` per iteration (iteration 0: the start);
+    n_rows: rows sent to the problem.
+    """
+
+    u: np.ndarray
+    criterion: np.ndarray
+    stop: tuple[str, ...]
+    best: int
+    noise: np.ndarray
+    kept_at_start: tuple[tuple[str, ...], ...]
+    history: tuple[FitState, ...]
+    n_rows: int
+
+    @property
+    def best_u(self) -> np.ndarray:
+        return self.u[self.best]
+
+
+def starts_for(space: LogSpace, u0: np.ndarray, settings: LeastSquaresSettings) -> np.ndarray:
+    """(starts, P): `u0` (P,) and `starts - 1` points uniform in the bounds (seeded)."""
+    rng = np.random.default_rng(settings.seed)
+    extra = space.draw(rng, settings.starts - 1, margin=0.0)
+    return np.concatenate([space.clip_u(np.asarray(u0, float))[None], extra], axis=0)
+
+
+def central_difference(fn: Callable, u0, step: float, fit=None):
+    """Residuals, criterion and central-difference Jacobians of N points in one call of `fn`.
+
+    Args:
+      fn: (u rows (M, P), fit (M,)) -> `Evaluation`.
+      u0: (N, P) points.
+      step: h in u.
+      fit: (N,) the fit of each point (default 0..N-1).
+
+    Returns:
+      (Evaluation of the N centres, J (N, R, P), diverged (N,): any of a point's 2P + 1 rows).
+    """
+    u0 = np.atleast_2d(np.asarray(u0, dtype=float))                   # (N, P)
+    n, p = u0.shape
+    fit = np.arange(n) if fit is None else np.asarray(fit)
+    eye = np.eye(p) * step
+    rows = np.concatenate([u0[:, None], u0[:, None] + eye[None], u0[:, None] - eye[None]],
+                          axis=1)                                     # (N, 2P + 1, P)
+    ev = fn(rows.reshape(n * (2 * p + 1), p), np.repeat(fit, 2 * p + 1))
+    r = np.asarray(ev.residuals, float).reshape(n, 2 * p + 1, -1)     # (N, 2P + 1, R)
+    div = np.asarray(ev.diverged, bool).reshape(n, 2 * p + 1)
+    crit = np.asarray(ev.criterion, float).reshape(n, 2 * p + 1)
+    jac = (r[:, 1:p + 1] - r[:, p + 1:]).transpose(0, 2, 1) / (2 * step)   # (N, R, P)
+    centre = Evaluation(r[:, 0], crit[:, 0], div[:, 0])
+    return centre, jac, div.any(axis=1) | ~np.isfinite(jac).all(axis=(1, 2))
+
+
+def _rss(r: np.ndarray) -> np.ndarray:
+    return np.where(np.isfinite(r).all(axis=1), np.sum(np.nan_to_num(r)**2, axis=1), np.inf)
+
+
+def lm_step(jac: np.ndarray, r: np.ndarray, lam: float, max_step: float,
+            free: np.ndarray | None = None) -> np.ndarray:
+    """(P,) the damped Gauss-Newton step of one fit; zero for parameters not `free`."""
+    p = jac.shape[1]
+    free = np.ones(p, bool) if free is None else free
+    j = jac[:, free]
+    jtj = j.T @ j
+    diag = np.diag(jtj)
+    # Marquardt's scaling, floored at DIAG_FLOOR of the largest: a parameter the residuals
+    # hardly see would otherwise get a huge step, and the cap below would then shrink the
+    # whole step to nothing for the parameters that matter
+    a = jtj + lam * np.diag(np.maximum(diag, DIAG_FLOOR * max(float(diag.max(initial=0)), 1e-300)))
+    du = np.zeros(p)
+    du[free] = -np.linalg.lstsq(a, j.T @ r, rcond=None)[0]
+    # capped coordinate by coordinate: scaling the whole step down to the cap would let one
+    # poorly seen parameter's large step stop all the others
+    return np.clip(du, -max_step, max_step)
+
+
+def iterate(problem: Problem, u_start: np.ndarray, settings: LeastSquaresSettings,
+            noise: np.ndarray, iterations: int, free: np.ndarray | None = None,
+            on_iteration: Callable[[FitState], None] | None = None,
+            state: FitState | None = None) -> tuple[FitState, list[FitState], int]:
+    """Levenberg-Marquardt iterations of N fits side by side (module docstring, 1-3).
+
+    Args:
+      problem: see `Problem`.
+      u_start: (N, P) starts (ignored when `state` is given).
+      noise: (N,) a fit also stops once a taken step improves its criterion by less than
+        this (besides `settings.ftol`).
+      iterations: the iteration count at which to stop (a resumed state's count included).
+      free: (N, P) bool, the parameters each fit may move (default all).
+      on_iteration: called with the state after every iteration (and the start's).
+      state: resume from this state (`FitState`).
+
+    Returns:
+      (last state, history, rows sent).
+    """
+    space = problem.space
+    n_rows = 0
+    if state is None:
+        u = space.clip_u(np.atleast_2d(np.asarray(u_start, float)))
+        n = u.shape[0]
+        ev0 = problem.evaluate(u, np.arange(n))
+        n_rows += n
+        rss0 = _rss(ev0.residuals)
+        crit0 = np.where(ev0.diverged, np.inf, ev0.criterion)
+        state = FitState(u, rss0, crit0, np.full(n, settings.lambda0), np.zeros(n, int),
+                         tuple("diverged" if not np.isfinite(c) else "" for c in crit0),
+                         u.copy(), crit0.copy(), 0)
+        if on_iteration:
+            on_iteration(state)
+    n, p = state.u.shape
+    free = np.ones((n, p), bool) if free is None else np.asarray(free, bool)
+    history = [state]
+    last = iterations                      # iterations done in all, a resumed state's included
+    while state.iteration < last and any(s == "" for s in state.stop):
+        active = np.array([s == "" for s in state.stop])
+        idx = np.flatnonzero(active)
+        centre, jac, bad = central_difference(problem.evaluate, state.u[idx], settings.step, idx)
+        n_rows += len(idx) * (2 * p + 1)
+        cand = state.u.copy()
+        for k, i in enumerate(idx):
+            if not bad[k]:
+                du = lm_step(jac[k], centre.residuals[k], state.lam[i], settings.max_step,
+                             free[i])
+                cand[i] = space.clip_u(state.u[i] + du)
+        ev = problem.evaluate(cand[idx], idx)
+        n_rows += len(idx)
+        rss_c, crit_c = _rss(ev.residuals), np.where(ev.diverged, np.inf, ev.criterion)
+        u, rss, crit = state.u.copy(), state.rss.copy(), state.criterion.copy()
+        lam, refused, stop = state.lam.copy(), state.refused.copy(), list(state.stop)
+        best_u, best_c = state.best_u.copy(), state.best_criterion.copy()
+        for k, i in enumerate(idx):
+            if bad[k]:
+                stop[i] = "diverged"
+                continue
+            moved = np.any(cand[i] != state.u[i])
+            if moved and rss_c[k] < state.rss[i]:
+                gain = state.criterion[i] - crit_c[k]
+                u[i], rss[i], crit[i] = cand[i], rss_c[k], crit_c[k]
+                lam[i], refused[i] = lam[i] / 3.0, 0
+                if crit_c[k] < best_c[i]:
+                    best_u[i], best_c[i] = cand[i], crit_c[k]
+                if 0 <= gain < max(noise[i], settings.ftol * state.criterion[i]):
+                    stop[i] = "converged"
+            else:
+                lam[i], refused[i] = lam[i] * 4.0, refused[i] + 1
+                if refused[i] >= settings.patience or not moved:
+                    stop[i] = "converged" if not moved else "stalled"
+        state = FitState(u, rss, crit, lam, refused, tuple(stop), best_u, best_c,
+                         state.iteration + 1)
+        history.append(state)
+        log.info("least squares: iteration %d, criterion %s, active %d of %d", state.iteration,
+                 " ".join(f"{c:.5g}" for c in state.best_criterion),
+                 sum(s == "" for s in state.stop), n)
+        if on_iteration:
+            on_iteration(state)
+    if any(s == "" for s in state.stop):
+        state = state._replace(stop=tuple(s or "iterations" for s in state.stop))
+        history[-1] = state
+    return state, history, n_rows
+
+
+def gate(problem: Problem, u: np.ndarray, u_start: np.ndarray, criterion: np.ndarray,
+         noise: np.ndarray, factor: float) -> tuple[np.ndarray, int]:
+    """(N, P) bool: the parameters each fit keeps moved (module docstring); rows sent.
+
+    Each moved parameter of each fit is put back at its start value alone (one row per
+    parameter, all fits in one batch); it stays moved only where that raises the criterion
+    by more than factor x noise."""
+    n, p = u.shape
+    moved = u != u_start                                               # (N, P)
+    keep = moved.copy()
+    rows, owner, which = [], [], []
+    for i in range(n):
+        if not noise[i] > 0:
+            continue                    # no noise estimate: every move stands
+        for j in np.flatnonzero(moved[i]):
+            row = u[i].copy()
+            row[j] = u_start[i, j]
+            rows.append(row)
+            owner.append(i)
+            which.append(j)
+    if not rows:
+        return keep, 0
+    ev = problem.evaluate(np.array(rows), np.array(owner))
+    back = np.where(ev.diverged, np.inf, ev.criterion)
+    for i, j, c in zip(owner, which, back):
+        if not c - criterion[i] > factor * noise[i]:
+            keep[i, j] = False
+    return keep, len(rows)
+
+
+def fit(problem: Problem, u0: np.ndarray, settings: LeastSquaresSettings = LeastSquaresSettings(),
+        on_iteration: Callable[[FitState], None] | None = None,
+        state: FitState | None = None) -> FitResult:
+    """The whole strategy (module docstring) from `u0`: (P,) one start (and the settings'
+    random ones) or (N, P) one start per fit (a recovery study: fit i against reference i).
+
+    `on_iteration` sees every state of the main iterations; `state` resumes them."""
+    space = problem.space
+    u0 = np.asarray(u0, dtype=float)
+    u_start = starts_for(space, u0, settings) if u0.ndim == 1 else space.clip_u(u0)
+    n = u_start.shape[0]
+    zero = np.zeros(n)
+    last, history, n_rows = iterate(problem, u_start, settings, zero, settings.iterations,
+                                    on_iteration=on_iteration, state=state)
+    u, crit = last.best_u.copy(), last.best_criterion.copy()
+    stop = list(last.stop)
+    noise = np.asarray(problem.noise(u), float) * (settings.noise_draws > 0)
+    kept: list[tuple[str, ...]] = [() for _ in range(n)]
+    if settings.noise_draws > 0 and np.any(noise > 0):
+        keep, rows = gate(problem, u, u_start, crit, noise, settings.noise_factor)
+        n_rows += rows
+        reverted = (u != u_start) & ~keep
+        if reverted.any():
+            u_g = np.where(reverted, u_start, u)
+            polished, more, rows = iterate(problem, u_g, settings, settings.noise_factor * noise,
+                                           settings.polish, free=keep)
+            n_rows += rows
+            history += more[1:]
+            for i in range(n):
+                names = tuple(space.names[j] for j in np.flatnonzero(reverted[i]))
+                # the gated answer stands unless it is worse than the ungated by more than
+                # the noise (then the data did determine the set of them jointly)
+                if polished.best_criterion[i] <= crit[i] + settings.noise_factor * noise[i]:
+                    u[i], crit[i], kept[i] = polished.best_u[i], polished.best_criterion[i], names
+    best = int(np.argmin(np.where(np.isfinite(crit), crit, np.inf)))
+    return FitResult(u=u, criterion=crit, stop=tuple(stop), best=best, noise=noise,
+                     kept_at_start=tuple(kept), history=tuple(history), n_rows=n_rows)

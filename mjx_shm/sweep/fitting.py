@@ -1,0 +1,232 @@
+"""The `least_squares` strategy of a sweep: the problem it fits, and its run under the store.
+
+`search.least_squares` is the strategy (pure, no simulation, no files); this module gives it
+its problem, built from the sweep's evaluator (`GainsProblem`: the criterion's weighted
+residuals and the sweep's own total criterion of the same simulations; the criterion's noise
+from excitation draws, `identify.excitation`), and records its iterations as the sweep's passes
+(pass i: the best point after iteration i, every motion's criterion, the end-of-pass rows of
+nodes.parquet), so the store, the report and a resume work as for the pair-wise search.
+
+Resume: the strategy's state after every iteration is saved in fit_state.json (atomically);
+a resumed run continues from it (the iterations are deterministic, so the path is the same as
+an uninterrupted run's).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from mjx_shm.criterion import reference as reference_lib
+from mjx_shm.criterion import residuals as residuals_lib
+from mjx_shm.identify import excitation as excitation_lib
+from mjx_shm.model import names
+from mjx_shm.search import evaluate, least_squares
+from mjx_shm.search.grid import PairGrid
+from mjx_shm.search.loop import NodeCache, SearchResult, node_key, pass_end
+from mjx_shm.search.space import LogSpace
+
+log = logging.getLogger(__name__)
+
+FIT_STATE = "fit_state.json"
+
+
+def grid_space(pairs: Sequence[PairGrid]) -> LogSpace:
+    """The free parameters of `pairs` (each once, in order) with bounds the ranges of their
+    grids (the smallest and largest node) and steps their grids' smallest spacing."""
+    axes = {}
+    for g in pairs:
+        for axis in (g.stiffness, g.damping):
+            values = np.asarray(axis.values, float)
+            lo, hi = axes.get(axis.name, (np.inf, -np.inf, ()))[:2]
+            step = float(np.min(np.diff(values))) if values.size > 1 else max(abs(values[0]), 1.0)
+            axes[axis.name] = (min(lo, values.min()), max(hi, values.max()), (step,))
+    free = tuple(dict.fromkeys(n for g in pairs for n in g.names))
+    return LogSpace.of(free, {n: axes[n] for n in free})
+
+
+class GainsProblem:
+    """`least_squares.Problem` over a simulator-backed evaluator (`evaluate.SimEvaluator`).
+
+    Args:
+      evaluator: has `gains_many`, `settings`, `freqs`.
+      space: the free parameters.
+      base: (32,) values of the parameters that are not free.
+      references: one per fit group; `fit_reference[i]` says which one fit i is scored on.
+      motions: the motions whose criteria are summed (the sweep's pairs' motions).
+      criterion, g_ref, band: the sweep's criterion.
+      noise_draws: excitation draws for `noise` (0: noise 0).
+      cache, fingerprint: where every evaluated row's per-motion criterion is put (the sweep's
+        `NodeCache`, so the end-of-pass checks of the iterates are served from it); only
+        when there is one reference.
+    """
+
+    def __init__(self, evaluator, space: LogSpace, base, references, fit_reference,
+                 motions, criterion: str, g_ref=None, band=evaluate.BAND, noise_draws: int = 0,
+                 cache: NodeCache | None = None, fingerprint: str | None = None):
+        self.evaluator, self.space = evaluator, space
+        self.base = np.asarray(base, float)
+        self.motions = tuple(motions)
+        self.fit_reference = np.asarray(fit_reference, int)
+        freqs = evaluator.freqs
+        self.layouts = [residuals_lib.layout(ref, freqs, self.motions, criterion, band, g_ref)
+                        for ref in references]
+        self.ref = [{m: np.asarray(reference_lib.reference_arrays(ref, m, freqs, band=band))
+                     for m in self.motions} for ref in references]
+        self.references = list(references)
+        self._criterion = evaluate.criterion_function(criterion, freqs, band, g_ref)
+        self.noise_draws = int(noise_draws)
+        self.cache, self.fingerprint = cache, fingerprint
+        self.n_simulated = 0
+
+    def thetas(self, u) -> np.ndarray:
+        return self.space.embed(np.atleast_2d(u), self.base)
+
+    def _score(self, gains: dict, diverged: np.ndarray, group: np.ndarray):
+        """(residuals (M, R), per-motion criteria {m: (M,)}) of rows scored on references
+        `group` (M,)."""
+        m_rows = len(diverged)
+        r = np.full((m_rows, self.layouts[0].size), np.nan)
+        per = {m: np.full(m_rows, np.inf) for m in self.motions}
+        for k in np.unique(group):
+            rows = np.flatnonzero(group == k)
+            part = {m: g[rows] for m, g in gains.items()}
+            r[rows] = self.layouts[k].residuals(part)
+            for m in self.motions:
+                g = evaluate.bucket_rows(part[m])
+                c = np.asarray(self._criterion(g, self.ref[k][m], m), float)[:len(rows)]
+                per[m][rows] = np.where(diverged[rows] | ~np.isfinite(c), np.inf, c)
+        return r, per
+
+    def evaluate(self, u, fit) -> least_squares.Evaluation:
+        thetas = self.thetas(u)
+        many = self.evaluator.gains_many([(m, thetas) for m in self.motions])
+        self.n_simulated += len(thetas) * len(self.motions)
+        gains = {m: np.asarray(g.gain) for m, (g, _) in zip(self.motions, many)}
+        diverged = np.any([np.asarray(d) for _, d in many], axis=0)
+        r, per = self._score(gains, diverged, self.fit_reference[np.asarray(fit, int)])
+        if self.cache is not None and len(self.references) == 1:
+            for m, (_, d) in zip(self.motions, many):
+                for theta, c, dv in zip(thetas, per[m], np.asarray(d)):
+                    self.cache.put(node_key(self.fingerprint, m, theta), c, bool(dv))
+        total = np.sum([per[m] for m in self.motions], axis=0)
+        r = np.where(diverged[:, None], np.nan, r)
+        return least_squares.Evaluation(r, np.where(diverged, np.inf, total), diverged)
+
+    def noise(self, u) -> np.ndarray:
+        """(N,) standard deviation of each fit's total criterion over `noise_draws` other
+        excitation records (signal seeds of `excitation.draw_seeds`), at its point."""
+        u = np.atleast_2d(u)
+        if self.noise_draws < 2:
+            return np.zeros(len(u))
+        settings = self.evaluator.settings
+        seeds = excitation_lib.draw_seeds(settings.signal_seed, self.noise_draws)
+        thetas = np.repeat(self.thetas(u), self.noise_draws, axis=0)          # (N M, 32)
+        resp = excitation_lib.seeded_responses(settings, thetas, seeds * len(u), self.motions)
+        self.n_simulated += len(thetas) * len(self.motions)
+        welch = evaluate.welch_for(settings)
+        gains = {m: np.stack([np.asarray(evaluate.responses_to_gains(r[m], welch).gain)[0]
+                              for r in resp]) for m in self.motions}
+        diverged = np.array([any(bool(r[m].diverged[0]) for m in self.motions) for r in resp])
+        group = np.repeat(self.fit_reference[:len(u)], self.noise_draws)
+        _, per = self._score(gains, diverged, group)
+        total = np.sum([per[m] for m in self.motions], axis=0).reshape(len(u), -1)
+        ok = np.isfinite(total)
+        return np.array([float(np.std(t[k], ddof=1)) if k.sum() > 1 else 0.0
+                         for t, k in zip(total, ok)])
+
+
+# --- The strategy under the store. -----------------------------------------------------------
+
+def _state_to_json(state: least_squares.FitState) -> dict:
+    return {k: (v.tolist() if isinstance(v, np.ndarray) else v)
+            for k, v in state._asdict().items()}
+
+
+def _state_from_json(d: dict) -> least_squares.FitState:
+    arr = lambda k, t=float: np.asarray(d[k], dtype=t)          # noqa: E731
+    return least_squares.FitState(arr("u"), arr("rss"), arr("criterion"), arr("lam"),
+                                  arr("refused", int), tuple(d["stop"]), arr("best_u"),
+                                  arr("best_criterion"), int(d["iteration"]))
+
+
+def load_state(out: Path, key: str) -> least_squares.FitState | None:
+    """The saved state of a run with the same `key` (definition and fingerprint), else None."""
+    path = Path(out) / FIT_STATE
+    if not path.is_file():
+        return None
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return _state_from_json(data["state"]) if data.get("key") == key else None
+
+
+def fit_sweep(config, evaluator, store, start: np.ndarray, cache: NodeCache,
+              settings: least_squares.LeastSquaresSettings) -> SearchResult:
+    """Runs the least-squares strategy for `config` and records it in `store`."""
+    fp = evaluator.fingerprint()
+    space = grid_space(config.pairs)
+    motions = tuple(dict.fromkeys(g.motion for g in config.pairs))
+    u0 = space.to_u(space.clip_theta(space.free_of(start)))
+    n_fits = settings.starts
+    # The criterion's noise over excitation draws is the question only where the reference's
+    # excitation is not the model's own (`excitation.reference_relation`, as the identify
+    # analysis decides its excitation term): a reference simulated with the model's own
+    # records differs from it by its added noise alone, and every move stands (the labels of
+    # the identifiability analysis then say which values that noise leaves undetermined).
+    relation = excitation_lib.reference_relation(evaluator.reference, evaluator.settings)
+    draws = settings.noise_draws if relation != "same" else 0
+    problem = GainsProblem(evaluator, space, start, [evaluator.reference], np.zeros(n_fits, int),
+                           motions, config.criterion.name, config.criterion.g_ref,
+                           noise_draws=draws, cache=cache, fingerprint=fp)
+    key = f"{config.definition_hash()}|{fp}"
+    passes = []
+
+    def record(theta, index):
+        previous = passes[-1].total if passes else None
+        summary, _ = pass_end(evaluator, fp, theta, motions, cache, index, previous)
+        passes.append(summary)
+        store.add_pass(summary)
+
+    def on_iteration(state: least_squares.FitState):
+        if state.iteration == 0:
+            record(np.asarray(start, float), 0)                  # pass 0: the start set
+        else:                                                    # pass i: best after iteration i
+            best = int(np.argmin(state.best_criterion))
+            record(space.embed(state.best_u[best], start), state.iteration)
+        store.save_text(FIT_STATE, json.dumps({"key": key, "state": _state_to_json(state)}))
+
+    resumed = load_state(store.out, key)
+    if resumed is not None:
+        log.info("least squares: resuming after iteration %d", resumed.iteration)
+        # the stored passes of the iterations done are replayed from the cache
+        for it, theta in enumerate(store.stored_pass_thetas()[:resumed.iteration + 1]):
+            record(theta, it)
+    log.info("least squares: %d free parameters (%s), %d start(s), %s", space.size,
+             ", ".join(space.names), n_fits,
+             f"{draws} excitation draws for the criterion's noise" if draws else
+             "no noise draws (the reference shares the model's excitation)" if relation == "same"
+             else "no noise draws")
+    result = least_squares.fit(problem, u0, dataclasses.replace(settings, noise_draws=draws),
+                               on_iteration=on_iteration, state=resumed)
+    theta = space.embed(result.best_u, start)
+    if not np.array_equal(theta, passes[-1].theta):              # the gate's answer
+        record(theta, len(passes))
+    kept = result.kept_at_start[result.best]
+    if kept:
+        log.info("least squares: kept at their start values (their moves did not beat the "
+                 "criterion's noise %.3g): %s", result.noise[result.best], ", ".join(kept))
+    store.note_fit({"strategy": "least_squares", "stop_reason": result.stop[result.best],
+                    "noise": float(result.noise[result.best]), "kept_at_start": list(kept),
+                    "free": list(space.names), "starts": n_fits,
+                    "criterion_per_start": [float(c) for c in result.criterion]})
+    (Path(store.out) / FIT_STATE).unlink(missing_ok=True)
+    return SearchResult(theta=theta, passes=tuple(passes), steps=(),
+                        stop_reason=result.stop[result.best], n_evaluated=problem.n_simulated,
+                        n_skipped=0)

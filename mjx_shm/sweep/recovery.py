@@ -1,0 +1,262 @@
+"""Recovery through the sweep itself: does a sweep's search find parameters that are known?
+
+`mjx-shm recover --sweep FILE --hidden N` draws N hidden sets: every parameter the sweep tunes
+at a random node of its grid (seeded), every other parameter at the start set's value, so the
+truth is reachable. Each hidden set becomes SYNTHETIC references in up to three conditions:
+
+  same     noise-free, simulated with the sweep's own excitation (the fit's records);
+  other    noise-free, another excitation (signal seed + 10 (k + 1), as `identify.recovery`);
+  noisy    the same other excitation, gains times (1 + noise N(0, 1)) (`evaluate.
+           noisy_gains_table`), the condition of a measurement.
+
+and the sweep is run on each (`runner.run_sweep`, the whole search with its store, each in its
+own folder, all sharing one `Simulation`), once per strategy asked for. Per set and
+parameter the table gives the hidden and found values, the error in grid nodes (index on the
+parameter's grid axis) and in u (`search.space`), the identify label at the truth (the noisy
+condition's analysis at the hidden set), and whether the found answer's 95 % interval covers
+the truth; per set: the total criterion at found, truth and start, the gap left
+R = (C_found - C_truth) / (C_start - C_truth), the stop reason and the wall time.
+
+All references and results are SYNTHETIC: they test the search, not the model.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from mjx_shm.criterion import reference as reference_lib
+from mjx_shm.model import names
+from mjx_shm.search import evaluate
+from mjx_shm.search.least_squares import LeastSquaresSettings
+from mjx_shm.simulate.simulation import Simulation
+from mjx_shm.sweep.blocks import ReferenceSpec
+from mjx_shm.sweep.config import SweepConfig
+from mjx_shm.sweep.fitting import grid_space
+from mjx_shm.sweep.identify_step import identify_after_search
+from mjx_shm.sweep.runner import run_sweep
+
+log = logging.getLogger(__name__)
+
+CONDITIONS = ("same", "other", "noisy")
+SEED_STRIDE = 10            # set k's other excitation: signal_seed + SEED_STRIDE (k + 1)
+
+
+@dataclasses.dataclass(frozen=True)
+class RecoverySpec:
+    """A recovery study of a sweep.
+
+    Attributes:
+      hidden: hidden sets N.
+      seed: draws of the hidden nodes (and, + k, of set k's noise).
+      noise: relative gain noise of the `noisy` condition.
+      conditions: which of `CONDITIONS`.
+      strategies: the sweep strategies run on every reference.
+      labels: run the identifiability analysis at the truth (noisy reference) for the labels.
+      identify: run the sweep's own analysis at its answer (the intervals' coverage).
+    """
+
+    hidden: int = 8
+    seed: int = 0
+    noise: float = 0.05
+    conditions: tuple[str, ...] = CONDITIONS
+    strategies: tuple[str, ...] = ("least_squares",)
+    labels: bool = True
+    identify: bool = True
+
+    def __post_init__(self):
+        if self.hidden < 1:
+            raise ValueError(f"recover: --hidden must be >= 1, got {self.hidden}")
+        if not self.noise >= 0:
+            raise ValueError(f"recover: --noise must be >= 0, got {self.noise}")
+        bad = [c for c in self.conditions if c not in CONDITIONS]
+        if bad or not self.conditions:
+            raise ValueError(f"recover: unknown condition(s) {bad} (valid: "
+                             f"{', '.join(CONDITIONS)})")
+
+
+def grid_axes(config: SweepConfig) -> dict[str, np.ndarray]:
+    """Each tuned parameter's grid nodes (the union over the pairs that search it)."""
+    axes: dict[str, set] = {}
+    for g in config.pairs:
+        for axis in (g.stiffness, g.damping):
+            axes.setdefault(axis.name, set()).update(float(v) for v in axis.values)
+    return {n: np.array(sorted(v)) for n, v in axes.items()}
+
+
+def hidden_sets(config: SweepConfig, n: int, seed: int) -> np.ndarray:
+    """(n, 32): the start set with every tuned parameter at a random node of its grid."""
+    rng = np.random.default_rng(seed)
+    base = config.start_theta()
+    out = np.repeat(base[None], n, axis=0)
+    for name, nodes in grid_axes(config).items():
+        out[:, names.PARAM_INDEX[name]] = rng.choice(nodes, size=n)
+    return out
+
+
+def node_error(nodes: np.ndarray, hidden: float, found: float) -> int:
+    """Nodes between the found value's nearest grid node and the hidden one (signed)."""
+    near = lambda v: int(np.argmin(np.abs(nodes - v)))                 # noqa: E731
+    return near(found) - near(hidden)
+
+
+def _reference(config: SweepConfig, sim: Simulation, theta, k: int, condition: str,
+               noise: float, seed: int, folder: Path) -> Path:
+    """Set k's SYNTHETIC reference in `condition`, written to `folder` (returns its path)."""
+    settings = config.simulation.long_record()
+    level = noise if condition == "noisy" else 0.0
+    if condition == "same":
+        df, meta = evaluate.synthesize_table(theta, settings, seed + k, level, f"hidden set {k}",
+                                             simulation=sim)
+    else:
+        other = dataclasses.replace(settings, signal_seed=settings.signal_seed
+                                    + SEED_STRIDE * (k + 1))
+        df, meta = evaluate.synthesize_table(theta, other, seed + k, level, f"hidden set {k}")
+    meta["note"] = f"SYNTHETIC: recovery study, hidden set {k}, condition {condition}"
+    path = folder / f"reference_{condition}.parquet"
+    folder.mkdir(parents=True, exist_ok=True)
+    reference_lib.write_reference(df, path, synthetic=True, meta=meta)
+    return path
+
+
+def _total(ev, theta, motions) -> float:
+    res = ev.evaluate_many([(m, np.asarray(theta)[None]) for m in motions])
+    return float(sum(r.criterion[0] for r in res))
+
+
+def recover(config: SweepConfig, spec: RecoverySpec, out: str | Path) -> dict:
+    """The study (module docstring). Returns {"params": DataFrame, "sets": DataFrame} (also
+    written to `out` as recovery_params.parquet and recovery_sets.parquet)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    hidden = hidden_sets(config, spec.hidden, spec.seed)
+    axes = grid_axes(config)
+    space = grid_space(config.pairs)
+    motions = tuple(dict.fromkeys(g.motion for g in config.pairs))
+    start = config.start_theta()
+    settings = config.simulation
+    sim = Simulation(settings)
+    param_rows, set_rows = [], []
+    try:
+        for k, theta in enumerate(hidden):
+            folder = out / f"set_{k}"
+            refs = {c: _reference(config, sim, theta, k, c, spec.noise, spec.seed, folder)
+                    for c in spec.conditions}
+            labels = {}
+            if spec.labels:
+                noisy = refs.get("noisy") or _reference(config, sim, theta, k, "noisy",
+                                                        spec.noise, spec.seed, folder)
+                cfg = dataclasses.replace(config, reference=ReferenceSpec(file=noisy))
+                got = identify_after_search(cfg, theta, folder / "identify_at_truth",
+                                            reference=reference_lib.load_reference(noisy))
+                labels = dict(zip(got["summary"]["param"], got["summary"]["label"]))
+            for condition, ref_path in refs.items():
+                ref = reference_lib.load_reference(ref_path)
+                ev = evaluate.SimEvaluator(settings, ref, criterion=config.criterion.name,
+                                           g_ref=config.criterion.g_ref, simulation=sim)
+                c_truth, c_start = _total(ev, theta, motions), _total(ev, start, motions)
+                for strategy in spec.strategies:
+                    run_out = folder / f"{condition}_{strategy}"
+                    ls = ((config.least_squares or LeastSquaresSettings())
+                          if strategy == "least_squares" else None)
+                    cfg = dataclasses.replace(
+                        config, reference=ReferenceSpec(file=ref_path), output=run_out,
+                        strategy=strategy, least_squares=ls,
+                        identify=config.identify if spec.identify else None)
+                    t0 = time.perf_counter()
+                    result = run_sweep(cfg, evaluator=ev, restart=True, progress=False)
+                    wall = time.perf_counter() - t0
+                    found = result.theta
+                    c_found = float(result.passes[-1].total)
+                    gap = c_start - c_truth
+                    intervals = _intervals(run_out)
+                    rows = []
+                    u_h = space.to_u(space.free_of(theta))
+                    u_f = space.to_u(space.free_of(found))
+                    for j, name in enumerate(space.names):
+                        i = names.PARAM_INDEX[name]
+                        lo, hi = intervals.get(name, (np.nan, np.nan))
+                        rows.append({
+                            "set": k, "condition": condition, "strategy": strategy,
+                            "param": name, "hidden": theta[i], "found": found[i],
+                            "start": start[i], "node_error": node_error(axes[name], theta[i],
+                                                                        found[i]),
+                            "log_error": float(u_f[j] - u_h[j]),
+                            "label_at_truth": labels.get(name, ""),
+                            "ci95_lower": lo, "ci95_upper": hi,
+                            "covered": bool(lo <= theta[i] <= hi) if np.isfinite(lo) else None,
+                            "synthetic": True})
+                    param_rows += rows
+                    errs = np.abs([r["node_error"] for r in rows])
+                    set_rows.append({
+                        "set": k, "condition": condition, "strategy": strategy,
+                        "criterion_found": c_found, "criterion_truth": c_truth,
+                        "criterion_start": c_start,
+                        "gap_left": (c_found - c_truth) / gap if gap > 0 else np.nan,
+                        "on_node": int((errs == 0).sum()), "within_one": int((errs <= 1).sum()),
+                        "params": len(rows), "stop": result.stop_reason, "wall_s": wall,
+                        "synthetic": True})
+                    log.info("recover: set %d %s %s: R %.3g, %d of %d within one node, %.0f s",
+                             k, condition, strategy, set_rows[-1]["gap_left"],
+                             set_rows[-1]["within_one"], len(rows), wall)
+    finally:
+        sim.close()
+    params_df, sets_df = pd.DataFrame(param_rows), pd.DataFrame(set_rows)
+    params_df.to_parquet(out / "recovery_params.parquet", index=False)
+    sets_df.to_parquet(out / "recovery_sets.parquet", index=False)
+    (out / "recovery.md").write_text(summary_markdown(params_df, sets_df, config, spec))
+    return {"params": params_df, "sets": sets_df}
+
+
+def _intervals(run_out: Path) -> dict[str, tuple[float, float]]:
+    """The sweep's own identify intervals at its answer, where it ran."""
+    path = run_out / "identify.parquet"
+    if not path.is_file():
+        return {}
+    df = pd.read_parquet(path)
+    return {r.param: (float(r.ci95_lower), float(r.ci95_upper)) for r in df.itertuples()}
+
+
+AT_TRUTH_RTOL = 1e-6     # C_found within this fraction of C_start - C_truth counts as the truth's
+
+
+def at_or_below_truth(sets: pd.DataFrame) -> pd.Series:
+    """Per fit: the criterion found is at or below the truth's (within `AT_TRUTH_RTOL` of the
+    start's gap: a noise-free truth's criterion is 0 up to round-off)."""
+    gap = (sets["criterion_start"] - sets["criterion_truth"]).abs()
+    return sets["criterion_found"] <= sets["criterion_truth"] + AT_TRUTH_RTOL * gap
+
+
+def summary_markdown(params: pd.DataFrame, sets: pd.DataFrame, config: SweepConfig,
+                     spec: RecoverySpec) -> str:
+    """The study's tables per strategy and condition (SYNTHETIC)."""
+    md = [f"# Recovery study of sweep {config.name!r} (SYNTHETIC references)", "",
+          f"{spec.hidden} hidden sets at random grid nodes of the {params['param'].nunique()} "
+          f"tuned parameters (seed {spec.seed}); the other parameters at the start set's "
+          f"values. Conditions: same = noise-free with the fit's excitation, other = "
+          f"noise-free with another excitation, noisy = {spec.noise:g} relative noise with "
+          f"another excitation. R = (C_found - C_truth) / (C_start - C_truth).", "",
+          "| strategy | condition | sets | median R | max R | C_found <= C_truth | "
+          "on node | within one node | determined at truth within one node | "
+          "95 % intervals covering (determined + weakly) | median wall s |",
+          "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for (strategy, condition), s in sets.groupby(["strategy", "condition"], sort=False):
+        p = params[(params["strategy"] == strategy) & (params["condition"] == condition)]
+        det = p[p["label_at_truth"] == "determined"]
+        det_ok = f"{(det['node_error'].abs() <= 1).mean():.2f} of {len(det)}" if len(det) else "-"
+        cov = p[p["label_at_truth"].isin(["determined", "weakly determined"])
+                & p["covered"].notna()]
+        cov_s = f"{cov['covered'].astype(bool).mean():.2f} of {len(cov)}" if len(cov) else "-"
+        md.append(
+            f"| {strategy} | {condition} | {len(s)} | {s['gap_left'].median():.3g} | "
+            f"{s['gap_left'].max():.3g} | "
+            f"{int(at_or_below_truth(s).sum())} of {len(s)} | "
+            f"{s['on_node'].sum()} of {s['params'].sum()} | "
+            f"{s['within_one'].sum()} of {s['params'].sum()} | {det_ok} | {cov_s} | "
+            f"{s['wall_s'].median():.0f} |")
+    return "\n".join(md) + "\n"

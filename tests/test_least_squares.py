@@ -1,0 +1,137 @@
+"""The least-squares strategy (`search.least_squares`) on problems with known answers, against
+SciPy's `least_squares` and an analytic Jacobian.
+
+Tolerances: SOLUTION_ATOL in u between our Levenberg-Marquardt and SciPy's trust-region
+fit of the same smooth problem (both converge to the same minimum, to their stopping rules);
+JACOBIAN_RTOL between central differences (h = 1e-4) and the analytic Jacobian (O(h^2)).
+"""
+
+import numpy as np
+import pytest
+from scipy.optimize import least_squares as scipy_least_squares
+
+from mjx_shm.search import least_squares as ls
+from mjx_shm.search.space import LogSpace
+
+SOLUTION_ATOL = 1e-4
+JACOBIAN_RTOL = 1e-6
+
+# Two "stiffnesses" and one "damping" (lower bound 0: log offset = its step).
+TABLE = {"Sp": (1e4, 1e6, (1e4,)), "Sth": (1e3, 1e5, (1e3,)), "Ds": (0.0, 2000.0, (250.0,))}
+T = np.linspace(0.0, 3.0, 40)
+
+
+class Decay:
+    """r(theta) = a e^{-t k} + c t - data, theta = (a, k, c) mapped from Sp, Sth, Ds: smooth,
+    nonlinear in k, with a known exact answer `truth`. `flat` makes Ds (c) almost invisible."""
+
+    def __init__(self, truth, flat=False, noise=0.0):
+        self.space = LogSpace.of(tuple(TABLE), TABLE)
+        self.truth = np.asarray(truth, float)
+        self.flat = flat
+        self.noise_level = noise
+        self.data = self.model(self.truth[None])[0]
+        self.rows = 0
+
+    def model(self, theta):
+        a, k, c = theta[:, 0] / 1e5, theta[:, 1] / 1e4, theta[:, 2] / 1000.0
+        c = c * (1e-7 if self.flat else 1.0)
+        return a[:, None] * np.exp(-k[:, None] * T) + c[:, None] * T
+
+    def evaluate(self, u, fit):
+        theta = self.space.to_theta(np.atleast_2d(u))
+        r = self.model(theta) - self.data
+        self.rows += len(r)
+        return ls.Evaluation(r, np.sqrt(np.sum(r**2, axis=1)), np.zeros(len(r), bool))
+
+    def noise(self, u):
+        return np.full(len(np.atleast_2d(u)), self.noise_level)
+
+
+TRUTH = np.array([2e5, 1.5e4, 750.0])
+START = np.array([5e4, 4e3, 250.0])
+
+
+def test_central_difference_equals_the_analytic_jacobian():
+    p = Decay(TRUTH)
+    u = p.space.to_u(START)
+    centre, jac, bad = ls.central_difference(p.evaluate, u[None], 1e-4)
+    th = p.space.to_theta(u)
+    a, k, c = th[0] / 1e5, th[1] / 1e4, th[2] / 1000.0
+    # d/du_i = d/dtheta_i * (theta_i + offset_i)
+    dth = np.exp(u)
+    want = np.stack([np.exp(-k * T) / 1e5 * dth[0], -a * T * np.exp(-k * T) / 1e4 * dth[1],
+                     T / 1000.0 * dth[2]], axis=1)
+    np.testing.assert_allclose(jac[0], want, rtol=JACOBIAN_RTOL, atol=1e-12)
+    assert not bad[0]
+    np.testing.assert_allclose(centre.residuals[0], p.model(START[None])[0] - p.data)
+
+
+def test_finds_the_exact_answer_as_scipy_does():
+    p = Decay(TRUTH)
+    settings = ls.LeastSquaresSettings(iterations=40, step=1e-4, noise_draws=0, ftol=0.0,
+                                       patience=8)
+    res = ls.fit(p, p.space.to_u(START), settings)
+    ref = scipy_least_squares(lambda u: p.evaluate(u[None], [0]).residuals[0],
+                              p.space.to_u(START), bounds=p.space.u_bounds(), xtol=1e-12,
+                              ftol=1e-12, gtol=1e-12)
+    np.testing.assert_allclose(res.best_u, ref.x, atol=SOLUTION_ATOL)
+    np.testing.assert_allclose(p.space.to_theta(res.best_u), TRUTH, rtol=1e-4)
+    assert res.criterion[res.best] < 1e-6
+
+
+def test_bounds_hold_and_an_answer_outside_them_ends_on_the_bound():
+    truth = np.array([2e6, 1.5e4, 750.0])            # a outside its range (1e4 .. 1e6)
+    p = Decay(truth)
+    res = ls.fit(p, p.space.to_u(START), ls.LeastSquaresSettings(noise_draws=0, iterations=30))
+    lo, hi = p.space.u_bounds()
+    assert np.all(res.u >= lo - 1e-12) and np.all(res.u <= hi + 1e-12)
+    assert res.best_u[0] == pytest.approx(hi[0])
+
+
+def test_a_flat_parameter_stays_at_its_start():
+    """Ds barely changes the residuals: its move cannot beat a noise of 1e-3, so the gate puts
+    it back at its start, and the determined ones are still found."""
+    p = Decay(TRUTH, flat=True, noise=1e-3)
+    start = np.array([5e4, 4e3, 1750.0])
+    res = ls.fit(p, p.space.to_u(start), ls.LeastSquaresSettings(noise_draws=4, iterations=30))
+    assert res.kept_at_start[res.best] == ("Ds",)
+    theta = p.space.to_theta(res.best_u)
+    assert theta[2] == pytest.approx(1750.0)
+    np.testing.assert_allclose(theta[:2], TRUTH[:2], rtol=1e-3)
+
+
+def test_without_noise_every_move_stands():
+    p = Decay(TRUTH, flat=True, noise=0.0)
+    start = np.array([5e4, 4e3, 1750.0])
+    res = ls.fit(p, p.space.to_u(start), ls.LeastSquaresSettings(noise_draws=4, iterations=30))
+    assert res.kept_at_start[res.best] == ()
+
+
+def test_several_starts_run_side_by_side_and_the_best_wins():
+    p = Decay(TRUTH)
+    settings = ls.LeastSquaresSettings(starts=3, seed=1, noise_draws=0, iterations=30)
+    res = ls.fit(p, p.space.to_u(START), settings)
+    assert res.u.shape == (3, 3)
+    assert res.best == int(np.argmin(res.criterion))
+    np.testing.assert_allclose(p.space.to_theta(res.best_u), TRUTH, rtol=1e-3)
+    # one start point per fit: the first is the given start
+    np.testing.assert_array_equal(ls.starts_for(p.space, p.space.to_u(START), settings)[0],
+                                  p.space.to_u(START))
+
+
+def test_a_resumed_run_takes_the_same_path():
+    p = Decay(TRUTH)
+    settings = ls.LeastSquaresSettings(noise_draws=0, iterations=8, ftol=0.0)
+    states = []
+    full = ls.fit(p, p.space.to_u(START), settings, on_iteration=states.append)
+    resumed = ls.fit(Decay(TRUTH), p.space.to_u(START), settings, state=states[3])
+    np.testing.assert_array_equal(resumed.u, full.u)
+    np.testing.assert_array_equal(resumed.criterion, full.criterion)
+
+
+def test_settings_are_checked():
+    with pytest.raises(ValueError, match="starts"):
+        ls.LeastSquaresSettings(starts=0)
+    with pytest.raises(ValueError, match="step"):
+        ls.LeastSquaresSettings(step=0.0)
