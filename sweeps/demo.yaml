@@ -44,7 +44,7 @@ pairs:
 # searched node by node, two passes (both tolerances off, so the second shows the loop).
 loop:
   strategy: least_squares
-  least_squares: {iterations: 12, starts: 1, noise_draws: 4}
+  least_squares: {iterations: 30, starts: 1, noise_draws: 4}
   max_passes: 2
   abs_tol: null
   rel_tol: null

@@ -6,6 +6,7 @@ bars only on a terminal. Fake evaluators only: nothing is simulated."""
 import builtins
 import ctypes.util
 import json
+import logging
 import os
 import shutil
 import subprocess
@@ -315,3 +316,21 @@ def test_redirected_log_has_no_escape_sequences(tmp_path, monkeypatch, capsys):
     err = capsys.readouterr().err
     assert "pass 1 step 0" in err                 # the log itself did come through
     assert "\r" not in err and "\x1b[" not in err and "node/s" not in err
+
+
+@pytest.mark.parametrize("host_handler", [logging.NullHandler, logging.StreamHandler])
+def test_cli_log_reaches_stderr_whatever_the_host_installed(tmp_path, monkeypatch, capsys,
+                                                          host_handler):
+    """A host process (a notebook, a runner) that configured the root logger before calling
+    the CLI still gets the CLI's log on stderr: the CLI configures the package's logger."""
+    root = logging.getLogger()
+    handler = host_handler()
+    root.addHandler(handler)
+    try:
+        (tmp_path / "s.yaml").write_text(yaml.safe_dump(DEF))
+        monkeypatch.setattr(runner, "build_default_evaluator", lambda cfg: Fake())
+        assert cli.main(["sweep", str(tmp_path / "s.yaml"), "--out", str(tmp_path / "o"),
+                         "--no-report"]) == 0
+    finally:
+        root.removeHandler(handler)
+    assert "pass 1 step 0" in capsys.readouterr().err

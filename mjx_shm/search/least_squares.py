@@ -15,9 +15,11 @@ batch. The strategy never simulates, never writes files, and says why each fit s
 
 One iteration, for every active fit at once:
   1. residuals r and their Jacobian J at u, by central differences (2P + 1 rows per fit);
-  2. the Levenberg-Marquardt step du = -(J^T J + lam diag(J^T J))^-1 J^T r, each coordinate
-     capped at `max_step`, and clipped to the bounds;
-  3. the step is taken where the sum of squares drops (lam / 3), else refused (lam x 4).
+  2. Levenberg-Marquardt steps du = -(J^T J + lam diag(J^T J))^-1 J^T r for the damping lam
+     times each of `LAMBDA_TRIALS`, each coordinate capped at `max_step`, a parameter on a
+     bound that its step pushes outward held there, clipped to the bounds;
+  3. the candidate of lowest sum of squares is taken where that drops (lam: its trial's / 3),
+     else all are refused (lam x 64), and the Jacobian is kept for the next try.
 A fit stops ("converged") when a taken step lowered its criterion by less than `ftol` of it
 (or, while polishing, by less than its noise, below), "stalled" after `patience` refused steps in a row, "diverged" when its Jacobian's
 simulations diverged, or at `iterations` ("iterations"). Its answer is the point of lowest
@@ -48,6 +50,10 @@ log = logging.getLogger(__name__)
 
 STOP_REASONS = ("converged", "stalled", "iterations", "diverged")
 DIAG_FLOOR = 1e-6           # smallest Marquardt scale, relative to the largest (`lm_step`)
+# Damping trials of one iteration, relative to the fit's damping: their candidates share the
+# Jacobian's simulation batch cost-free on a GPU and cost 3 rows against the Jacobian's 2P + 1
+# on a CPU, and save the iterations a refused step would take.
+LAMBDA_TRIALS = (1.0, 4.0, 16.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,8 +62,8 @@ class LeastSquaresSettings:
 
     Attributes:
       iterations: most Levenberg-Marquardt iterations per fit.
-      step: central-difference step in u (0.02: 2 % of a stiffness; large enough that the
-        settling's discrete stop and float32 round-off stay below the difference).
+      step: central-difference step in u (0.005: 0.5 % of a stiffness; 0.02 was too coarse for
+        the valleys of series springs, 0.001 is as good in float64).
       lambda0: damping at the start, relative to diag(J^T J).
       max_step: largest change of any u in one step (0.5: a factor e^0.5 = 1.65).
       patience: refused steps in a row after which a fit stops.
@@ -69,11 +75,11 @@ class LeastSquaresSettings:
       polish: iterations after the gate over the parameters kept.
     """
 
-    iterations: int = 12
-    step: float = 0.02
+    iterations: int = 30
+    step: float = 0.005
     lambda0: float = 1e-2
     max_step: float = 0.5
-    patience: int = 2
+    patience: int = 3
     ftol: float = 1e-3
     starts: int = 1
     seed: int = 0
@@ -224,6 +230,14 @@ def lm_step(jac: np.ndarray, r: np.ndarray, lam: float, max_step: float,
     return np.clip(du, -max_step, max_step)
 
 
+def _to_boundary(u: np.ndarray, du: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float:
+    """The largest t in [0, 1] with lo <= u + t du <= hi (coordinates held at a bound with
+    du = 0 do not count)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        room = np.where(du > 0, (hi - u) / du, np.where(du < 0, (lo - u) / du, np.inf))
+    return float(np.clip(np.min(room, initial=1.0), 0.0, 1.0))
+
+
 def iterate(problem: Problem, u_start: np.ndarray, settings: LeastSquaresSettings,
             noise: np.ndarray, iterations: int, free: np.ndarray | None = None,
             on_iteration: Callable[[FitState], None] | None = None,
@@ -261,40 +275,66 @@ def iterate(problem: Problem, u_start: np.ndarray, settings: LeastSquaresSetting
     free = np.ones((n, p), bool) if free is None else np.asarray(free, bool)
     history = [state]
     last = iterations                      # iterations done in all, a resumed state's included
+    lo, hi = space.u_bounds()
+    jacobians: dict[int, tuple] = {}       # fit -> (u, residuals, J, bad) while u is unchanged
+    trials = np.asarray(LAMBDA_TRIALS, float)
     while state.iteration < last and any(s == "" for s in state.stop):
-        active = np.array([s == "" for s in state.stop])
-        idx = np.flatnonzero(active)
-        centre, jac, bad = central_difference(problem.evaluate, state.u[idx], settings.step, idx)
-        n_rows += len(idx) * (2 * p + 1)
-        cand = state.u.copy()
+        idx = np.flatnonzero([s == "" for s in state.stop])
+        todo = [i for i in idx if i not in jacobians
+                or not np.array_equal(jacobians[i][0], state.u[i])]
+        if todo:
+            centre, jac, bad = central_difference(problem.evaluate, state.u[todo], settings.step,
+                                                  np.asarray(todo))
+            n_rows += len(todo) * (2 * p + 1)
+            for k, i in enumerate(todo):
+                jacobians[i] = (state.u[i].copy(), centre.residuals[k], jac[k], bool(bad[k]))
+        # per fit and damping trial two candidates, all in one batch: the step clipped to the
+        # bounds, and the step shortened to where it meets the first bound (its direction
+        # kept: in a valley that runs into a corner of the box, clipping bends the step out
+        # of the valley)
+        cand = np.repeat(state.u[idx][:, None], 2 * len(trials), axis=1)   # (A, 2L, P)
         for k, i in enumerate(idx):
-            if not bad[k]:
-                du = lm_step(jac[k], centre.residuals[k], state.lam[i], settings.max_step,
-                             free[i])
-                cand[i] = space.clip_u(state.u[i] + du)
-        ev = problem.evaluate(cand[idx], idx)
-        n_rows += len(idx)
-        rss_c, crit_c = _rss(ev.residuals), np.where(ev.diverged, np.inf, ev.criterion)
+            _, r_i, j_i, bad_i = jacobians[i]
+            if bad_i:
+                continue
+            for t, factor in enumerate(trials):
+                lam_t = state.lam[i] * factor
+                du = lm_step(j_i, r_i, lam_t, settings.max_step, free[i])
+                # a parameter on a bound that the step pushes outward is held there and the
+                # step solved again for the others (clipping alone would leave a step that is
+                # no longer the damped Gauss-Newton one, and refuse it again and again)
+                held = ((state.u[i] <= lo) & (du < 0)) | ((state.u[i] >= hi) & (du > 0))
+                if held.any():
+                    du = lm_step(j_i, r_i, lam_t, settings.max_step, free[i] & ~held)
+                cand[k, 2 * t] = space.clip_u(state.u[i] + du)
+                cand[k, 2 * t + 1] = space.clip_u(state.u[i] + _to_boundary(state.u[i], du,
+                                                                            lo, hi) * du)
+        ev = problem.evaluate(cand.reshape(-1, p), np.repeat(idx, 2 * len(trials)))
+        n_rows += cand.shape[0] * cand.shape[1]
+        rss_c = _rss(ev.residuals).reshape(len(idx), 2 * len(trials))
+        crit_c = np.where(ev.diverged, np.inf, ev.criterion).reshape(len(idx), 2 * len(trials))
         u, rss, crit = state.u.copy(), state.rss.copy(), state.criterion.copy()
         lam, refused, stop = state.lam.copy(), state.refused.copy(), list(state.stop)
         best_u, best_c = state.best_u.copy(), state.best_criterion.copy()
         for k, i in enumerate(idx):
-            if bad[k]:
+            if jacobians[i][3]:
                 stop[i] = "diverged"
                 continue
-            moved = np.any(cand[i] != state.u[i])
-            if moved and rss_c[k] < state.rss[i]:
-                gain = state.criterion[i] - crit_c[k]
-                u[i], rss[i], crit[i] = cand[i], rss_c[k], crit_c[k]
-                lam[i], refused[i] = lam[i] / 3.0, 0
-                if crit_c[k] < best_c[i]:
-                    best_u[i], best_c[i] = cand[i], crit_c[k]
+            moved = np.any(cand[k] != state.u[i], axis=1)                  # (L,)
+            ok = moved & (rss_c[k] < state.rss[i])
+            if ok.any():
+                t = int(np.argmin(np.where(ok, rss_c[k], np.inf)))
+                gain = state.criterion[i] - crit_c[k, t]
+                u[i], rss[i], crit[i] = cand[k, t], rss_c[k, t], crit_c[k, t]
+                lam[i], refused[i] = state.lam[i] * trials[t // 2] / 3.0, 0
+                if crit_c[k, t] < best_c[i]:
+                    best_u[i], best_c[i] = cand[k, t], crit_c[k, t]
                 if 0 <= gain < max(noise[i], settings.ftol * state.criterion[i]):
                     stop[i] = "converged"
             else:
-                lam[i], refused[i] = lam[i] * 4.0, refused[i] + 1
-                if refused[i] >= settings.patience or not moved:
-                    stop[i] = "converged" if not moved else "stalled"
+                lam[i], refused[i] = state.lam[i] * trials[-1] * 4.0, refused[i] + 1
+                if refused[i] >= settings.patience or not moved.any():
+                    stop[i] = "converged" if not moved.any() else "stalled"
         state = FitState(u, rss, crit, lam, refused, tuple(stop), best_u, best_c,
                          state.iteration + 1)
         history.append(state)

@@ -1,0 +1,183 @@
+"""The sweep's search strategies end to end, through `run_sweep` and `mjx-shm recover`, on
+SYNTHETIC references made by the model itself at hidden grid nodes (these check the search,
+never the model).
+
+Tolerances: GOLDEN_RTOL between the pair-wise search's criteria now and as recorded before
+strategies existed (tests/data/pairwise_before_strategies.json; the same float64 arithmetic,
+so only a different compiler's round-off may differ); choices and the definition hash exact.
+A recovered parameter must be within ONE grid node of its hidden value.
+"""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import yaml
+
+from mjx_shm import cli
+from mjx_shm.model import names, params
+from mjx_shm.sweep import recovery
+from mjx_shm.sweep.config import parse_config
+from mjx_shm.sweep.runner import run_sweep
+
+GOLDEN_RTOL = 1e-9
+GOLDEN = Path(__file__).parent / "data" / "pairwise_before_strategies.json"
+
+SIM = {"duration": 4.0, "sample_rate": 50.0, "settle_time": 1.0, "backend": "native"}
+
+# The definition the golden file was made with (a pair-wise sweep, written before `strategy`
+# existed: it must keep its definition hash).
+GOLDEN_DEF = {
+    "name": "golden",
+    "reference": {"synthetic": {"params": "thesis_grid", "seed": 3, "noise": 0.05}},
+    "start": "thesis_initial",
+    "simulation": SIM,
+    "criterion": "new",
+    "pairs": [
+        {"motion": "vertical", "params": ["Sp", "Ds"],
+         "grid": {"Sp": {"values": [70000, 85000, 100000]}, "Ds": {"values": [0, 500, 1500]}}},
+        {"motion": "vertical", "params": ["Sth", "Dss"],
+         "grid": {"Sth": {"values": [10000, 40000, 100000]}, "Dss": {"values": [0, 250, 1000]}}},
+        {"motion": "fore_aft", "params": ["Sto", "Dsb"],
+         "grid": {"Sto": {"values": [20000, 40000, 60000]}, "Dsb": {"values": [0, 800, 1600]}}},
+    ],
+    "loop": {"strategy": "pairwise", "max_passes": 2, "abs_tol": None, "rel_tol": None},
+    "batch": {"chunk_size": 16},
+    "identify": False,
+}
+
+# Three vertical pairs on their Table 3-5 grids (6 parameters), short records: the small
+# problem on which the thesis's procedure stops at a pair-wise minimum.
+VERTICAL = {
+    "name": "vertical",
+    "reference": {"synthetic": {"params": "thesis_grid", "seed": 0, "noise": 0.0}},
+    "start": "thesis_initial",
+    "simulation": SIM,
+    "criterion": "new",
+    "pairs": [{"motion": "vertical", "params": p, "grid": "table"}
+              for p in (["Swt", "Dwt"], ["Sp", "Ds"], ["Sth", "Dss"])],
+    "batch": {"chunk_size": 16},
+}
+
+
+def test_pairwise_is_the_thesis_search_as_before(tmp_path):
+    want = json.loads(GOLDEN.read_text())
+    config = parse_config(GOLDEN_DEF)
+    assert config.definition_hash() == want["definition_hash"]
+    result = run_sweep(config, out=tmp_path / "out", progress=False)
+    nodes = pd.read_parquet(tmp_path / "out" / "nodes.parquet")
+    assert nodes["chosen"].tolist() == want["chosen"]
+    np.testing.assert_allclose(nodes["criterion"], want["criterion"], rtol=GOLDEN_RTOL, atol=0)
+    np.testing.assert_allclose(result.theta, want["theta"], rtol=GOLDEN_RTOL, atol=0)
+
+
+@pytest.fixture(scope="module")
+def vertical_recovery(tmp_path_factory):
+    """Two hidden sets, noise-free with the fit's own excitation, both strategies."""
+    out = tmp_path_factory.mktemp("recovery")
+    config = parse_config(VERTICAL | {"output": str(out / "sweep")})
+    spec = recovery.RecoverySpec(hidden=2, seed=4, conditions=("same",),
+                                 strategies=("least_squares", "pairwise"), labels=False,
+                                 identify=False)
+    return config, recovery.recover(config, spec, out / "recovery"), out / "recovery"
+
+
+def test_default_strategy_recovers_every_parameter(vertical_recovery):
+    config, res, _ = vertical_recovery
+    assert config.strategy == "least_squares"          # a new sweep's default
+    p = res["params"][res["params"]["strategy"] == "least_squares"]
+    assert len(p) == 2 * 6
+    assert (p["node_error"].abs() <= 1).all(), p[["set", "param", "hidden", "found"]]
+    s = res["sets"][res["sets"]["strategy"] == "least_squares"]
+    assert (s["gap_left"] <= 0.01).all()
+
+
+def test_pairwise_stops_short_where_least_squares_does_not(vertical_recovery):
+    """The thesis's procedure on the same references leaves more of the criterion's gap (a
+    pair-wise minimum): the reason the default changed."""
+    _, res, _ = vertical_recovery
+    s = res["sets"].set_index(["strategy", "set"])["gap_left"]
+    assert (s["pairwise"].to_numpy() > s["least_squares"].to_numpy()).all()
+
+
+def test_recovery_tables_are_labelled_synthetic(vertical_recovery):
+    _, res, folder = vertical_recovery
+    assert res["params"]["synthetic"].all() and res["sets"]["synthetic"].all()
+    text = (folder / "recovery.md").read_text()
+    assert "SYNTHETIC" in text and "| least_squares | same | 2 |" in text
+    ref = pd.read_parquet(folder / "set_0" / "reference_same.parquet")
+    assert len(ref) > 0
+    # every hidden value is a grid node, and the untuned parameters are the start's
+    hidden = recovery.hidden_sets(parse_config(VERTICAL), 2, 4)
+    axes = recovery.grid_axes(parse_config(VERTICAL))
+    start = params.get_set("thesis_initial").to_array()
+    for name, nodes in axes.items():
+        assert np.isin(hidden[:, names.PARAM_INDEX[name]], nodes).all()
+    untuned = [i for n, i in names.PARAM_INDEX.items() if n not in axes]
+    np.testing.assert_array_equal(hidden[:, untuned], start[None, untuned].repeat(2, 0))
+
+
+@pytest.fixture(scope="module")
+def default_sweep(tmp_path_factory):
+    """A least-squares sweep with the default identify step, through the CLI."""
+    tmp = tmp_path_factory.mktemp("default_sweep")
+    d = VERTICAL | {"pairs": VERTICAL["pairs"][1:2], "output": str(tmp / "out"),
+                    "reference": {"synthetic": {"params": "thesis_grid", "seed": 0,
+                                                "noise": 0.05}}}
+    path = tmp / "s.yaml"
+    path.write_text(yaml.safe_dump(d, sort_keys=False))
+    assert cli.main(["sweep", str(path), "--no-progress"]) == 0
+    return tmp / "out"
+
+
+def test_params_yaml_carries_intervals_and_loads_back(default_sweep):
+    out = default_sweep
+    text = (out / "params.yaml").read_text()
+    summary = pd.read_parquet(out / "identify.parquet")
+    assert list(summary["param"]) == ["Sp", "Ds"]
+    for r in summary.itertuples():
+        line = next(x for x in text.splitlines() if x.startswith(f"{r.param}:"))
+        assert "95 % interval" in line and r.label in line
+    assert "not analysed (not tuned)" in next(x for x in text.splitlines()
+                                              if x.startswith("Swt:"))
+    loaded = params.Params.from_yaml(out / "params.yaml").to_array()
+    passes = pd.read_parquet(out / "passes.parquet").sort_values("pass")
+    np.testing.assert_array_equal(loaded, passes.iloc[-1][list(names.PARAM_NAMES)].to_numpy(float))
+
+
+def test_report_opens_with_what_the_data_determine(default_sweep):
+    report = (default_sweep / "report.md").read_text()
+    opening = report.split("## What the data determine", 1)[1].split("\n## ", 1)[0]
+    assert "**determined**" in opening and "**not determined**" in opening
+    assert "new criterion" in opening
+    # thesis_grid differs from the start in parameters this sweep does not tune
+    assert "out of this sweep's reach" in opening
+    manifest = json.loads((default_sweep / "sweep.json").read_text())
+    assert manifest["fit"]["strategy"] == "least_squares" and manifest["fit"]["free"] == ["Sp", "Ds"]
+
+
+def test_an_interrupted_fit_resumes_on_the_same_path(tmp_path, monkeypatch):
+    d = VERTICAL | {"pairs": VERTICAL["pairs"][1:2], "identify": False}
+    whole = run_sweep(parse_config(d), out=tmp_path / "whole", progress=False)
+    from mjx_shm.sweep import store as store_lib
+
+    calls = {"n": 0}
+    save = store_lib.ResultStore.save_text
+
+    def interrupt(self, name, text):
+        save(self, name, text)
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(store_lib.ResultStore, "save_text", interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        run_sweep(parse_config(d), out=tmp_path / "cut", progress=False)
+    monkeypatch.setattr(store_lib.ResultStore, "save_text", save)
+    assert (tmp_path / "cut" / "fit_state.json").is_file()
+    resumed = run_sweep(parse_config(d), out=tmp_path / "cut", progress=False)
+    np.testing.assert_array_equal(resumed.theta, whole.theta)
+    assert [p.total for p in resumed.passes] == [p.total for p in whole.passes]
+    assert not (tmp_path / "cut" / "fit_state.json").exists()
