@@ -12,7 +12,7 @@
     base-excited oscillator), and `compare` flags a column that is wrong;
   * simulation: the fixed-length settle of the identify simulation reproduces the noise-free
     SYNTHETIC reference of `objective.synthetic_reference` (residuals ~ 0);
-  * end to end: a tiny sweep with an `identify:` block (MuJoCo C, 2 s records) writes
+  * end to end: a tiny sweep with an `identify:` block (native backend, 2 s records) writes
     identify.parquet, its plots and a report section; `mjx-shm identify` with a 2-set recovery.
 """
 
@@ -33,7 +33,7 @@ from mjx_shm.search.space import LogSpace
 from mjx_shm.model import names, params as params_lib
 from mjx_shm.search import objective as objective_lib
 from mjx_shm.simulate.settings import SimSettings
-from mjx_shm.sweep.config import ConfigError, parse_config
+from mjx_shm.sweep.config import ConfigError, IdentifySpec, parse_config
 
 _TOLERANCE = 1e-9           # linear algebra against numpy's own answer
 _JAC_TOLERANCE = 1e-6       # central differences (step 1e-4) against forward-mode autodiff
@@ -41,7 +41,7 @@ _SIM_TOLERANCE = 1e-8       # residuals of the model at its own noise-free refer
 _COVERAGE_TOLERANCE = 0.03  # 4 binomial standard errors of 800 interval checks at 95 %
 
 TINY_SIM = {"timestep": 0.001, "duration": 2.0, "sample_rate": 50.0, "settle_time": 0.3,
-            "signal_seed": 0, "backend": "mujoco"}
+            "signal_seed": 0, "backend": "native"}
 
 
 def _linear_problem(seed=0, n=60, sigma=0.05):
@@ -226,7 +226,8 @@ def test_identify_block_errors_name_the_key():
     base = {"reference": {"synthetic": {"params": "thesis_grid"}},
             "pairs": [{"motion": "vertical", "params": ["Sp", "Ds"],
                        "grid": {"Sp": {"values": [80000, 95000]}, "Ds": {"values": [0, 750]}}}]}
-    assert parse_config(base).identify is None
+    assert parse_config(base).identify == IdentifySpec()      # on by default
+    assert parse_config(base | {"identify": False}).identify is None
     spec = parse_config(base | {"identify": True}).identify
     assert spec.free_params(parse_config(base).pairs) == ("Sp", "Ds")
     for bad, key in (({"jacobian": "exact"}, "identify.jacobian"),

@@ -208,7 +208,7 @@ def test_sweep_with_refine_section_end_to_end(objective, tmp_path):
         "name": "refine_e2e", "reference": {"file": "ref.parquet"},
         "start": "thesis_initial",
         "simulation": {"duration": SETTINGS.duration, "settle_time": SETTINGS.settle_time,
-                       "backend": "mujoco"},
+                       "backend": "native"},
         "pairs": [{"motion": "vertical", "params": ["Sp", "Ds"],
                    "grid": {"Sp": {"values": [80000, 95000]}, "Ds": {"values": [750]}}}],
         "loop": {"strategy": "pairwise", "max_passes": 1},

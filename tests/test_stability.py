@@ -42,7 +42,7 @@ def test_grid_corners_are_stable():
 def test_simulate_then_gains_cli(tmp_path):
     ts = tmp_path / "ts.parquet"
     assert cli.main(["simulate", "--params", "thesis_grid", "--motion", "vertical",
-                     "--duration", "6", "--settle-time", "0.5", "--backend", "mujoco",
+                     "--duration", "6", "--settle-time", "0.5", "--backend", "native",
                      "--out", str(ts)]) == 0
     df = pd.read_parquet(ts)
     assert set(df["segment"].astype(str)) == {"head", "trunk", "pelvis", "platform"}

@@ -1,4 +1,4 @@
-"""End to end: `mjx-shm sweep` with the real simulator (MuJoCo C backend) at tiny settings.
+"""End to end: `mjx-shm sweep` with the real simulator (the native backend) at tiny settings.
 
 One sweep, run three times into one folder:
   1. from scratch: every output file, its columns, steps that never worsen their motion, and
@@ -36,7 +36,7 @@ SWEEP = {
     "reference": {"synthetic": {"params": "thesis_grid", "seed": 0, "noise": 0.0}},
     "start": {"set": "thesis_grid", "values": {"Sp": 60000, "Ds": 0, "Sto": 20000, "Dsb": 800}},
     "simulation": {"timestep": 0.001, "duration": 6.0, "sample_rate": 50.0, "settle_time": 1.0,
-                   "signal_seed": 0, "backend": "mujoco"},
+                   "signal_seed": 0, "backend": "native"},
     "criterion": "new",
     "pairs": [
         {"motion": "vertical", "params": ["Sp", "Ds"],
