@@ -35,10 +35,13 @@ sweep: $(STAMP)
 	$(BIN)/mjx-shm sweep $(SWEEP)
 
 # Tests in TEST_WORKERS processes (pytest-xdist): most of the suite's time is single-threaded
-# XLA compilation, so two workers on two cores take about two thirds of the serial time.
+# XLA compilation, so two workers on two cores take about two thirds of the serial time. A
+# test file stays in one worker (--dist loadfile), so the programs its module fixtures compile
+# are compiled once, not once per worker.
 TEST_WORKERS ?= 2
+PYTEST_ARGS := -q -n $(TEST_WORKERS) --dist loadfile
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -n $(TEST_WORKERS)
+	$(BIN)/python -m pytest $(PYTEST_ARGS)
 
 # The suite against the newest releases that pyproject.toml's bounds admit, in a separate
 # environment (.venv-latest, rebuilt every time): tells whether `make lock` can move on.
@@ -48,7 +51,7 @@ test-latest:
 	.venv-latest/bin/python -m pip install -q --upgrade -e ".[test]"
 	.venv-latest/bin/python -m pip freeze --exclude-editable \
 	  | grep -iE '^(mujoco|mujoco-mjx|jax|jaxlib|numpy|scipy|pytest)==' || true
-	.venv-latest/bin/python -m pytest -q -n $(TEST_WORKERS)
+	.venv-latest/bin/python -m pytest $(PYTEST_ARGS)
 
 # Refresh the lock: the newest releases within pyproject.toml's bounds, for every Python the
 # package supports (markers split the versions where a release dropped an older Python).

@@ -181,3 +181,8 @@ def test_an_interrupted_fit_resumes_on_the_same_path(tmp_path, monkeypatch):
     np.testing.assert_array_equal(resumed.theta, whole.theta)
     assert [p.total for p in resumed.passes] == [p.total for p in whole.passes]
     assert not (tmp_path / "cut" / "fit_state.json").exists()
+    # a finished fit run again is replayed from its stored rows: nothing is simulated
+    again = run_sweep(parse_config(d), out=tmp_path / "cut", progress=False)
+    np.testing.assert_array_equal(again.theta, whole.theta)
+    assert again.n_evaluated == 0
+    assert json.loads((tmp_path / "cut" / "sweep.json").read_text())["run_evaluated"] == 0

@@ -141,6 +141,18 @@ class GainsProblem:
                          for t, k in zip(total, ok)])
 
 
+def _snapped(space: LogSpace, theta: np.ndarray) -> np.ndarray:
+    """`theta` (32,) with free values within round-off of a bound set to the bound (log and
+    exp leave 50000.00000000001 for a stiffness held at its upper bound 50000)."""
+    out = np.array(theta, dtype=float)
+    free = out[space.index]
+    for bound in (space.lower, space.upper):
+        near = np.abs(free - bound) <= 1e-9 * np.maximum(np.abs(bound), 1.0)
+        free = np.where(near, bound, free)
+    out[space.index] = free
+    return out
+
+
 # --- The strategy under the store. -----------------------------------------------------------
 
 def _state_to_json(state: least_squares.FitState) -> dict:
@@ -199,9 +211,18 @@ def fit_sweep(config, evaluator, store, start: np.ndarray, cache: NodeCache,
             record(np.asarray(start, float), 0)                  # pass 0: the start set
         else:                                                    # pass i: best after iteration i
             best = int(np.argmin(state.best_criterion))
-            record(space.embed(state.best_u[best], start), state.iteration)
+            record(_snapped(space, space.embed(state.best_u[best], start)), state.iteration)
         store.save_text(FIT_STATE, json.dumps({"key": key, "state": _state_to_json(state)}))
 
+    done = store.manifest.get("fit") if store.previous_status == "finished" else None
+    if done and done.get("strategy") == "least_squares" and len(store.stored_pass_thetas()):
+        # a finished fit of this definition: replayed from its stored rows, nothing simulated
+        log.info("least squares: the fit in %s is finished; replaying it", store.out)
+        for it, theta in enumerate(store.stored_pass_thetas()):
+            record(theta, it)
+        return SearchResult(theta=passes[-1].theta, passes=tuple(passes), steps=(),
+                            stop_reason=done["stop_reason"], n_evaluated=0,
+                            n_skipped=len(passes) * len(motions))
     resumed = load_state(store.out, key)
     if resumed is not None:
         log.info("least squares: resuming after iteration %d", resumed.iteration)
@@ -215,7 +236,7 @@ def fit_sweep(config, evaluator, store, start: np.ndarray, cache: NodeCache,
              else "no noise draws")
     result = least_squares.fit(problem, u0, dataclasses.replace(settings, noise_draws=draws),
                                on_iteration=on_iteration, state=resumed)
-    theta = space.embed(result.best_u, start)
+    theta = _snapped(space, space.embed(result.best_u, start))
     if not np.array_equal(theta, passes[-1].theta):              # the gate's answer
         record(theta, len(passes))
     kept = result.kept_at_start[result.best]

@@ -40,6 +40,7 @@ from mjx_shm.sweep.config import SweepConfig
 from mjx_shm.sweep.fitting import grid_space
 from mjx_shm.sweep.identify_step import identify_after_search
 from mjx_shm.sweep.runner import run_sweep
+from mjx_shm.sweep.store import SweepMismatch
 
 log = logging.getLogger(__name__)
 
@@ -169,7 +170,7 @@ def recover(config: SweepConfig, spec: RecoverySpec, out: str | Path) -> dict:
                         strategy=strategy, least_squares=ls,
                         identify=config.identify if spec.identify else None)
                     t0 = time.perf_counter()
-                    result = run_sweep(cfg, evaluator=ev, restart=True, progress=False)
+                    result = _run(cfg, ev)
                     wall = time.perf_counter() - t0
                     found = result.theta
                     c_found = float(result.passes[-1].total)
@@ -211,6 +212,17 @@ def recover(config: SweepConfig, spec: RecoverySpec, out: str | Path) -> dict:
     sets_df.to_parquet(out / "recovery_sets.parquet", index=False)
     (out / "recovery.md").write_text(summary_markdown(params_df, sets_df, config, spec))
     return {"params": params_df, "sets": sets_df}
+
+
+def _run(config: SweepConfig, evaluator):
+    """The sweep of one reference: resumed where its folder holds the same run (a recovery
+    study run again continues where it stopped), started afresh (the old folder moved aside,
+    and logged) where it holds another."""
+    try:
+        return run_sweep(config, evaluator=evaluator, progress=False)
+    except SweepMismatch as err:
+        log.info("recover: %s; starting it afresh", err)
+        return run_sweep(config, evaluator=evaluator, restart=True, progress=False)
 
 
 def _intervals(run_out: Path) -> dict[str, tuple[float, float]]:

@@ -239,6 +239,7 @@ class ResultStore:
             log.info("moved previous results to %s", self.moved_to)
         self.out.mkdir(parents=True, exist_ok=True)
         self.manifest = self._check(definition_hash, fingerprint, name)
+        self.previous_status = self.manifest.get("status")   # of the run found in the folder
         nodes = self.out / NODES
         self._old = pd.read_parquet(nodes) if nodes.exists() else records_frame([], "")
         passes = self.out / PASSES
