@@ -7,11 +7,16 @@
 name: demo
 
 # SYNTHETIC reference: gains simulated from the thesis's outcome set (Table 4-1) plus 5 %
-# noise, so the search has a known answer near thesis_grid. Not measured data.
+# noise, so the search has a known answer: thesis_grid. Not measured data.
 reference:
   synthetic: {params: thesis_grid, seed: 0, noise: 0.05}
 
-start: thesis_initial
+# The known answer's other 26 parameters, so the answer is within reach; the six tuned ones
+# start at Table 4-1's initial values (thesis_initial; Sto's 100000 lies above its grid and
+# the fit starts it at the grid's edge, 60000).
+start:
+  set: thesis_grid
+  values: {Sp: 80000, Ds: 950, Sto: 100000, Dsb: 800, Swx: 10000, Dwx: 10}
 
 simulation:
   timestep: 0.001

@@ -271,4 +271,17 @@ def summary_markdown(params: pd.DataFrame, sets: pd.DataFrame, config: SweepConf
             f"{s['on_node'].sum()} of {s['params'].sum()} | "
             f"{s['within_one'].sum()} of {s['params'].sum()} | {det_ok} | {cov_s} | "
             f"{s['wall_s'].median():.0f} |")
+    if params["label_at_truth"].astype(bool).any():
+        md += ["", "Per identify label at the truth (the noisy reference's analysis at the hidden "
+               "set): how often the answer is within one node, and how often its 95 % interval "
+               "covers the truth (the labels' calibration).", "",
+               "| strategy | condition | label at truth | parameters | within one node | "
+               "interval covers the truth |", "|---|---|---|---|---|---|"]
+        for (strategy, condition, label), p in params.groupby(
+                ["strategy", "condition", "label_at_truth"], sort=False):
+            cov = p[p["covered"].notna()]
+            md.append(f"| {strategy} | {condition} | {label or '-'} | {len(p)} | "
+                      f"{(p['node_error'].abs() <= 1).mean():.2f} | "
+                      + (f"{cov['covered'].astype(bool).mean():.2f}" if len(cov) else "-")
+                      + " |")
     return "\n".join(md) + "\n"
