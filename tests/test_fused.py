@@ -460,3 +460,48 @@ def test_fast_math_switch(monkeypatch):
     assert fused.FusedSimulator(rollout.SimConfig(), kernel="xla").tree.fast_math is True
     assert fused.FusedSimulator(rollout.SimConfig(), kernel="xla",
                                 fast_math=False).tree.fast_math is False
+
+
+class _RecordingRunner:
+    """Stands in for the kernel: each row's first response channel is the x motion of the
+    signal its weights select, sample by sample (what the kernel's `platform_value` reads)."""
+
+    def __init__(self, substeps):
+        self.substeps, self.calls = substeps, []
+
+    def excite(self, thetas, qpos, bristle, pose, amp, disp, vel):
+        amp, disp = np.asarray(amp), np.asarray(disp)
+        self.calls.append(amp.shape[1])
+        assert amp.shape[1] <= fused.MAX_KERNEL_SIGNALS
+        x = amp @ disp[0::3]                                        # (rows, T) the row's x
+        n = disp.shape[1] // self.substeps
+        segs = np.zeros((amp.shape[0], n, 3, 6))
+        segs[:, :, 0, 0] = x[:, self.substeps - 1::self.substeps][:, :n]
+        return segs, np.zeros(amp.shape[0], bool)
+
+
+def test_more_signals_than_one_kernel_call_reads_run_in_groups():
+    """30 rows, each with a signal of its own (an identify analysis's draws): the kernel is
+    called with at most MAX_KERNEL_SIGNALS signals at a time and every row gets its own."""
+    from mjx_shm.simulate import kernel as kernel_lib
+
+    assert fused.MAX_KERNEL_SIGNALS == kernel_lib.IN_WIDTH - kernel_lib.AMP
+    cfg = rollout.SimConfig(chunk_size=8, settle_time=0.1)
+    sim = fused.FusedSimulator(cfg, kernel="interpret", block=4)
+    runner = _RecordingRunner(cfg.substeps)
+    sim._runner = runner                        # the kernel itself: the heavy tests above
+    n = 30
+    sigs = [signal.random_vibration(duration=0.2, axis="xyz"[k % 3], seed=100 + k, fade_in=0.05)
+            for k in range(n)]
+    which = np.random.default_rng(0).permutation(n)
+    thetas = np.repeat(params.get_set("thesis_grid").to_array()[None], n, 0)
+    nq, pairs = sim.tree.nq, sim.geom.n_pairs
+    settled = {"qpos": np.zeros((n, nq)), "bristle": np.zeros((n, pairs, 3)),
+               "xpos": np.zeros((n, 4, 3)), "xmat": np.zeros((n, 4, 9))}
+    segs, div = sim.excite_rows(thetas, settled, sigs, which)
+    assert len(runner.calls) > 1 and max(runner.calls) <= fused.MAX_KERNEL_SIGNALS
+    for r in range(n):
+        disp, _ = rollout.stacked_translation([sigs[which[r]]])
+        want = disp[0, cfg.substeps - 1::cfg.substeps, 0][:segs.shape[1]]
+        np.testing.assert_array_equal(segs[r, :, 0, 0], want)
+    assert not div.any()

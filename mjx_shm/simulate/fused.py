@@ -24,6 +24,9 @@ from mjx_shm.simulate import contact, rollout, tree
 
 
 KERNELS = ("auto", "pallas", "interpret", "xla")
+# Signals one kernel call reads: one weight column per signal in the packed input row
+# (kernel.IN_WIDTH - kernel.AMP); a batch with more is run in groups (`excite_rows`).
+MAX_KERNEL_SIGNALS = 12
 
 
 FAST_MATH_ENV = "MJX_SHM_FAST_MATH"
@@ -131,6 +134,8 @@ class FusedSimulator(rollout.Simulator):
         if self._runner is None:
             return super().excite_rows(thetas, settled, signals, which)
         which = rollout.check_rows(signals, which)
+        if len(signals) > MAX_KERNEL_SIGNALS:
+            return self._excite_signal_groups(thetas, settled, signals, which)
         dtype = jnp.result_type(float)
         # at least 3 signals (zeros after the real ones; no row follows them), so runs with
         # one, two or three motions share one compiled kernel; the kernel reads signal s's
@@ -153,6 +158,28 @@ class FusedSimulator(rollout.Simulator):
             segs.append(np.asarray(s)[:keep])
             div.append(np.asarray(dv)[:keep])
         return np.concatenate(segs), np.concatenate(div)
+
+    def _excite_signal_groups(self, thetas, settled, signals, which):
+        """`excite_rows` with more signals than one kernel call reads (`MAX_KERNEL_SIGNALS`:
+        one weight column per signal in the packed input row): the rows in groups that follow
+        at most that many distinct signals, one kernel call per group (the groups' chains
+        run one after another), each row's results put back in its place. An identify
+        analysis's excitation draws or a recovery study's references give every row a
+        signal of its own."""
+        thetas = np.asarray(thetas)
+        used = np.unique(which)
+        segs = div = None
+        for lo in range(0, len(used), MAX_KERNEL_SIGNALS):
+            group = used[lo:lo + MAX_KERNEL_SIGNALS]
+            rows = np.flatnonzero(np.isin(which, group))
+            local = np.searchsorted(group, which[rows])
+            part = jax.tree_util.tree_map(lambda x: np.asarray(x)[rows], settled)
+            s, d = self.excite_rows(thetas[rows], part, [signals[k] for k in group], local)
+            if segs is None:
+                segs = np.zeros((len(which),) + np.shape(s)[1:], np.asarray(s).dtype)
+                div = np.zeros(len(which), bool)
+            segs[rows], div[rows] = s, d
+        return segs, div
 
     # ---- parameters -------------------------------------------------------------------
     def joint_params(self, theta, extra_damping=None):
