@@ -15,6 +15,10 @@
 #             for sweeps/thesis.yaml (docs/identify.md), its wall time and coverage (~5 min);
 #             central differences of 0.02 in u (RECOVERY_STEP): the GPU simulates in float32,
 #             where the default 1e-3 would difference round-off
+#   recover   `mjx-shm recover` on sweeps/thesis.yaml (all 32 parameters, 40 s records): one
+#             hidden set (RECOVER_HIDDEN), noise-free with the fit's own excitation, the
+#             strategies of RECOVER_STRATEGIES (default least_squares), to RECOVER_TIMEOUT s
+#             (default 540; ~5 min a least-squares fit, ~4 min a pair-wise one on an H100)
 #   native    the native CPU backend on all the host's cores (JAX on the CPU) (~1.5 min)
 #   warm      one sequential thesis pass, compiled first (bench/thesis_pass.py), with the
 #             long record and with ensemble 4 (~4 min)
@@ -80,6 +84,13 @@ recovery)
     t1=$(date +%s.%N)
     python3 -c "import sys; print('{\"what\": \"recovery_32_all\", \"wall_s\": %.1f}' % (
         float(sys.argv[2]) - float(sys.argv[1])))" "$t0" "$t1" | tee -a "$out/recovery.jsonl"
+    ;;
+recover)
+    timeout ${RECOVER_TIMEOUT:-540} python3 -m mjx_shm recover --sweep sweeps/thesis.yaml \
+        --hidden ${RECOVER_HIDDEN:-1} --conditions same --no-labels --no-identify \
+        --strategies ${RECOVER_STRATEGIES:-least_squares} --out "$out/recover" \
+        2>&1 | grep -v $F | grep -E "recover:|least squares: it|pass [0-9]+:|\|" | tail -60
+    cp "$out"/recover/recovery_*.parquet "$out"/recover/recovery.md "$out" 2>/dev/null
     ;;
 native)
     JAX_PLATFORMS=cpu timeout 100 python3 bench/native_bench.py --out "$out/native" \
