@@ -23,6 +23,7 @@ All references and results are SYNTHETIC: they test the search, not the model.
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 import time
 from pathlib import Path
@@ -201,7 +202,7 @@ def recover(config: SweepConfig, spec: RecoverySpec, out: str | Path) -> dict:
                         "gap_left": (c_found - c_truth) / gap if gap > 0 else np.nan,
                         "on_node": int((errs == 0).sum()), "within_one": int((errs <= 1).sum()),
                         "params": len(rows), "stop": result.stop_reason, "wall_s": wall,
-                        "synthetic": True})
+                        "noise": _fit_noise(run_out), "synthetic": True})
                     log.info("recover: set %d %s %s: R %.3g, %d of %d within one node, %.0f s",
                              k, condition, strategy, set_rows[-1]["gap_left"],
                              set_rows[-1]["within_one"], len(rows), wall)
@@ -225,6 +226,16 @@ def _run(config: SweepConfig, evaluator):
         return run_sweep(config, evaluator=evaluator, restart=True, progress=False)
 
 
+def _fit_noise(run_out: Path) -> float:
+    """The criterion's estimation noise at the answer that the strategy measured (manifest
+    `fit.noise`; 0 where it measured none, nan for the pair-wise search)."""
+    try:
+        fit = json.loads((run_out / "sweep.json").read_text()).get("fit")
+    except (OSError, ValueError):
+        return np.nan
+    return float(fit.get("noise", np.nan)) if fit else np.nan
+
+
 def _intervals(run_out: Path) -> dict[str, tuple[float, float]]:
     """The sweep's own identify intervals at its answer, where it ran."""
     path = run_out / "identify.parquet"
@@ -237,11 +248,11 @@ def _intervals(run_out: Path) -> dict[str, tuple[float, float]]:
 AT_TRUTH_RTOL = 1e-6     # C_found within this fraction of C_start - C_truth counts as the truth's
 
 
-def at_or_below_truth(sets: pd.DataFrame) -> pd.Series:
-    """Per fit: the criterion found is at or below the truth's (within `AT_TRUTH_RTOL` of the
-    start's gap: a noise-free truth's criterion is 0 up to round-off)."""
+def at_or_below_truth(sets: pd.DataFrame, margin=0.0) -> pd.Series:
+    """Per fit: the criterion found is at or below the truth's plus `margin` (and within
+    `AT_TRUTH_RTOL` of the start's gap: a noise-free truth's criterion is 0 up to round-off)."""
     gap = (sets["criterion_start"] - sets["criterion_truth"]).abs()
-    return sets["criterion_found"] <= sets["criterion_truth"] + AT_TRUTH_RTOL * gap
+    return sets["criterion_found"] <= sets["criterion_truth"] + margin + AT_TRUTH_RTOL * gap
 
 
 def summary_markdown(params: pd.DataFrame, sets: pd.DataFrame, config: SweepConfig,
@@ -253,10 +264,13 @@ def summary_markdown(params: pd.DataFrame, sets: pd.DataFrame, config: SweepConf
           f"values. Conditions: same = noise-free with the fit's excitation, other = "
           f"noise-free with another excitation, noisy = {spec.noise:g} relative noise with "
           f"another excitation. R = (C_found - C_truth) / (C_start - C_truth).", "",
+          "C_found <= C_truth counts the fits whose criterion is at or below the truth's; "
+          "'+ noise' allows the criterion's estimation noise at the answer, the margin within "
+          "which the least-squares strategy undoes moves (docs/search.md).", "",
           "| strategy | condition | sets | median R | max R | C_found <= C_truth | "
-          "on node | within one node | determined at truth within one node | "
-          "95 % intervals covering (determined + weakly) | median wall s |",
-          "|---|---|---|---|---|---|---|---|---|---|---|"]
+          "C_found <= C_truth + noise | on node | within one node | determined at truth "
+          "within one node | 95 % intervals covering (determined + weakly) | median wall s |",
+          "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for (strategy, condition), s in sets.groupby(["strategy", "condition"], sort=False):
         p = params[(params["strategy"] == strategy) & (params["condition"] == condition)]
         det = p[p["label_at_truth"] == "determined"]
@@ -268,6 +282,7 @@ def summary_markdown(params: pd.DataFrame, sets: pd.DataFrame, config: SweepConf
             f"| {strategy} | {condition} | {len(s)} | {s['gap_left'].median():.3g} | "
             f"{s['gap_left'].max():.3g} | "
             f"{int(at_or_below_truth(s).sum())} of {len(s)} | "
+            f"{int(at_or_below_truth(s, s['noise'].fillna(0.0)).sum())} of {len(s)} | "
             f"{s['on_node'].sum()} of {s['params'].sum()} | "
             f"{s['within_one'].sum()} of {s['params'].sum()} | {det_ok} | {cov_s} | "
             f"{s['wall_s'].median():.0f} |")
