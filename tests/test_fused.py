@@ -462,7 +462,7 @@ def test_fast_math_switch(monkeypatch):
                                 fast_math=False).tree.fast_math is False
 
 
-class _RecordingRunner:
+class _SignalRecordingRunner:
     """Stands in for the kernel: each row's first response channel is the x motion of the
     signal its weights select, sample by sample (what the kernel's `platform_value` reads)."""
 
@@ -488,7 +488,7 @@ def test_more_signals_than_one_kernel_call_reads_run_in_groups():
     assert fused.MAX_KERNEL_SIGNALS == kernel_lib.IN_WIDTH - kernel_lib.AMP
     cfg = rollout.SimConfig(chunk_size=8, settle_time=0.1)
     sim = fused.FusedSimulator(cfg, kernel="interpret", block=4)
-    runner = _RecordingRunner(cfg.substeps)
+    runner = _SignalRecordingRunner(cfg.substeps)
     sim._runner = runner                        # the kernel itself: the heavy tests above
     n = 30
     sigs = [signal.random_vibration(duration=0.2, axis="xyz"[k % 3], seed=100 + k, fade_in=0.05)

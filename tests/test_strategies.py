@@ -62,11 +62,16 @@ VERTICAL = {
 }
 
 
-def test_pairwise_is_the_thesis_search_as_before(tmp_path):
+def test_pairwise_is_the_thesis_search_as_before(tmp_path, monkeypatch):
     want = json.loads(GOLDEN.read_text())
     config = parse_config(GOLDEN_DEF)
     assert config.definition_hash() == want["definition_hash"]
+    monkeypatch.chdir(tmp_path)
     result = run_sweep(config, out=tmp_path / "out", progress=False)
+    # the synthetic reference is cached in the folder written, not in the definition's
+    # default output (results/golden under the current directory)
+    assert (tmp_path / "out" / "reference_synthetic.parquet").is_file()
+    assert not (tmp_path / "results").exists()
     nodes = pd.read_parquet(tmp_path / "out" / "nodes.parquet")
     assert nodes["chosen"].tolist() == want["chosen"]
     np.testing.assert_allclose(nodes["criterion"], want["criterion"], rtol=GOLDEN_RTOL, atol=0)

@@ -15,6 +15,7 @@ import logging
 import time
 from pathlib import Path
 
+import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
@@ -341,6 +342,8 @@ def _cached_synthetic(spec, settings: SimSettings, path: Path,
     long record whatever `settings.ensemble` (`synthesize_table`), so its key ignores it."""
     key = json.dumps({"spec": dataclasses.asdict(spec),
                       "settings": settings.long_record().physics(),
+                      # the gains' precision: a float32 reference is not a float64 run's
+                      "float": np.dtype(jnp.result_type(float)).name,
         "model": hashlib.sha256((builder.SCENE_XML.read_text() + builder.BODY_XML.read_text())
                                 .encode()).hexdigest(),
         "contact_law": contact.LAW_VERSION}, sort_keys=True)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 from mjx_shm.search.loop import Evaluator, SearchResult, search
@@ -164,7 +165,9 @@ def run_sweep(config: SweepConfig, evaluator: Evaluator | None = None,
         if removed:
             log.info("removed %d temporary file(s) left by an interrupted run", removed)
         if evaluator is None:
-            evaluator = build_default_evaluator(config)
+            # its synthetic reference is cached in the folder written, `out`
+            evaluator = build_default_evaluator(
+                config if Path(config.output) == out else replace(config, output=out))
         store = ResultStore(out, definition_hash=config.definition_hash(),
                             fingerprint=evaluator.fingerprint(),
                             criterion_name=config.criterion.name, name=config.name)
