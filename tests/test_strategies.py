@@ -58,6 +58,7 @@ VERTICAL = {
     "criterion": "new",
     "pairs": [{"motion": "vertical", "params": p, "grid": "table"}
               for p in (["Swt", "Dwt"], ["Sp", "Ds"], ["Sth", "Dss"])],
+    "loop": {"max_passes": 2},      # the pair-wise runs' limit (least squares by default)
     "batch": {"chunk_size": 16},
 }
 
