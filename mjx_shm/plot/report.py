@@ -248,11 +248,18 @@ def _determined_section(out: Path, manifest: dict, crit_name: str, synthetic: bo
     fit = manifest.get("fit", {})
     md += [f"- Criterion: {CRITERION_TEXT.get(crit_name, crit_name or 'unknown')}."]
     if fit:
-        md.append(f"- Strategy: {fit.get('strategy')} ({fit.get('starts', 1)} start(s)), stop "
-                  f"{fit.get('stop_reason')}; the criterion's estimation noise at the answer "
-                  f"(other excitation draws): {_fmt(fit.get('noise'))}. Moves that did not "
-                  f"beat it were undone: "
-                  f"{', '.join(fit.get('kept_at_start', [])) or 'none'} kept at the start.")
+        head = (f"- Strategy: {fit.get('strategy')} ({fit.get('starts', 1)} start(s)), stop "
+                f"{fit.get('stop_reason')}; ")
+        if fit.get("noise"):
+            md.append(head + f"the criterion's estimation noise at the answer (other "
+                      f"excitation draws): {_fmt(fit.get('noise'))}. Moves that did not beat "
+                      f"it were undone: {', '.join(fit.get('kept_at_start', [])) or 'none'} "
+                      f"kept at the start.")
+        else:
+            md.append(head + "no excitation draws (the reference shares the model's "
+                      "excitation, so they would measure nothing it contains): every move "
+                      "stands, and the labels above say what the reference's noise leaves "
+                      "undetermined.")
     elif manifest:
         md.append("- Strategy: pairwise (the thesis's two-parameter grid search).")
     unreachable = _unreachable(out, manifest) if synthetic else []
