@@ -135,3 +135,19 @@ def test_settings_are_checked():
         ls.LeastSquaresSettings(starts=0)
     with pytest.raises(ValueError, match="step"):
         ls.LeastSquaresSettings(step=0.0)
+
+
+def test_documented_defaults_are_the_code_s():
+    """docs/sweeps.md lists every `loop.least_squares` key with its default as `key` (value:
+    each must be the dataclass's default, so the page cannot go stale."""
+    import dataclasses
+    import re
+    from pathlib import Path
+
+    text = (Path(__file__).parents[1] / "docs" / "sweeps.md").read_text()
+    block = text.split("`least_squares:` keys", 1)[1].split("**Concurrent schedule.**", 1)[0]
+    documented = dict(re.findall(r"`(\w+)`\s+\(([-0-9.e]+)", block))
+    defaults = {f.name: f.default for f in dataclasses.fields(ls.LeastSquaresSettings)}
+    assert set(documented) == set(defaults)
+    for name, value in documented.items():
+        assert float(value) == pytest.approx(defaults[name]), name
