@@ -9,6 +9,7 @@ A recovered parameter must be within ONE grid node of its hidden value.
 """
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -192,3 +193,18 @@ def test_an_interrupted_fit_resumes_on_the_same_path(tmp_path, monkeypatch):
     np.testing.assert_array_equal(again.theta, whole.theta)
     assert again.n_evaluated == 0
     assert json.loads((tmp_path / "cut" / "sweep.json").read_text())["run_evaluated"] == 0
+
+
+@pytest.mark.parametrize("args, match", [
+    (["--hidden", "0"], "--hidden must be >= 1"),
+    (["--conditions", "same,windy"], r"unknown condition\(s\) \['windy'\]"),
+    (["--strategies", "grid"], r"unknown strategy\(ies\) \['grid'\]"),
+    (["--noise", "-0.1"], "--noise must be >= 0"),
+])
+def test_recover_refuses_bad_options_in_one_line(tmp_path, capsys, args, match):
+    path = tmp_path / "s.yaml"
+    path.write_text(yaml.safe_dump(VERTICAL, sort_keys=False))
+    assert cli.main(["recover", "--sweep", str(path), "--out", str(tmp_path / "r"), *args]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and re.search(match, err[0]), err
+    assert not (tmp_path / "r").exists()

@@ -36,7 +36,7 @@ from mjx_shm.model import names
 from mjx_shm.search import evaluate
 from mjx_shm.search.least_squares import LeastSquaresSettings
 from mjx_shm.simulate.simulation import Simulation
-from mjx_shm.sweep.blocks import ReferenceSpec
+from mjx_shm.sweep.blocks import STRATEGIES, ReferenceSpec
 from mjx_shm.sweep.config import SweepConfig
 from mjx_shm.sweep.fitting import grid_space
 from mjx_shm.sweep.identify_step import identify_after_search
@@ -80,6 +80,10 @@ class RecoverySpec:
         if bad or not self.conditions:
             raise ValueError(f"recover: unknown condition(s) {bad} (valid: "
                              f"{', '.join(CONDITIONS)})")
+        bad = [s for s in self.strategies if s not in STRATEGIES]
+        if bad or not self.strategies:
+            raise ValueError(f"recover: unknown strategy(ies) {bad} (valid: "
+                             f"{', '.join(STRATEGIES)})")
 
 
 def grid_axes(config: SweepConfig) -> dict[str, np.ndarray]:
