@@ -57,7 +57,7 @@ def test_central_difference_equals_the_analytic_jacobian():
     u = p.space.to_u(START)
     centre, jac, bad = ls.central_difference(p.evaluate, u[None], 1e-4)
     th = p.space.to_theta(u)
-    a, k, c = th[0] / 1e5, th[1] / 1e4, th[2] / 1000.0
+    a, k = th[0] / 1e5, th[1] / 1e4
     # d/du_i = d/dtheta_i * (theta_i + offset_i)
     dth = np.exp(u)
     want = np.stack([np.exp(-k * T) / 1e5 * dth[0], -a * T * np.exp(-k * T) / 1e4 * dth[1],

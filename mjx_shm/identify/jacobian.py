@@ -28,7 +28,7 @@ from mjx_shm.criterion import residuals as residuals_lib
 from mjx_shm.search.space import LogSpace
 from mjx_shm.model import names
 from mjx_shm.response import spectra
-from mjx_shm.search import evaluate, objective
+from mjx_shm.search import evaluate, least_squares, objective
 from mjx_shm.simulate.settings import SimSettings
 from mjx_shm.simulate.simulation import Simulation
 from mjx_shm.simulate import rollout
@@ -68,7 +68,8 @@ def simulated_residuals(sim: Simulation, lay: residuals_lib.ResidualLayout, spac
 
 
 def central_difference(fn: Callable, u0, step: float = STEP):
-    """Residuals and central-difference Jacobians of N base points in one call of `fn`.
+    """Residuals and central-difference Jacobians of N base points in one call of `fn`
+    (`search.least_squares.central_difference`, the fit's own, on a residual-only function).
 
     Args:
       fn: u (M, P) -> (residuals (M, R), diverged (M,)).
@@ -80,19 +81,16 @@ def central_difference(fn: Callable, u0, step: float = STEP):
       for (P,) input the leading N axis is dropped.
     """
     u0 = np.asarray(u0, dtype=float)
-    single = u0.ndim == 1
-    u0 = np.atleast_2d(u0)                                             # (N, P)
-    n, p = u0.shape
-    eye = np.eye(p) * step                                             # (P, P)
-    rows = np.concatenate([u0[:, None, :], u0[:, None, :] + eye[None],
-                           u0[:, None, :] - eye[None]], axis=1)        # (N, 2P+1, P)
-    r, div = fn(rows.reshape(n * (2 * p + 1), p))
-    r = np.asarray(r).reshape(n, 2 * p + 1, -1)                        # (N, 2P+1, R)
-    div = np.asarray(div).reshape(n, 2 * p + 1).any(axis=1)            # (N,)
-    jac = (r[:, 1:p + 1] - r[:, p + 1:]).transpose(0, 2, 1) / (2 * step)   # (N, R, P)
-    if single:
-        return r[0, 0], jac[0], bool(div[0])
-    return r[:, 0], jac, div
+
+    def rows(u, _fit):
+        r, div = fn(u)
+        div = np.asarray(div, dtype=bool)
+        return least_squares.Evaluation(np.asarray(r), np.zeros(len(div)), div)
+
+    centre, jac, div = least_squares.central_difference(rows, np.atleast_2d(u0), step)
+    if u0.ndim == 1:
+        return centre.residuals[0], jac[0], bool(div[0])
+    return centre.residuals, jac, div
 
 
 def autodiff_jacobian(settings: SimSettings, lay: residuals_lib.ResidualLayout,

@@ -190,7 +190,8 @@ def central_difference(fn: Callable, u0, step: float, fit=None):
       fit: (N,) the fit of each point (default 0..N-1).
 
     Returns:
-      (Evaluation of the N centres, J (N, R, P), diverged (N,): any of a point's 2P + 1 rows).
+      (Evaluation of the N centres, J (N, R, P), diverged (N,): any of a point's 2P + 1 rows
+      diverged).
     """
     u0 = np.atleast_2d(np.asarray(u0, dtype=float))                   # (N, P)
     n, p = u0.shape
@@ -204,7 +205,7 @@ def central_difference(fn: Callable, u0, step: float, fit=None):
     crit = np.asarray(ev.criterion, float).reshape(n, 2 * p + 1)
     jac = (r[:, 1:p + 1] - r[:, p + 1:]).transpose(0, 2, 1) / (2 * step)   # (N, R, P)
     centre = Evaluation(r[:, 0], crit[:, 0], div[:, 0])
-    return centre, jac, div.any(axis=1) | ~np.isfinite(jac).all(axis=(1, 2))
+    return centre, jac, div.any(axis=1)
 
 
 def _rss(r: np.ndarray) -> np.ndarray:
@@ -283,8 +284,9 @@ def iterate(problem: Problem, u_start: np.ndarray, settings: LeastSquaresSetting
         todo = [i for i in idx if i not in jacobians
                 or not np.array_equal(jacobians[i][0], state.u[i])]
         if todo:
-            centre, jac, bad = central_difference(problem.evaluate, state.u[todo], settings.step,
+            centre, jac, div = central_difference(problem.evaluate, state.u[todo], settings.step,
                                                   np.asarray(todo))
+            bad = div | ~np.isfinite(jac).all(axis=(1, 2))
             n_rows += len(todo) * (2 * p + 1)
             for k, i in enumerate(todo):
                 jacobians[i] = (state.u[i].copy(), centre.residuals[k], jac[k], bool(bad[k]))
@@ -395,9 +397,9 @@ def fit(problem: Problem, u0: np.ndarray, settings: LeastSquaresSettings = Least
                                     on_iteration=on_iteration, state=state)
     u, crit = last.best_u.copy(), last.best_criterion.copy()
     stop = list(last.stop)
-    noise = np.asarray(problem.noise(u), float) * (settings.noise_draws > 0)
+    noise = np.asarray(problem.noise(u), float) if settings.noise_draws > 0 else np.zeros(n)
     kept: list[tuple[str, ...]] = [() for _ in range(n)]
-    if settings.noise_draws > 0 and np.any(noise > 0):
+    if np.any(noise > 0):
         keep, rows = gate(problem, u, u_start, crit, noise, settings.noise_factor)
         n_rows += rows
         reverted = (u != u_start) & ~keep

@@ -25,7 +25,6 @@ import numpy as np
 from mjx_shm.criterion import reference as reference_lib
 from mjx_shm.criterion import residuals as residuals_lib
 from mjx_shm.identify import excitation as excitation_lib
-from mjx_shm.model import names
 from mjx_shm.search import evaluate, least_squares
 from mjx_shm.search.grid import PairGrid
 from mjx_shm.search.loop import NodeCache, SearchResult, node_key, pass_end
