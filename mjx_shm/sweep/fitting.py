@@ -214,10 +214,11 @@ def fit_sweep(config, evaluator, store, start: np.ndarray, cache: NodeCache,
         store.save_text(FIT_STATE, json.dumps({"key": key, "state": _state_to_json(state)}))
 
     done = store.manifest.get("fit") if store.previous_status == "finished" else None
-    if done and done.get("strategy") == "least_squares" and len(store.stored_pass_thetas()):
+    stored = store.stored_pass_thetas()
+    if done and done.get("strategy") == "least_squares" and len(stored):
         # a finished fit of this definition: replayed from its stored rows, nothing simulated
         log.info("least squares: the fit in %s is finished; replaying it", store.out)
-        for it, theta in enumerate(store.stored_pass_thetas()):
+        for it, theta in enumerate(stored):
             record(theta, it)
         return SearchResult(theta=passes[-1].theta, passes=tuple(passes), steps=(),
                             stop_reason=done["stop_reason"], n_evaluated=0,
@@ -226,7 +227,7 @@ def fit_sweep(config, evaluator, store, start: np.ndarray, cache: NodeCache,
     if resumed is not None:
         log.info("least squares: resuming after iteration %d", resumed.iteration)
         # the stored passes of the iterations done are replayed from the cache
-        for it, theta in enumerate(store.stored_pass_thetas()[:resumed.iteration + 1]):
+        for it, theta in enumerate(stored[:resumed.iteration + 1]):
             record(theta, it)
     log.info("least squares: %d free parameters (%s), %d start(s), %s", space.size,
              ", ".join(space.names), n_fits,
