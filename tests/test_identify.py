@@ -33,7 +33,7 @@ from mjx_shm.search.space import LogSpace
 from mjx_shm.model import names, params as params_lib
 from mjx_shm.search import objective as objective_lib
 from mjx_shm.simulate.settings import SimSettings
-from mjx_shm.sweep.config import ConfigError, IdentifySpec, parse_config
+from mjx_shm.sweep.config import ConfigError, IdentifySpec, load_config, parse_config
 
 _TOLERANCE = 1e-9           # linear algebra against numpy's own answer
 _JAC_TOLERANCE = 1e-6       # central differences (step 1e-4) against forward-mode autodiff
@@ -282,3 +282,42 @@ def test_sweep_identify_step_and_cli_end_to_end(tmp_path, capsys):
     assert {"hidden", "recovered", "error_grid_steps", "error_pct", "covered"} <= set(table)
     assert (rec / "plots" / "identify_recovery.png").is_file()
     assert "Recovery study (SYNTHETIC references)" in (rec / "identify_report.md").read_text()
+
+
+def test_interval_scale_widens_half_widths_and_labels_follow():
+    """A calibration factor k multiplies every half width in u exactly, and the labels are
+    those of the scaled widths (a factor 2 within log 2 at k = 1 is not at k = 3)."""
+    space = LogSpace.of(("Sp", "Ds", "Sto"))
+    half = np.array([0.3, 0.5, 1.5]) * information.DETERMINED
+    jac = np.diag(information.Z95 / half)
+    u0 = np.mean(space.u_bounds(), axis=0)
+    plain = information.analyse(jac, np.zeros(3), space, u0, sigma=1.0)
+    wide = information.analyse(jac, np.zeros(3), space, u0, sigma=1.0, interval_scale=3.0)
+    u_hi = lambda an: np.log(an.upper + space.offset) - u0            # noqa: E731
+    np.testing.assert_allclose(u_hi(plain), half, rtol=1e-12)
+    np.testing.assert_allclose(u_hi(wide), 3.0 * half, rtol=1e-12)
+    assert plain.label == ("determined", "determined", "weakly determined")
+    assert wide.label == ("determined", "weakly determined", "not determined")
+    assert wide.table()["interval_scale"].eq(3.0).all()
+    with pytest.raises(ValueError, match="interval_scale"):
+        information.analyse(jac, np.zeros(3), space, u0, sigma=1.0, interval_scale=0.5)
+
+
+def test_identify_calibration_key_reads_a_recovery_studys_file(tmp_path):
+    base = {"reference": {"synthetic": {"params": "thesis_grid"}},
+            "pairs": [{"motion": "vertical", "params": ["Sp", "Ds"],
+                       "grid": {"Sp": {"values": [80000, 95000]}, "Ds": {"values": [0, 750]}}}]}
+    (tmp_path / "calibration.json").write_text('{"interval_scale": 2.5, "synthetic": true}')
+    yaml_path = tmp_path / "s.yaml"
+    yaml_path.write_text(yaml.safe_dump(base | {"identify": {"calibration": "calibration.json"}}))
+    spec = load_config(yaml_path).identify
+    assert spec.interval_scale == 2.5 and spec.calibration == tmp_path / "calibration.json"
+    assert parse_config(base | {"identify": {"interval_scale": 1.5}}).identify.interval_scale == 1.5
+    (tmp_path / "bad.json").write_text('{"interval_scale": 0.5}')
+    (tmp_path / "junk.json").write_text('not json')
+    for bad in ({"interval_scale": 0.9}, {"interval_scale": 2, "calibration": "calibration.json"},
+                {"calibration": "missing.json"}, {"calibration": "bad.json"},
+                {"calibration": "junk.json"}):
+        yaml_path.write_text(yaml.safe_dump(base | {"identify": bad}))
+        with pytest.raises((ConfigError, FileNotFoundError), match="identify"):
+            load_config(yaml_path)

@@ -114,6 +114,10 @@ def test_recovery_tables_are_labelled_synthetic(vertical_recovery):
     assert res["params"]["synthetic"].all() and res["sets"]["synthetic"].all()
     text = (folder / "recovery.md").read_text()
     assert "SYNTHETIC" in text and "| least_squares | same | 2 |" in text
+    # no other-excitation fit, nothing to calibrate: the file says so with a scale of 1
+    cal = json.loads((folder / "calibration.json").read_text())
+    assert cal["interval_scale"] == 1.0 and cal["parameters"] == 0 and cal["synthetic"]
+    assert "Interval calibration" in text
     ref = pd.read_parquet(folder / "set_0" / "reference_same.parquet")
     assert len(ref) > 0
     # every hidden value is a grid node, and the untuned parameters are the start's
@@ -208,3 +212,36 @@ def test_recover_refuses_bad_options_in_one_line(tmp_path, capsys, args, match):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and re.search(match, err[0]), err
     assert not (tmp_path / "r").exists()
+
+
+def test_interval_calibration_is_the_coverage_quantile():
+    """`recovery.calibration` on a table whose interval ratios are known: the scale is their
+    95 % quantile (never below 1), only the sweep's strategy, the other-excitation conditions
+    and determined/weakly labels count, and the leave-one-set-out coverage applies the other
+    sets' factor to each set."""
+    rng = np.random.default_rng(1)
+    rows = []
+    for k in range(10):
+        for j in range(10):
+            rows.append({"set": k, "condition": "noisy", "strategy": "least_squares",
+                         "label_at_truth": "determined", "interval_ratio": rng.exponential(1.0)})
+    rows += [{"set": 0, "condition": "same", "strategy": "least_squares",
+              "label_at_truth": "determined", "interval_ratio": 100.0},
+             {"set": 0, "condition": "noisy", "strategy": "pairwise",
+              "label_at_truth": "determined", "interval_ratio": 100.0},
+             {"set": 0, "condition": "noisy", "strategy": "least_squares",
+              "label_at_truth": "not determined", "interval_ratio": 100.0}]
+    df = pd.DataFrame(rows)
+    cal = recovery.calibration(df, "least_squares")
+    counted = df.iloc[:100]["interval_ratio"].to_numpy()
+    assert cal["parameters"] == 100
+    assert cal["interval_scale"] == pytest.approx(np.quantile(counted, 0.95, method="higher"))
+    assert cal["coverage_uncalibrated"] == pytest.approx(np.mean(counted <= 1.0))
+    assert cal["coverage_calibrated_in_sample"] >= 0.95
+    held = [r <= max(1.0, np.quantile(counted[np.arange(100) // 10 != k], 0.95,
+                                      method="higher"))
+            for k in range(10) for r in counted[k * 10:(k + 1) * 10]]
+    assert cal["coverage_cross_validated"] == pytest.approx(np.mean(held))
+    tight = df.assign(interval_ratio=df["interval_ratio"] * 1e-3)
+    assert recovery.calibration(tight, "least_squares")["interval_scale"] == 1.0
+    assert recovery.calibration(df.iloc[:0], "least_squares")["parameters"] == 0

@@ -31,6 +31,13 @@ where the noise level is given and there is no excitation term); correlations an
 from C. The information matrix, its eigen-decomposition and the
 eigen half widths stay the noise-only ones (J^T J / sigma^2, sigma from the whole RSS).
 
+Calibration. The intervals are linearised: where the criterion surface is far from quadratic
+over the excitation's scatter (dampings near 0, thin resonance peaks) they are too narrow. A
+recovery study through the sweep (`mjx-shm recover`) measures how far the found values lie
+from known answers in units of their half widths and writes the factor that makes 95 % of
+them covered (calibration.json); `interval_scale` multiplies every half width by it, and the
+labels follow the scaled widths.
+
 Labels (thresholds in u, i.e. in factors of theta + offset):
   determined          1.96 se < log 2   (the 95 % interval lies within a factor 2 either way)
   weakly determined   1.96 se < log 10  (within a decade)
@@ -105,6 +112,8 @@ class Identifiability:
       excitation_draws: M (0: no excitation term); excitation_scale: its scale.
       excitation_shift: (P,) mean of delta_u_m: how far the fit would move on average were
         the model's record another (minus it: the model's own record's part of the error).
+      quantile: (P,) the factor on se of each 95 % half width (t quantile x interval_scale).
+      interval_scale: the calibration factor applied (1: uncalibrated; module docstring).
     """
 
     names: tuple[str, ...]
@@ -131,6 +140,7 @@ class Identifiability:
     excitation_scale: float
     excitation_shift: np.ndarray
     quantile: np.ndarray
+    interval_scale: float = 1.0
 
     @property
     def excitation_share(self) -> np.ndarray:
@@ -148,7 +158,8 @@ class Identifiability:
                              "se_u_noise": self.se_noise, "se_u_excitation": self.se_excitation,
                              "se_u_noise_only": self.se_noise_only,
                              "excitation_share": self.excitation_share,
-                             "excitation_draws": self.excitation_draws})
+                             "excitation_draws": self.excitation_draws,
+                             "quantile": self.quantile, "interval_scale": self.interval_scale})
 
     def eigen_table(self) -> pd.DataFrame:
         """One row per eigen-direction: eigenvalue, 1.96/sqrt(eigenvalue) (the 95 % half width
@@ -201,7 +212,8 @@ def label_of(se: np.ndarray, eigvals: np.ndarray, eigvecs: np.ndarray,
 
 def analyse(jac: np.ndarray, r: np.ndarray, space: LogSpace, u: np.ndarray,
             sigma: float | np.ndarray | None = None,
-            excitation: Excitation | None = None) -> Identifiability:
+            excitation: Excitation | None = None,
+            interval_scale: float = 1.0) -> Identifiability:
     """Gauss-Newton identifiability at u.
 
     Args:
@@ -213,7 +225,13 @@ def analyse(jac: np.ndarray, r: np.ndarray, space: LogSpace, u: np.ndarray,
         per-channel noise (e.g. from coherence), used to whiten J, r and the draws.
       excitation: draws of the excitation's part of the residuals (`Excitation`), or None
         for the noise-only analysis.
+      interval_scale: factor (>= 1) on every interval's half width and so on the labels: a
+        recovery study's calibration (`mjx-shm recover`, calibration.json), where the
+        linearised intervals proved too narrow for this sweep's data; 1: uncalibrated.
     """
+    if not (np.isfinite(interval_scale) and interval_scale >= 1.0):
+        raise ValueError(f"analyse: interval_scale must be a finite number >= 1, got "
+                         f"{interval_scale!r}")
     jac, r, u = (np.asarray(x, dtype=float) for x in (jac, r, u))
     n_r, p = jac.shape
     if r.shape != (n_r,) or u.shape != (p,) or p != space.size:
@@ -258,7 +276,7 @@ def analyse(jac: np.ndarray, r: np.ndarray, space: LogSpace, u: np.ndarray,
     corr = np.where(np.outer(np.isfinite(se) & (sd > 0), np.isfinite(se) & (sd > 0)), corr,
                     np.nan)
     q = t_quantile(root(cov_noise), root(cov_exc), n_r - p if sigma is None else np.inf,
-                   0 if d is None else len(d))
+                   0 if d is None else len(d)) * float(interval_scale)
     half = q * se
     lo = np.where(np.isfinite(half), space.to_theta(u - np.where(np.isfinite(half), half, 0)),
                   space.lower)
@@ -272,4 +290,4 @@ def analyse(jac: np.ndarray, r: np.ndarray, space: LogSpace, u: np.ndarray,
         se_excitation=root(cov_exc), se_noise_only=np.where(in_null, np.inf, root(inv)),
         excitation_draws=0 if d is None else len(d),
         excitation_scale=0.0 if d is None else excitation.scale, excitation_shift=shift,
-        quantile=q)
+        quantile=q, interval_scale=float(interval_scale))

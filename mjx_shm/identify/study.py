@@ -60,6 +60,8 @@ class IdentifySettings:
       excitation_draws: M draws of the excitation term (excitation.py); None: auto (8 where
         the reference's excitation differs from the model's, 0 where it is the same).
       recovery: a `RecoverySettings`, or None for no recovery study.
+      interval_scale: calibration factor (>= 1) on the intervals' half widths and labels
+        (`information.analyse`; a recovery study's calibration.json), 1: uncalibrated.
     """
 
     params: tuple[str, ...]
@@ -71,8 +73,12 @@ class IdentifySettings:
     sigma: str = "residuals"
     excitation_draws: int | None = None
     recovery: recovery_lib.RecoverySettings | None = None
+    interval_scale: float = 1.0
 
     def __post_init__(self):
+        if not (np.isfinite(self.interval_scale) and self.interval_scale >= 1.0):
+            raise ValueError(f"interval_scale must be a finite number >= 1, got "
+                             f"{self.interval_scale!r}")
         if self.jacobian not in JACOBIAN_MODES:
             raise ValueError(f"jacobian must be one of {', '.join(JACOBIAN_MODES)}, "
                              f"got {self.jacobian!r}")
@@ -189,7 +195,8 @@ def identify_at(settings: SimSettings, reference: reference_lib.Reference, theta
     if ids.sigma == "coherence" and sigma is None:
         log.warning("identify: the reference has no coherence; noise from the residuals")
     an = information.analyse(jac, r0, space, u0, sigma,
-                             excitation=None if draws is None else draws.excitation)
+                             excitation=None if draws is None else draws.excitation,
+                             interval_scale=ids.interval_scale)
     summary = an.table()
     summary["criterion"] = ids.criterion
     summary["sigma"] = an.sigma
@@ -257,6 +264,16 @@ def excitation_line(an, exc: dict | None) -> str:
             f"sigma_n, is {an.sigma_noise:.4g} (sigma of the whole RSS {an.sigma:.4g}).")
 
 
+def calibration_line(an) -> str:
+    """Whether the intervals are calibrated (information.py, "Calibration")."""
+    if an.interval_scale == 1.0:
+        return ("Intervals: linearised and uncalibrated; a recovery study of this sweep "
+                "(`mjx-shm recover`) measures their coverage and the factor that calibrates "
+                "them (`identify: {calibration: .../calibration.json}`).")
+    return (f"Intervals: calibrated, every half width times {an.interval_scale:.3g} (a recovery "
+            f"study's calibration.json), and the labels follow the scaled widths.")
+
+
 def report_lines(an, summary, cmp, rec, synthetic: bool, ids: IdentifySettings, wall,
                  exc: dict | None = None) -> list[str]:
     """The markdown section (also embedded in a sweep's report.md)."""
@@ -269,6 +286,7 @@ def report_lines(an, summary, cmp, rec, synthetic: bool, ids: IdentifySettings, 
           f"include the excitation term where it is on. Labels: "
           f"determined if the 95 % interval is within a factor 2 (1.96 se_u < log 2), weakly "
           f"if within a factor 10, else not determined.", "", excitation_line(an, exc), "",
+          calibration_line(an), "",
           "| parameter | value | se (log) | se, noise only | 95 % interval | label |",
           "|---|---|---|---|---|---|"]
     md += [f"| {r.param} | {r.value:.4g} | {_g(r.se_u)} | {_g(r.se_u_noise_only)} | "

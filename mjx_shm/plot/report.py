@@ -238,9 +238,14 @@ def _determined_section(out: Path, manifest: dict, crit_name: str, synthetic: bo
             listed = ", ".join(f"{r.param} ({_fmt(r.ci95_lower)} .. {_fmt(r.ci95_upper)})"
                                for r in rows.itertuples()) or "none"
             md.append(f"- **{label}** ({len(rows)}): {listed}")
+        k = float(summary["interval_scale"].iloc[0]) if "interval_scale" in summary else 1.0
+        calibrated = (f"calibrated by a recovery study (half widths x {k:.3g})" if k != 1.0
+                      else "linearised and uncalibrated (a recovery study, `mjx-shm recover`, "
+                           "measures how often they cover known answers)")
         md += ["", "Intervals are 95 % Gauss-Newton intervals at the answer (section "
-               "Identifiability below); a parameter that is not determined keeps a value the "
-               "data do not support over its neighbours: read it as unknown.", ""]
+               f"Identifiability below), {calibrated}; a parameter that is not determined "
+               "keeps a value the data do not support over its neighbours: read it as "
+               "unknown.", ""]
     else:
         md += ["_No identifiability analysis in this folder (`identify: false`, or the sweep "
                "has not finished): every value below is reported with the same, unknown, "

@@ -8,6 +8,8 @@ Every key is documented in docs/sweeps.md.
 from __future__ import annotations
 
 import dataclasses
+import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Mapping
@@ -117,6 +119,10 @@ class IdentifySpec:
       excitation_draws: M simulations with other excitation seeds for the intervals'
         excitation term (mjx_shm.identify.excitation); None ("auto" in YAML): 8 where the
         reference's excitation differs from the model's, 0 where it is the same.
+      interval_scale: factor (>= 1) on the intervals' half widths (and so the labels), from a
+        recovery study's calibration (YAML `calibration: FILE`, the calibration.json that
+        `mjx-shm recover` writes, or `interval_scale: k`); 1: uncalibrated.
+      calibration: the calibration.json it came from (None where given as a number or 1).
     """
 
     params: tuple[str, ...] = ()
@@ -130,6 +136,8 @@ class IdentifySpec:
     iterations: int = 6
     same_excitation: bool = False
     excitation_draws: int | None = None
+    interval_scale: float = 1.0
+    calibration: Path | None = None
 
     def free_params(self, pairs) -> tuple[str, ...]:
         """`params`, or the parameters of `pairs` in order (each once)."""
@@ -418,8 +426,10 @@ def parse_identify(ctx: Ctx, value) -> IdentifySpec | None:
         return None
     d = ctx.mapping({} if value is True else value, "identify",
                     ("params", "motions", "jacobian", "step", "sigma", "recovery", "noise",
-                     "seed", "iterations", "same_excitation", "excitation_draws"))
+                     "seed", "iterations", "same_excitation", "excitation_draws",
+                     "interval_scale", "calibration"))
     base = IdentifySpec()
+    scale, calibration = _interval_scale(ctx, d)
     free = _param_list(ctx, d, "identify")
     unbounded = [n for n in free if n not in params_lib.GRID_TABLE]
     if unbounded:
@@ -438,7 +448,34 @@ def parse_identify(ctx: Ctx, value) -> IdentifySpec | None:
                               integer=True),
         same_excitation=ctx.boolean(d.get("same_excitation", base.same_excitation),
                                     "identify.same_excitation"),
-        excitation_draws=_excitation_draws(ctx, d.get("excitation_draws", "auto")))
+        excitation_draws=_excitation_draws(ctx, d.get("excitation_draws", "auto")),
+        interval_scale=scale, calibration=calibration)
+
+
+def _interval_scale(ctx: Ctx, d: dict) -> tuple[float, Path | None]:
+    """`identify.interval_scale` (a number >= 1) or `identify.calibration` (a recovery
+    study's calibration.json, read here: the YAML's one translation), not both."""
+    if "interval_scale" in d and "calibration" in d:
+        raise ctx.error("identify", "give interval_scale or calibration, not both")
+    if "calibration" not in d:
+        scale = ctx.number(d.get("interval_scale", 1.0), "identify.interval_scale")
+        if scale < 1.0:
+            raise ctx.error("identify.interval_scale", f"must be >= 1 (a calibration only "
+                                                       f"widens intervals), got {scale!r}")
+        return float(scale), None
+    path, _ = ctx.file_path(d["calibration"], "identify.calibration")
+    try:
+        got = json.loads(path.read_text())
+        scale = got["interval_scale"]
+    except (OSError, ValueError, TypeError, KeyError) as err:
+        raise ctx.error("identify.calibration", f"{path} is not a recovery study's "
+                                                f"calibration.json ({type(err).__name__}: "
+                                                f"{str(err)[:200]})") from None
+    if isinstance(scale, bool) or not isinstance(scale, (int, float)) \
+            or not math.isfinite(scale) or scale < 1.0:
+        raise ctx.error("identify.calibration", f"{path}: interval_scale must be a number "
+                                                f">= 1, got {scale!r}")
+    return float(scale), path
 
 
 def _excitation_draws(ctx: Ctx, value) -> int | None:

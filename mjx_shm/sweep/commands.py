@@ -177,8 +177,9 @@ def _recover(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else config.output / "recovery"
     res = recover(config, spec, out)
     print((out / "recovery.md").read_text(), end="")
-    print(f"wrote {out / 'recovery_sets.parquet'} and {out / 'recovery_params.parquet'} "
-          f"(SYNTHETIC references, {len(res['sets'])} fits)")
+    print(f"wrote {out / 'recovery_sets.parquet'}, {out / 'recovery_params.parquet'} and "
+          f"{out / 'calibration.json'} (SYNTHETIC references, {len(res['sets'])} fits; interval "
+          f"scale {res['calibration']['interval_scale']:.3g})")
     return 0
 
 

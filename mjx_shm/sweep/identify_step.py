@@ -51,7 +51,8 @@ def identify_after_search(config, theta, out: str | Path, reference=None,
     ids = study.IdentifySettings(params=spec.free_params(config.pairs), motions=spec.motions,
                                  criterion=config.criterion.name, g_ref=config.criterion.g_ref,
                                  jacobian=spec.jacobian, step=spec.step, sigma=spec.sigma,
-                                 excitation_draws=spec.excitation_draws, recovery=rs)
+                                 excitation_draws=spec.excitation_draws, recovery=rs,
+                                 interval_scale=spec.interval_scale)
     log.info("identify: %d parameters (%s), jacobian %s, excitation draws %s%s -> %s",
              len(ids.params), ", ".join(ids.params), ids.jacobian,
              "auto" if ids.excitation_draws is None else ids.excitation_draws,

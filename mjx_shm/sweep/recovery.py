@@ -181,12 +181,14 @@ def recover(config: SweepConfig, spec: RecoverySpec, out: str | Path) -> dict:
                     c_found = float(result.passes[-1].total)
                     gap = c_start - c_truth
                     intervals = _intervals(run_out)
+                    widths = _half_widths(run_out)
                     rows = []
                     u_h = space.to_u(space.free_of(theta))
                     u_f = space.to_u(space.free_of(found))
                     for j, name in enumerate(space.names):
                         i = names.PARAM_INDEX[name]
                         lo, hi = intervals.get(name, (np.nan, np.nan))
+                        half = widths.get(name, np.nan)
                         rows.append({
                             "set": k, "condition": condition, "strategy": strategy,
                             "param": name, "hidden": theta[i], "found": found[i],
@@ -196,6 +198,9 @@ def recover(config: SweepConfig, spec: RecoverySpec, out: str | Path) -> dict:
                             "label_at_truth": labels.get(name, ""),
                             "ci95_lower": lo, "ci95_upper": hi,
                             "covered": bool(lo <= theta[i] <= hi) if np.isfinite(lo) else None,
+                            "half_width_u": half,
+                            "interval_ratio": (abs(float(u_f[j] - u_h[j])) / half
+                                               if half > 0 else np.nan),
                             "synthetic": True})
                     param_rows += rows
                     errs = np.abs([r["node_error"] for r in rows])
@@ -215,8 +220,13 @@ def recover(config: SweepConfig, spec: RecoverySpec, out: str | Path) -> dict:
     params_df, sets_df = pd.DataFrame(param_rows), pd.DataFrame(set_rows)
     params_df.to_parquet(out / "recovery_params.parquet", index=False)
     sets_df.to_parquet(out / "recovery_sets.parquet", index=False)
-    (out / "recovery.md").write_text(summary_markdown(params_df, sets_df, config, spec))
-    return {"params": params_df, "sets": sets_df}
+    cal = calibration(params_df, _calibrated_strategy(config, spec))
+    cal.update(sweep=config.name, hidden=spec.hidden, seed=spec.seed, noise=spec.noise,
+               synthetic=True)
+    (out / CALIBRATION).write_text(json.dumps(cal, indent=2) + "\n")
+    (out / "recovery.md").write_text(summary_markdown(params_df, sets_df, config, spec)
+                                     + calibration_markdown(cal))
+    return {"params": params_df, "sets": sets_df, "calibration": cal}
 
 
 def _run(config: SweepConfig, evaluator):
@@ -247,6 +257,83 @@ def _intervals(run_out: Path) -> dict[str, tuple[float, float]]:
         return {}
     df = pd.read_parquet(path)
     return {r.param: (float(r.ci95_lower), float(r.ci95_upper)) for r in df.itertuples()}
+
+
+def _half_widths(run_out: Path) -> dict[str, float]:
+    """The sweep's own 95 % half widths in u at its answer (quantile x se_u), where it ran."""
+    path = run_out / "identify.parquet"
+    if not path.is_file():
+        return {}
+    df = pd.read_parquet(path)
+    q = df["quantile"] if "quantile" in df else 1.959963984540054
+    return dict(zip(df["param"], (q * df["se_u"]).astype(float)))
+
+
+# --- Calibration of the intervals (information.py, "Calibration"). -------------------------
+
+CALIBRATION = "calibration.json"
+CALIBRATION_CONDITIONS = ("other", "noisy")    # the fit's excitation is not the reference's
+CALIBRATED_LABELS = ("determined", "weakly determined")
+COVERAGE = 0.95                                # the intervals' nominal level
+
+
+def _calibrated_strategy(config: SweepConfig, spec: RecoverySpec) -> str:
+    """The strategy whose intervals are calibrated: the sweep's own where it ran."""
+    return config.strategy if config.strategy in spec.strategies else spec.strategies[0]
+
+
+def _scale_for(ratios: np.ndarray) -> float:
+    """The factor (>= 1) on the half widths under which COVERAGE of `ratios` (|u_found -
+    u_truth| / half width) are covered; 1 where there are none."""
+    if not len(ratios):
+        return 1.0
+    return float(max(1.0, np.quantile(ratios, COVERAGE, method="higher")))
+
+
+def calibration(params: pd.DataFrame, strategy: str) -> dict:
+    """The interval calibration of a recovery study: over the fits of `strategy` whose
+    reference's excitation is not the fit's (CALIBRATION_CONDITIONS) and the parameters labelled
+    determined or weakly determined at the truth, the factor on the half widths that makes
+    COVERAGE of them cover the truth (`interval_scale`), their coverage before it, and a
+    leave-one-set-out estimate of the coverage after it (the factor from the other sets
+    applied to each set: how a calibration from such a study does on a new reference)."""
+    need = {"interval_ratio", "label_at_truth", "condition", "strategy", "set"}
+    rows = (params[(params["strategy"] == strategy)
+                   & params["condition"].isin(CALIBRATION_CONDITIONS)
+                   & params["label_at_truth"].isin(CALIBRATED_LABELS)]
+            if need <= set(params.columns) else params.iloc[:0])
+    rows = rows[np.isfinite(rows["interval_ratio"].astype(float))] if len(rows) else rows
+    ratio = rows["interval_ratio"].to_numpy(dtype=float) if len(rows) else np.zeros(0)
+    scale = _scale_for(ratio)
+    held_out = []
+    for k in (rows["set"].unique() if len(rows) else []):
+        mine = (rows["set"] == k).to_numpy()
+        held_out += list(ratio[mine] <= _scale_for(ratio[~mine]))
+    return {"interval_scale": scale, "strategy": strategy,
+            "conditions": list(CALIBRATION_CONDITIONS), "labels": list(CALIBRATED_LABELS),
+            "parameters": int(len(ratio)), "nominal": COVERAGE,
+            "coverage_uncalibrated": float(np.mean(ratio <= 1.0)) if len(ratio) else None,
+            "coverage_calibrated_in_sample": float(np.mean(ratio <= scale)) if len(ratio)
+            else None,
+            "coverage_cross_validated": float(np.mean(held_out)) if held_out else None}
+
+
+def calibration_markdown(cal: dict) -> str:
+    """The study's calibration section (recovery.md)."""
+    if not cal["parameters"]:
+        return ("\n## Interval calibration\n\nNo fit with another excitation and an interval "
+                "at a determined or weakly determined parameter: nothing to calibrate "
+                "(conditions other/noisy and the sweep's identify step are needed).\n")
+    pct = lambda v: "-" if v is None else f"{v:.2f}"                   # noqa: E731
+    return (f"\n## Interval calibration\n\n"
+            f"Over {cal['parameters']} determined or weakly determined parameters of the "
+            f"{cal['strategy']} fits with another excitation ({', '.join(cal['conditions'])}): "
+            f"the 95 % intervals covered the truth in {pct(cal['coverage_uncalibrated'])} of "
+            f"cases; half widths x {cal['interval_scale']:.3g} cover "
+            f"{pct(cal['coverage_calibrated_in_sample'])} of them (in sample) and "
+            f"{pct(cal['coverage_cross_validated'])} leaving each set out (the factor from the "
+            f"other sets). A sweep of this definition uses it with `identify: {{calibration: "
+            f"{CALIBRATION}}}` (the file beside this report).\n")
 
 
 AT_TRUTH_RTOL = 1e-6     # C_found within this fraction of C_start - C_truth counts as the truth's

@@ -371,7 +371,8 @@ class ResultStore:
         counts = summary["label"].value_counts()
         lines.insert(next(i for i, x in enumerate(lines) if not x.startswith("#")),
                      "# Identifiability at this set (identify.parquet): " + ", ".join(
-                         f"{int(counts.get(lab, 0))} {lab}" for lab in IDENTIFY_LABELS))
+                         f"{int(counts.get(lab, 0))} {lab}" for lab in IDENTIFY_LABELS)
+                     + _calibration_note(summary))
         _write_text(path, "\n".join(lines) + "\n")
 
     def mark_interrupted(self) -> None:
@@ -392,3 +393,12 @@ class ResultStore:
                              n_evaluated_total=self._evaluated_before + self.n_evaluated,
                              run_evaluated=self.n_evaluated, run_skipped=self.n_skipped)
         _write_text(self.out / MANIFEST, json.dumps(self.manifest, indent=2, sort_keys=True) + "\n")
+
+
+def _calibration_note(summary: pd.DataFrame) -> str:
+    """'; intervals calibrated x k' or '; intervals uncalibrated' (identify's interval_scale)."""
+    if "interval_scale" not in summary or summary["interval_scale"].isna().all():
+        return ""
+    k = float(summary["interval_scale"].iloc[0])
+    return (f"; intervals calibrated (half widths x {k:.3g}, a recovery study)" if k != 1.0
+            else "; intervals linearised, uncalibrated")
