@@ -19,6 +19,8 @@
 #             hidden set (RECOVER_HIDDEN), noise-free with the fit's own excitation, the
 #             strategies of RECOVER_STRATEGIES (default least_squares), to RECOVER_TIMEOUT s
 #             (default 540; ~5 min a least-squares fit, ~4 min a pair-wise one on an H100)
+#   cache     the fused kernels' first batch from an empty persistent compilation cache and
+#             in a second process reading it (~2 min)
 #   native    the native CPU backend on all the host's cores (JAX on the CPU) (~1.5 min)
 #   warm      one sequential thesis pass, compiled first (bench/thesis_pass.py), with the
 #             long record and with ensemble 4 (~4 min)
@@ -91,6 +93,26 @@ recover)
         --strategies ${RECOVER_STRATEGIES:-least_squares} --out "$out/recover" \
         2>&1 | grep -v $F | grep -E "recover:|least squares: it|pass [0-9]+:|\|" | tail -60
     cp "$out"/recover/recovery_*.parquet "$out"/recover/recovery.md "$out" 2>/dev/null
+    # a fit cut off by the time limit: its passes so far (the study's tables come at the end)
+    for f in "$out"/recover/set_0/*/passes.parquet; do
+        [ -f "$f" ] && cp "$f" "$out/recover_passes_$(basename "$(dirname "$f")").parquet"
+    done
+    ;;
+cache)
+    # JAX's persistent compilation cache across processes: the fused kernels' first batch
+    # from an empty cache, then in a second process reading it
+    export MJX_SHM_JAX_CACHE=/tmp/mjx_shm_cache_$$
+    for run in empty warm; do
+        t0=$(date +%s.%N)
+        timeout 150 python3 bench/fused_bench.py --out "$out/cache_$run" --batches 256 \
+            --mjx-baseline 0 2>&1 | grep -v $F | cut -c1-300 | tail -2
+        t1=$(date +%s.%N)
+        python3 -c "import sys; print('{\"what\": \"process_with_cache\", \"cache\": \"%s\", \"wall_s\": %.1f}' % (
+            sys.argv[3], float(sys.argv[2]) - float(sys.argv[1])))" "$t0" "$t1" "$run" \
+            | tee -a "$out/cache.jsonl"
+    done
+    cat "$out"/cache_*/fused.jsonl > "$out/cache_fused.jsonl" 2>/dev/null
+    unset MJX_SHM_JAX_CACHE
     ;;
 native)
     JAX_PLATFORMS=cpu timeout 100 python3 bench/native_bench.py --out "$out/native" \
@@ -117,7 +139,7 @@ converge)
         | tee -a "$out/converge.jsonl"
     ;;
 *)
-    echo "unknown part: $part (cold, kernels, passes, fastmath, recovery, native, warm, converge)" >&2
+    echo "unknown part: $part (cold, kernels, passes, fastmath, recovery, recover, cache, native, warm, converge)" >&2
     exit 2
     ;;
 esac
