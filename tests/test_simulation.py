@@ -1,7 +1,6 @@
-"""Seat-vibration simulation: equilibrium, MJX against MuJoCo C, physics sanity, time step.
-
-Most checks run on the MuJoCo C backend (same model, parameters, contact function and signal,
-fast on CPU); `test_mjx_matches_mujoco_c` ties the MJX rollout to it.
+"""Seat-vibration simulation on the MuJoCo C backend: equilibrium, one-axis and combined
+signals, physics sanity (same model, parameters, contact function and signal as MJX, fast on
+CPU). tests/test_sharding.py ties the MJX rollout to it, row by row, with the batch sharded.
 """
 
 import dataclasses
@@ -13,12 +12,6 @@ import pytest
 from mjx_shm.model import builder, names, params
 from mjx_shm.response import spectra
 from mjx_shm.simulate import mujoco_c, rollout, signal
-
-# MJX and MuJoCo C run the same float64 arithmetic in a different order; over 1 s of shaking
-# the responses agree to ~1e-10 m (measured 2026-12-12); 1e-7 m / 1e-6 rad leaves margin.
-# (The test now shakes for 0.5 s.)
-_MJX_TOL_M = 1e-7
-_MJX_TOL_RAD = 1e-6
 
 GRID = params.get_set("thesis_grid").to_array()
 
@@ -58,47 +51,6 @@ def _as_three_columns(sig):
         arr[:, j] = x
     return signal.PlatformSignal(time=sig.time, acceleration=cols[0], velocity=cols[1],
                                  displacement=cols[2], dt=sig.dt)
-
-
-def _combined(duration, seeds, fade_in):
-    """Platform motion along x, y and z at once: three independent random vibrations."""
-    parts = [signal.random_vibration(duration=duration, seed=s, fade_in=fade_in)
-             for s in seeds]
-    arrays = [np.stack([getattr(p, f) for p in parts], axis=1)
-              for f in ("acceleration", "velocity", "displacement")]
-    return signal.PlatformSignal(time=parts[0].time, acceleration=arrays[0],
-                                 velocity=arrays[1], displacement=arrays[2], dt=parts[0].dt)
-
-
-def test_mjx_matches_mujoco_c():
-    # One batch, each row with its own signal (excite_rows, as a sweep runs the motions):
-    # row 0 vertical, row 1 along x, y and z at once; each equals MuJoCo C with that signal.
-    # Row 2 is row 0's vertical signal as a combined one with two zero columns: bit for bit
-    # row 0. 3 rows of 0.5 s: less compute than the 2 rows of 1 s this test ran before.
-    cfg = rollout.SimConfig(settle_time=0.5, chunk_size=3, sample_rate=100.0)
-    sig_z = signal.random_vibration(duration=0.5, seed=4, axis="z", fade_in=0.2)
-    sig_xyz = _combined(0.5, (5, 6, 7), 0.2)
-    initial = params.get_set("thesis_initial").to_array()
-    thetas = np.stack([initial, GRID, initial])
-    sim = rollout.Simulator(cfg)
-    settled, t = sim.settle(thetas)
-    segs, div = sim.excite_rows(thetas, settled, [sig_xyz, sig_z, _as_three_columns(sig_z)],
-                                which=[1, 0, 2])
-    csim = mujoco_c.CSimulator(cfg)
-    for i, (theta, s) in enumerate(zip(thetas, (sig_z, sig_xyz))):
-        ref = csim.simulate(theta, s)
-        assert t[i] == pytest.approx(ref.settle_time[0])
-        np.testing.assert_allclose(sim.signal_record(s)[1], ref.platform, atol=1e-15)
-        np.testing.assert_allclose(segs[i, :, :, :3], ref.segments[0, :, :, :3], atol=_MJX_TOL_M)
-        np.testing.assert_allclose(segs[i, :, :, 3:], ref.segments[0, :, :, 3:], atol=_MJX_TOL_RAD)
-        assert np.abs(ref.segments[0]).max() > 1e-4     # it did move
-    assert sim.signal_record(sig_xyz)[1].shape == (50, 3)
-    np.testing.assert_array_equal(segs[2], segs[0])
-    for d in range(2):                  # the combined row moves the pelvis along x and y
-        assert np.abs(segs[1, :, 2, d]).max() > 3 * np.abs(segs[0, :, 2, d]).max()
-    assert not div.any()
-    with pytest.raises(ValueError, match="out of range"):
-        sim.excite_rows(thetas, settled, [sig_z], which=[0, 1, 0])
 
 
 def test_mujoco_c_combined_signal_with_one_axis_is_the_one_axis_run(csim):
