@@ -41,7 +41,8 @@ def _free_port() -> int:
 
 
 def _env(devices: int) -> dict:
-    return dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
+    return dict(os.environ, XLA_FLAGS=os.environ.get("XLA_FLAGS", "")
+                + f" --xla_force_host_platform_device_count={devices}",
                 JAX_PLATFORMS="cpu", MJX_SHM_JAX_CACHE="off")
 
 

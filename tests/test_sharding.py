@@ -81,7 +81,8 @@ _SCRIPT = textwrap.dedent("""
 
 
 def test_sharded_mjx_rows_match_mujoco_c():
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
+    env = dict(os.environ, XLA_FLAGS=os.environ.get("XLA_FLAGS", "")
+               + " --xla_force_host_platform_device_count=4",
                JAX_PLATFORMS="cpu", MJX_SHM_JAX_CACHE="off")
     proc = subprocess.run([sys.executable, "-c", _SCRIPT], capture_output=True, text=True,
                           env=env, timeout=1500)
