@@ -1,6 +1,7 @@
 """`mjx-shm` command line: one subcommand per pipeline stage.
 
-Each stage's `commands.py` registers its own subcommands, so this file stays a list.
+Each stage's `commands.py` registers its own subcommands, so this file stays a list. The
+interrupt handlers are installed before the stages' modules (and JAX, MuJoCo) are imported.
 """
 
 from __future__ import annotations
@@ -9,6 +10,8 @@ import argparse
 import importlib
 import os
 import sys
+
+from mjx_shm import __version__, files, interrupt
 
 _COMMAND_MODULES = (
     "mjx_shm.model.commands",      # params, view, render
@@ -20,10 +23,27 @@ _COMMAND_MODULES = (
     "mjx_shm.comfort.commands",    # comfort
 )
 
+DESCRIPTION = (
+    "The simplified seated human model of Wu (TU Delft, 2022) on MuJoCo: shake it on a "
+    "seat, measure its seat-to-head gains, tune its 32 joint and contact parameters to "
+    "reference gains, and rate ride comfort (ISO 2631-1). `mjx-shm COMMAND --help` lists a "
+    "command's options; README.md and docs/ describe them.")
+
+
+class Parser(argparse.ArgumentParser):
+    """An argument parser whose usage errors are one line (exit 2), the help named in it."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {files.bounded(message)} (see {self.prog} "
+                     f"--help)\n")
+
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="mjx-shm", description=__doc__)
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser = Parser(prog="mjx-shm", description=DESCRIPTION)
+    parser.add_argument("--version", action="version", version=f"mjx-shm {__version__}",
+                        help="print the version and exit")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND",
+                                title="commands")
     for name in _COMMAND_MODULES:
         try:
             module = importlib.import_module(name)
@@ -72,25 +92,47 @@ def gl_import_error() -> str | None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    problem = gl_import_error()          # before the parser: its modules import mujoco
-    if problem is not None:
-        print(f"mjx-shm: error: {problem}", file=sys.stderr)
-        return 2
-    args = build_parser().parse_args(argv)
+    """Run one command; its exit status. Errors end with one line on stderr: 2 for refused
+    input (a bad key, file, option; a run the machine cannot hold), 1 for a failure of the
+    system (a full disk, an unreadable file), 130/143 for SIGINT/SIGTERM.
+
+    Args:
+      argv: the arguments (default `sys.argv[1:]`). Given, as by a host process (tests, a
+        notebook), the host's signal handlers are back when it returns.
+    """
+    prog = "mjx-shm"
+    with interrupt.handled(restore=argv is not None):
+        try:
+            problem = gl_import_error()      # before the parser: its modules import mujoco
+            if problem is not None:
+                print(f"{prog}: error: {problem}", file=sys.stderr)
+                return 2
+            args = build_parser().parse_args(argv)
+            prog = f"mjx-shm {args.command}"
+            if hasattr(args, "before_jax"):       # e.g. jax.distributed.initialize
+                args.before_jax(args)
+            _float64_on_cpu()
+            return int(args.func(args) or 0)
+        except KeyboardInterrupt as err:
+            # Ctrl-C (130) or SIGTERM (143): one line, no traceback; a sweep's message says
+            # where its saved results are.
+            _say(f"{prog}: {files.one_line(err) or 'interrupted'}")
+            return int(getattr(err, "exit_code", 130))
+        except (ValueError, FileNotFoundError, KeyError, MemoryError) as err:
+            # User errors (bad YAML key, missing file, ...) end with one clear line.
+            _say(f"{prog}: error: {files.one_line(err)}")
+            return 2
+        except OSError as err:                       # a full disk, a permission, ...
+            _say(f"{prog}: error: {files.one_line(err)}")
+            return 1
+
+
+def _say(line: str) -> None:
+    """One line to stderr; a second interrupt while it is written is dropped."""
     try:
-        if hasattr(args, "before_jax"):       # e.g. jax.distributed.initialize
-            args.before_jax(args)
-        _float64_on_cpu()
-        return int(args.func(args) or 0)
-    except (ValueError, FileNotFoundError, KeyError) as err:
-        # User errors (bad YAML key, missing file, ...) end with one clear line, no traceback.
-        print(f"mjx-shm {args.command}: error: {err}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt as err:
-        # Ctrl-C (130) or SIGTERM (143, sweep): one line, no traceback; a sweep's message
-        # says where its saved results are.
-        print(f"mjx-shm {args.command}: {err or 'interrupted'}", file=sys.stderr)
-        return int(getattr(err, "exit_code", 130))
+        print(line, file=sys.stderr, flush=True)
+    except KeyboardInterrupt:
+        pass
 
 
 def _float64_on_cpu() -> None:

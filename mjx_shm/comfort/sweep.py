@@ -24,7 +24,8 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-import yaml
+
+from mjx_shm import files
 
 SEAT_PARAMS = ("Sp", "Ds", "Sth", "Dss", "Sto", "Dsb")
 GRID_AXES = SEAT_PARAMS + ("speed",)
@@ -37,7 +38,7 @@ def load(path: str | Path) -> dict:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such sweep definition")
-    spec = yaml.safe_load(path.read_text()) or {}
+    spec = files.read_yaml(path, "comfort sweep definition") or {}
     if not isinstance(spec, dict):
         raise ValueError(f"{path}: a sweep definition is a mapping")
     unknown = set(spec) - _KEYS

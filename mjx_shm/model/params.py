@@ -25,8 +25,9 @@ from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
-import yaml
 
+from mjx_shm import files
+from mjx_shm.files import short
 from mjx_shm.model import names
 
 # --- Units and meanings (Table 2-4) ----------------------------------------
@@ -94,7 +95,7 @@ class Params:
         """
         unknown = [k for k in values if k not in names.PARAM_INDEX]
         if unknown:
-            raise ValueError(f"unknown parameter name {unknown[0]!r} "
+            raise ValueError(f"unknown parameter name {short(unknown[0])} "
                              f"(Table 2-4 names: {', '.join(names.PARAM_NAMES)})")
         if base is None:
             missing = [n for n in names.PARAM_NAMES if n not in values]
@@ -106,11 +107,14 @@ class Params:
     @classmethod
     def from_yaml(cls, path: str | Path, base: "Params | None" = None) -> "Params":
         """From a YAML file of `name: value` lines (the output of `mjx-shm params NAME`)."""
-        return cls.from_yaml_text(Path(path).read_text(), base=base)
+        return cls._from_yaml_data(files.read_yaml(path, "parameter file"), base)
 
     @classmethod
     def from_yaml_text(cls, text: str, base: "Params | None" = None) -> "Params":
-        data = yaml.safe_load(text)
+        return cls._from_yaml_data(files.load_yaml(text, "parameter YAML"), base)
+
+    @classmethod
+    def _from_yaml_data(cls, data: Any, base: "Params | None") -> "Params":
         if not isinstance(data, Mapping):
             raise ValueError("parameter YAML must be a mapping of Table 2-4 names to values")
         return cls.from_dict(data, base=base)
@@ -130,13 +134,13 @@ class Params:
 def _check_value(name: str, value: Any) -> float:
     # PyYAML (YAML 1.1) reads "1e5" as a string: accept numeric strings for that reason.
     if isinstance(value, bool) or not isinstance(value, (int, float, str, np.number)):
-        raise ValueError(f"parameter {name} must be a number, got {value!r}")
+        raise ValueError(f"parameter {name} must be a number, got {short(value)}")
     try:
         v = float(value)
     except ValueError:
-        raise ValueError(f"parameter {name} must be a number, got {value!r}") from None
+        raise ValueError(f"parameter {name} must be a number, got {short(value)}") from None
     if not math.isfinite(v) or v < 0.0:
-        raise ValueError(f"parameter {name} must be finite and >= 0, got {value!r}")
+        raise ValueError(f"parameter {name} must be finite and >= 0, got {short(value)}")
     return v
 
 
@@ -218,7 +222,7 @@ def get_set(name: str) -> Params:
         "thesis_grid": Params.from_dict(_THESIS_GRID),
     }
     if name not in sets:
-        raise ValueError(f"unknown parameter set {name!r} (bundled: {', '.join(SETS)})")
+        raise ValueError(f"unknown parameter set {short(name)} (bundled: {', '.join(SETS)})")
     return sets[name]
 
 

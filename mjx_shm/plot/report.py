@@ -24,8 +24,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pyarrow.parquet as pq
-import yaml
 
+from mjx_shm import files
 from mjx_shm.model import names
 from mjx_shm.plot import figures
 from mjx_shm.sweep.store import MANIFEST, NODES, PASSES, REFINE_HISTORY as REFINE, atomic_write
@@ -96,8 +96,8 @@ def _reference_spec(out: Path, manifest: dict):
     spec = manifest.get("reference")
     if spec is None and (out / "sweep.yaml").exists():
         try:
-            spec = (yaml.safe_load((out / "sweep.yaml").read_text()) or {}).get("reference")
-        except yaml.YAMLError:
+            spec = (files.read_yaml(out / "sweep.yaml") or {}).get("reference")
+        except (files.YamlError, AttributeError):     # not a mapping either
             spec = None
     return spec
 

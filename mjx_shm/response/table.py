@@ -16,6 +16,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from mjx_shm import files
 from mjx_shm.model import names
 
 COLUMNS: tuple[str, ...] = (
@@ -172,9 +173,7 @@ def write_table(df: pd.DataFrame, path: str | os.PathLike, metadata: dict | None
     meta.update({str(k).encode(): str(v).encode() for k, v in (metadata or {}).items()})
     table = table.replace_schema_metadata(meta)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    pq.write_table(table, tmp)
-    os.replace(tmp, path)
+    files.atomic_write(path, lambda tmp: pq.write_table(table, tmp))
 
 
 def read_table(path: str | os.PathLike) -> tuple[pd.DataFrame, dict[str, str]]:

@@ -211,6 +211,9 @@ class SimEvaluator:
 
 
 # ---- synthetic references ---------------------------------------------------------------------
+SYNTHETIC_REFERENCE = "reference_synthetic.parquet"     # a sweep's cached one, in its folder
+
+
 def noisy_gains_table(simulate, motions, welch: spectra.WelchConfig, seed: int, noise: float,
                       label: str) -> pd.DataFrame:
     """Gains of one parameter set times (1 + noise * N(0, 1)), clipped at 0.05: the rows of a
@@ -333,7 +336,7 @@ def sweep_reference(reference, settings: SimSettings, folder: Path,
     if reference.file is not None:
         return reference_lib.load_reference(reference.file)
     return _cached_synthetic(reference.synthetic, settings,
-                             Path(folder) / "reference_synthetic.parquet", simulation)
+                             Path(folder) / SYNTHETIC_REFERENCE, simulation)
 
 
 def _cached_synthetic(spec, settings: SimSettings, path: Path,

@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import numbers
+import os
 
 from mjx_shm.model import names
 from mjx_shm.simulate import signal as signal_lib
@@ -181,6 +182,51 @@ class SimSettings:
         a long record."""
         return {k: v for k, v in self.as_dict().items()
                 if k not in ("backend", "chunk_size", "devices")}
+
+
+# What a run holds at the least (`memory_floor`): per motion, its platform signal at the
+# physics step (`signal.PlatformSignal`: time, acceleration, velocity, displacement), and per
+# parameter set its recorded responses (the platform and 3 segments x 6 dofs), all float64.
+SIGNAL_ARRAYS = 4
+RESPONSE_CHANNELS = 1 + len(names.RESPONSE_SEGMENTS) * len(names.DOFS)
+
+
+def memory_floor(settings: SimSettings, batch: int = 1) -> int:
+    """Bytes that simulating `batch` parameter sets with `settings` needs at the least: the
+    three motions' signals (a `Simulation` builds them all) and the batch's recorded
+    responses. A lower bound (the simulators' own state and temporaries come on top), so a
+    run it refuses could never have run."""
+    signal_s = settings.duration + (settings.ensemble * settings.ensemble_transient
+                                    if settings.ensemble > 1 else 0.0)
+    steps = signal_s / settings.timestep
+    samples = signal_s * settings.sample_rate
+    return int(8 * (len(names.MOTIONS) * SIGNAL_ARRAYS * steps
+                    + batch * RESPONSE_CHANNELS * samples))
+
+
+def machine_memory() -> int | None:
+    """Bytes of physical memory of this machine (None where the system does not say)."""
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_memory(settings: SimSettings, batch: int = 1) -> None:
+    """Refuses, before anything is simulated or allocated, settings whose `memory_floor`
+    exceeds the machine's memory (issue 32: `duration: 1.0e9` died allocating 88.7 GiB).
+
+    Raises:
+      SettingsError (key "duration"): the bytes needed and the machine's, in GiB.
+    """
+    total = machine_memory()
+    need = memory_floor(settings, batch)
+    if total is not None and need > total:
+        raise SettingsError("duration", (
+            f"{settings.duration:g} s at a {settings.timestep:g} s step needs at least "
+            f"{need / 2 ** 30:,.1f} GiB of memory ({batch} parameter set"
+            f"{'s' if batch != 1 else ''}), more than this machine's {total / 2 ** 30:,.1f} "
+            f"GiB; shorten the record"))
 
 
 def _whole(x: float) -> bool:

@@ -17,7 +17,7 @@ from mjx_shm.model import names
 from mjx_shm.simulate import divergence, rollout
 from mjx_shm.simulate import signal as signal_lib
 from mjx_shm.simulate.backend import make_backend
-from mjx_shm.simulate.settings import SimSettings
+from mjx_shm.simulate.settings import SimSettings, check_memory
 
 _log = logging.getLogger(__name__)
 
@@ -100,6 +100,7 @@ class Simulation:
             raise ValueError(f"simulation.ensemble {settings.ensemble}: an ensemble shakes "
                              f"each set with {settings.ensemble} generated random vibrations; "
                              f"a given signal ({', '.join(signals)}) needs ensemble 1")
+        check_memory(settings)                   # before a signal is allocated (issue 32)
         self.settings = settings
         self.config = settings.sim_config()
         self._backend = make_backend(settings.backend, self.config, workers)

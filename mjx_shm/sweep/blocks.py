@@ -14,12 +14,13 @@ from typing import Mapping
 
 import numpy as np
 
+from mjx_shm.files import short
 from mjx_shm.model import names, params as params_lib
 from mjx_shm.search.grid import Axis, GridError, PairGrid
 from mjx_shm.search.least_squares import LeastSquaresSettings
 from mjx_shm.search.loop import SCHEDULES, SearchSettings
 from mjx_shm.search.settings import BAND, MODES as REFINE_MODES, RefineSettings
-from mjx_shm.simulate.settings import FADE_IN_S, SettingsError, SimSettings
+from mjx_shm.simulate.settings import FADE_IN_S, SettingsError, SimSettings, check_memory
 from mjx_shm.sweep.inputs import (
     MAX_TABLE_FACTOR, ConfigError, Ctx, bundled_set, join_path, load_param_file,
     params_to_vector, table_axis,
@@ -222,6 +223,10 @@ def parse_simulation(ctx: Ctx, value, batch) -> SimSettings:
     if per_sample < 1 - 1e-9 or abs(per_sample - round(per_sample)) > 1e-9 * per_sample:
         raise ctx.error(p("sample_rate"), f"{spec.sample_rate:g} Hz is not the simulation rate "
                                           f"{1 / spec.timestep:g} Hz divided by an integer")
+    try:                    # before anything is allocated: a record the machine can hold
+        check_memory(spec, spec.chunk_size * spec.ensemble)
+    except SettingsError as err:
+        raise ctx.error(p(err.key), err.problem) from None
     band_hz = BAND[1]                 # sampling must resolve the criterion band
     if spec.sample_rate <= 2 * band_hz:
         raise ctx.error(p("sample_rate"), f"{spec.sample_rate:g} Hz cannot resolve the "
@@ -447,5 +452,5 @@ def _excitation_draws(ctx: Ctx, value) -> int | None:
         return None
     if isinstance(value, str):
         raise ctx.error("identify.excitation_draws", f"expected auto or an integer >= 0, "
-                                                     f"got {value!r}")
+                                                     f"got {short(value)}")
     return ctx.number(value, "identify.excitation_draws", integer=True)

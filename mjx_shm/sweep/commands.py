@@ -3,11 +3,8 @@
 from __future__ import annotations
 
 import argparse
-import contextlib
 import logging
-import signal
 import sys
-import threading
 from pathlib import Path
 
 from mjx_shm.console import log_to_stderr
@@ -37,7 +34,8 @@ def register(subparsers) -> None:
                    help="override loop.strategy (pairwise: the thesis's two-parameter grid "
                         "search; least_squares: every parameter at once, the default)")
     p.add_argument("--force", action="store_true",
-                   help="accept more grid nodes per pass than max_nodes (default 1,000,000)")
+                   help="accept more grid nodes per pass than max_nodes (default 1,000,000), "
+                        "and drop the stored passes beyond a lower --max-passes")
     p.add_argument("--no-progress", action="store_true",
                    help="no progress bars (the default when stderr is not a terminal)")
     p.add_argument("--no-report", action="store_true", help="skip the plot report")
@@ -113,27 +111,6 @@ def _distributed(args: argparse.Namespace) -> None:
         distributed.initialize(args.coordinator, args.num_processes, args.process_id)
 
 
-@contextlib.contextmanager
-def terminate_on_sigterm():
-    """SIGTERM raises `runner.Terminated` (a KeyboardInterrupt) in the main thread, so a
-    terminated sweep saves its manifest as "interrupted" and ends its workers, as Ctrl-C
-    does, instead of dying with status "running" and orphaned workers (issue 25)."""
-    from mjx_shm.sweep.runner import Terminated
-
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def handler(signum, frame):
-        raise Terminated()
-
-    old = signal.signal(signal.SIGTERM, handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, old)
-
-
 def _sweep(args: argparse.Namespace) -> int:
     from tqdm.contrib.logging import logging_redirect_tqdm
 
@@ -151,14 +128,11 @@ def _sweep(args: argparse.Namespace) -> int:
         log_to_stderr(logging.WARNING)
     # tqdm's bars are escape sequences in a redirected log: bars only on a terminal
     progress = primary and not args.no_progress and sys.stderr.isatty()
-    with terminate_on_sigterm(), logging_redirect_tqdm():
-        run_sweep(config, restart=args.restart, progress=progress)
-    if primary and not args.no_report:
-        for step in AFTER_SWEEP:
-            try:
-                step(config.output)
-            except ImportError as err:
-                logging.getLogger(__name__).info("no report (%s)", err)
+    # SIGTERM and Ctrl-C are the CLI's (`mjx_shm.interrupt`): the sweep saves its manifest
+    # as "interrupted" and ends its workers for both
+    with logging_redirect_tqdm():
+        run_sweep(config, restart=args.restart, progress=progress, force=args.force,
+                  after=AFTER_SWEEP if primary and not args.no_report else ())
     return 0
 
 

@@ -191,6 +191,8 @@ def with_overrides(config: SweepConfig, *, output: str | Path | None = None,
             config = replace(config, strategy=strategy, least_squares=(
                 LeastSquaresSettings() if strategy == "least_squares" else None))
     if output is not None:
+        if not str(output).strip():    # Path("") is ".": the current folder, never meant
+            raise ValueError("--out: empty path; name the output folder")
         config = replace(config, output=Path(output))
     if max_passes is not None:
         config = replace(config, loop=replace(config.loop, max_passes=int(max_passes)))

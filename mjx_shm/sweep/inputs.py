@@ -13,8 +13,9 @@ from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
-import yaml
 
+from mjx_shm import files
+from mjx_shm.files import MAX_YAML_BYTES, short
 from mjx_shm.model import names, params as params_lib
 from mjx_shm.search.grid import Axis
 
@@ -25,77 +26,25 @@ class ConfigError(ValueError):
 
 # --- Bounded inputs (issue 25). ------------------------------------------------------
 
-# A sweep or parameter file is a few kB; 1 MiB is generous and a 50 MB file (which hung the
-# pure-Python loader for minutes) is refused at once, naming the file.
-MAX_YAML_BYTES = 1 << 20
 # Grid nodes per pass (all pairs, before refinement). sweeps/thesis_fine.yaml has 101,236;
 # 1e6 is ~10 GPU-minutes per pass, and a 1e7 grid held ~4 GB of nodes without a word.
 # `max_nodes:` in the YAML (or --force) raises it.
 MAX_NODES = 1_000_000
 MAX_TABLE_FACTOR = 1000         # `{table: N}`: Table 3-5 steps divided by at most this
-
-_BaseLoader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)   # the C parser where built
-
-
-class _UniqueKeyLoader(_BaseLoader):
-    """Safe loader that refuses duplicate mapping keys (PyYAML keeps the last one silently,
-    so `Sp: 1` ... `Sp: 2` in one mapping would run with 2 and never say so)."""
-
-
-def _unique_mapping(loader, node, deep=False):
-    seen = {}
-    for key_node, _ in node.value:
-        key = loader.construct_object(key_node, deep=deep)
-        try:
-            hash(key)
-        except TypeError:
-            continue                  # construct_mapping reports unhashable keys itself
-        if key in seen:
-            mark = key_node.start_mark
-            raise yaml.constructor.ConstructorError(
-                None, None, f"duplicate key {key!r} (first at line {seen[key] + 1}, again at "
-                            f"line {mark.line + 1})", mark)
-        seen[key] = key_node.start_mark.line
-    return loader.construct_mapping(node, deep=deep)
-
-
-_UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _unique_mapping)
+MAX_PROBLEM_CHARS = 600         # an error's problem text (its quoted values: 200 each)
 
 
 def read_yaml(path: str | Path, what: str = "file") -> Any:
-    """Parse a YAML file: size-limited, UTF-8, duplicate keys refused; errors name the file.
+    """`files.read_yaml` (size-limited, UTF-8, duplicate keys and aliases refused) with its
+    errors as `ConfigError`s naming the file.
 
     Raises:
       FileNotFoundError: no such file. ConfigError: too large, not UTF-8, not YAML.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{what} {str(path)!r} not found")
-    size = path.stat().st_size
-    if size > MAX_YAML_BYTES:
-        raise ConfigError(f"{path}: {size:,} bytes, larger than the {MAX_YAML_BYTES:,} bytes a "
-                          f"{what} may have; is it the right file?")
-    raw = path.read_bytes()
     try:
-        text = raw.decode("utf-8")
-    except UnicodeDecodeError as err:
-        line = raw[:err.start].count(b"\n") + 1
-        raise ConfigError(f"{path}: not UTF-8 text (byte {err.start}, line {line})") from None
-    try:
-        return yaml.load(text, Loader=_UniqueKeyLoader)   # noqa: S506 - a safe loader
-    except yaml.YAMLError as err:
-        raise ConfigError(f"{path}: not valid YAML: {_one_line(err)}") from None
-
-
-def _one_line(err: yaml.YAMLError) -> str:
-    """PyYAML's multi-line message as one line: problem (and context) at line L, column C."""
-    mark = getattr(err, "problem_mark", None)
-    problem = getattr(err, "problem", None)
-    if mark is None or problem is None:
-        return " ".join(str(err).split())
-    context = getattr(err, "context", None)
-    where = f"line {mark.line + 1}, column {mark.column + 1}"
-    return f"{problem}{f' ({context})' if context else ''} at {where}"
+        return files.read_yaml(path, what)
+    except files.YamlError as err:
+        raise ConfigError(str(err)) from None
 
 
 # --- Bundled sets and grids (mjx_shm.model.params). ---------------------------------
@@ -147,20 +96,23 @@ def load_param_file(path: Path) -> dict[str, float]:
     missing = [n for n in names.PARAM_NAMES if n not in data]
     if unknown:
         hint = suggest(unknown[0], names.PARAM_NAMES)
-        raise ConfigError(f"{path}: {unknown[0]}: unknown parameter{hint}")
+        raise ConfigError(f"{path}: {short(unknown[0])}: unknown parameter{hint}")
     if missing:
         raise ConfigError(f"{path}: missing parameters {', '.join(missing)}")
     out = {}
     for n in names.PARAM_NAMES:
         v = data[n]
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
-            raise ConfigError(f"{path}: {n}: expected a non-negative number, got {v!r}")
+            raise ConfigError(f"{path}: {n}: expected a non-negative number, got {short(v)}")
         out[n] = float(v)
     return out
 
 
 def suggest(word: str, choices) -> str:
-    close = difflib.get_close_matches(str(word), list(choices), n=1)
+    word = str(word)
+    if len(word) > files.MAX_VALUE_CHARS:
+        return ""
+    close = difflib.get_close_matches(word, list(choices), n=1)
     return f"; did you mean {close[0]!r}?" if close else ""
 
 
@@ -173,6 +125,8 @@ class Ctx:
         self.file, self.base_dir = file, base_dir
 
     def error(self, path: str, problem: str) -> ConfigError:
+        if len(problem) > MAX_PROBLEM_CHARS:          # a library's message quoting a value
+            problem = problem[:MAX_PROBLEM_CHARS - 3] + "..."
         return ConfigError(f"{self.file}: {path or '(top level)'}: {problem}")
 
     def mapping(self, value, path: str, allowed: tuple[str, ...],
@@ -194,9 +148,9 @@ class Ctx:
         ok = not isinstance(value, bool) and isinstance(value, (int, float))
         if not ok or not math.isfinite(value) or (integer and value != int(value)):
             raise self.error(path, f"expected {'an integer' if integer else 'a number'}, "
-                                   f"got {value!r}")
+                                   f"got {short(value)}")
         if low is not None and (value <= low if strict else value < low):
-            raise self.error(path, f"must be {'>' if strict else '>='} {low:g}, got {value!r}")
+            raise self.error(path, f"must be {'>' if strict else '>='} {low:g}, got {short(value)}")
         return int(value) if integer else float(value)
 
     def optional_number(self, value, path: str, **kw) -> float | None:
@@ -204,20 +158,20 @@ class Ctx:
 
     def string(self, value, path: str, choices: tuple[str, ...] | None = None) -> str:
         if not isinstance(value, str) or not value:
-            raise self.error(path, f"expected a string, got {value!r}")
+            raise self.error(path, f"expected a string, got {short(value)}")
         if choices is not None and value not in choices:
-            raise self.error(path, f"unknown value {value!r}{suggest(value, choices)} "
+            raise self.error(path, f"unknown value {short(value)}{suggest(value, choices)} "
                                    f"(valid: {', '.join(choices)})")
         return value
 
     def boolean(self, value, path: str) -> bool:
         if not isinstance(value, bool):
-            raise self.error(path, f"expected true or false, got {value!r}")
+            raise self.error(path, f"expected true or false, got {short(value)}")
         return value
 
     def param(self, value, path: str) -> str:
         if not isinstance(value, str) or value not in names.PARAM_INDEX:
-            raise self.error(path, f"unknown parameter {value!r}"
+            raise self.error(path, f"unknown parameter {short(value)}"
                                    f"{suggest(value, names.PARAM_NAMES)}")
         return value
 
@@ -244,11 +198,12 @@ class Ctx:
         except ImportError:
             pass            # model package not installed yet: checked when the run starts
         except (KeyError, ValueError) as err:
-            detail = err.args[0] if err.args else f"unknown parameter set {name!r}"
+            detail = err.args[0] if err.args else f"unknown parameter set {short(name)}"
             raise self.error(path, str(detail)) from None
         return name
 
 
 def join_path(path: str, key) -> str:
-    return f"{path}.{key}" if path else str(key)
+    key = key if isinstance(key, str) and len(key) <= files.MAX_VALUE_CHARS else short(key)
+    return f"{path}.{key}" if path else key
 

@@ -7,14 +7,17 @@ message. A lock of a dead process is free by construction (the kernel drops a pr
 flocks when it exits, SIGKILL included), so a stale file is simply taken over.
 The file is removed on release; `_acquire` re-checks that the path still names the file it
 locked, so a writer that locked a file just unlinked by the previous holder tries again.
+The file is opened without following links and must be a regular file (issue 32).
 """
 
 from __future__ import annotations
 
+import errno
 import fcntl
 import json
 import os
 import socket
+import stat
 import time
 from pathlib import Path
 
@@ -25,13 +28,30 @@ class FolderLocked(ValueError):
     """Another live process holds the output folder (a user error: exit 2, one line)."""
 
 
-def _holder(path: Path) -> str:
+def _holder(text: bytes | str) -> str:
     try:
-        info = json.loads(path.read_text())
+        info = json.loads(text)
         return (f"pid {info.get('pid')} on {info.get('host')}, started {info.get('started')}"
                 f" ({info.get('command', '')})")
-    except (OSError, ValueError):
+    except (ValueError, AttributeError):
         return "an unknown process"
+
+
+def _open(path: Path) -> int:
+    """The lock file's descriptor: created if missing, never through a link (O_NOFOLLOW: a
+    planted ``sweep.lock -> ~/thesis.tex`` would otherwise be truncated, issue 32), and only
+    a regular file."""
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644)
+    except OSError as err:
+        if err.errno == errno.ELOOP:
+            raise FolderLocked(f"{path} is a symbolic link; a sweep's lock is a regular file "
+                               f"it creates itself: remove the link") from None
+        raise
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise FolderLocked(f"{path} is not a regular file; remove it")
+    return fd
 
 
 class FolderLock:
@@ -46,16 +66,17 @@ class FolderLock:
 
     def acquire(self) -> "FolderLock":
         for _ in range(10):                     # only a racing release makes it loop
-            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            fd = _open(self.path)
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except OSError:
+                holder = _holder(os.pread(fd, 4096, 0))
                 os.close(fd)
                 raise FolderLocked(
-                    f"{self.folder} is in use by another sweep ({_holder(self.path)}); wait "
+                    f"{self.folder} is in use by another sweep ({holder}); wait "
                     f"for it to finish or stop it, or use another --out folder") from None
             try:
-                same = os.fstat(fd).st_ino == os.stat(self.path).st_ino
+                same = os.fstat(fd).st_ino == os.lstat(self.path).st_ino
             except FileNotFoundError:
                 same = False
             if same:
@@ -63,9 +84,9 @@ class FolderLock:
             os.close(fd)                        # locked a file its holder just unlinked
         else:
             raise FolderLocked(f"{self.folder}: could not lock {self.path}")
-        old = os.read(fd, 4096)
+        old = os.pread(fd, 4096, 0)
         if old.strip():
-            self.took_over = _holder(self.path)
+            self.took_over = _holder(old)
         info = {"pid": os.getpid(), "host": socket.gethostname(),
                 "started": time.strftime("%Y-%m-%dT%H:%M:%S"), "command": self.command}
         os.ftruncate(fd, 0)

@@ -11,7 +11,10 @@ import logging
 import sys
 from dataclasses import replace
 from pathlib import Path
+from typing import Callable, Sequence
 
+from mjx_shm import files
+from mjx_shm.interrupt import Terminated
 from mjx_shm.search.loop import Evaluator, SearchResult, search
 from mjx_shm.sweep.config import SweepConfig
 from mjx_shm.sweep.fitting import fit_sweep
@@ -39,13 +42,6 @@ def build_default_evaluator(config: SweepConfig) -> Evaluator:
                            Path(config.output))
 
 
-class Terminated(KeyboardInterrupt):
-    """SIGTERM, raised in the main thread by the CLI's handler (`terminate_on_sigterm`): a
-    KeyboardInterrupt, so every cleanup that Ctrl-C runs runs for it too."""
-
-    exit_code = 143                    # 128 + SIGTERM, as a shell reports it
-
-
 class SweepInterrupted(KeyboardInterrupt):
     """A sweep stopped by Ctrl-C or SIGTERM after its state was saved; the message is the
     one line the CLI prints. `exit_code`: 130 (Ctrl-C) or 143 (SIGTERM)."""
@@ -55,15 +51,24 @@ class SweepInterrupted(KeyboardInterrupt):
         self.exit_code = exit_code
 
 
-def preflight(config: SweepConfig, out: Path, restart: bool = False) -> None:
-    """Everything checkable before a byte is written or a run simulated (issue 25): the
-    output path, a stored definition in it, and a reference file's coverage of every motion,
-    segment and dof the criterion needs. The definition itself was checked by `load_config`.
+def preflight(config: SweepConfig, out: Path, restart: bool = False,
+              force: bool = False) -> None:
+    """Everything checkable before a byte is written or a run simulated (issues 25, 32): the
+    output path (a sweep's folder or a new one), a stored definition in it, stored passes a
+    lower max_passes would drop (unless `force`), and a reference file's coverage of every motion, segment and dof the criterion needs. The
+    definition itself was checked by `load_config`.
 
     Raises:
       ValueError (SweepMismatch among them), FileNotFoundError: one line naming the problem.
     """
-    check_output(out, config.definition_hash(), restart)
+    stored = check_output(out, config.definition_hash(), restart)
+    done = int((stored or {}).get("passes_done") or 0)
+    if config.strategy == "pairwise" and done > config.loop.max_passes and not force:
+        cut = config.loop.max_passes + 1
+        raise ValueError(f"{out} holds {done} passes; max_passes {config.loop.max_passes} would "
+                         f"drop pass{'es' if cut < done else ''} "
+                         f"{cut}{f'-{done}' if cut < done else ''}: use --max-passes {done} "
+                         f"(or more), --force to drop them, or another --out folder")
     # Welch segments are min(10 s, duration / 2) long (search.evaluate.welch_for): short runs have
     # coarse bins that the criterion band (0.25, 8] Hz barely samples. Allowed (tests use
     # them), never silently.
@@ -124,13 +129,18 @@ def _restart(out: Path, lock: FolderLock) -> FolderLock:
 
 def run_sweep(config: SweepConfig, evaluator: Evaluator | None = None,
               out: str | Path | None = None, restart: bool = False, *,
-              progress: bool = True, refine_objective=None) -> SearchResult:
+              progress: bool = True, refine_objective=None, force: bool = False,
+              after: Sequence[Callable[[Path], object]] = ()) -> SearchResult:
     """Run (or resume) the sweep `config`.
 
-    Order (issue 25): validate (`preflight`), lock the folder (`lock.FolderLock`; a folder in
-    use by a live sweep is refused), move old results aside on `restart`, then build the
-    evaluator (which may simulate a synthetic reference) and write. A refused run writes
-    nothing; a folder it created for its lock is removed again.
+    Order (issues 25, 32): validate (`preflight`), lock the folder (`lock.FolderLock`; a
+    folder in use by a live sweep is refused), move old results aside on `restart`, then
+    build the evaluator (which may simulate a synthetic reference) and write; the `after`
+    steps (the plot report) run last, under the same lock. A refused run writes nothing; a
+    folder it created for its lock is removed again. The manifest's status ends "finished"
+    (its `report` key "written" once the `after` steps are done), "interrupted" (Ctrl-C or
+    SIGTERM at any point, the report's steps included) or "failed" (an error, e.g. a full
+    disk); either of the last two resumes when run again.
 
     Args:
       config: the sweep definition (`config.load_config`).
@@ -139,6 +149,9 @@ def run_sweep(config: SweepConfig, evaluator: Evaluator | None = None,
       restart: move existing results in `out` aside and start afresh.
       progress: tqdm bars.
       refine_objective: a `refine.Objective` for the `refine:` step to reuse (tests).
+      force: drop stored passes beyond `loop.max_passes` (refused otherwise).
+      after: steps run on `out` once the results are written (a step whose library is
+        missing, an ImportError, is skipped with a log line).
 
     Returns:
       The `SearchResult`; the same tables are in `out` (see `store`).
@@ -154,10 +167,10 @@ def run_sweep(config: SweepConfig, evaluator: Evaluator | None = None,
 
         out = distributed.output_folder(out)
     start = config.start_theta()      # fails early on an unknown start set
-    preflight(config, out, restart)
+    preflight(config, out, restart, force)
     lock, created = _lock(out)
     own = evaluator is None
-    store, ok = None, False
+    store, ok, during = None, False, None
     try:
         if restart and has_results(out):
             lock = _restart(out, lock)
@@ -172,16 +185,30 @@ def run_sweep(config: SweepConfig, evaluator: Evaluator | None = None,
                             fingerprint=evaluator.fingerprint(),
                             criterion_name=config.criterion.name, name=config.name)
         result = _run(config, evaluator, store, start, out, progress, refine_objective)
+        if after:
+            during = "report"
+            store.note_report("pending")
+            _after(after, out)
+            store.note_report("written")
         ok = True
         return result
     except KeyboardInterrupt as err:
         if store is not None:
-            store.mark_interrupted()
+            store.mark_interrupted(during)
         how = "by SIGTERM" if isinstance(err, Terminated) else ""
-        saved = (f"finished grids are saved in {out}; run the same command again to resume"
-                 if store is not None else "nothing was written")
+        if during == "report":
+            saved = (f"the results are saved in {out} but its report is not complete; run the "
+                     f"same command again, or `mjx-shm plot {out}`")
+        elif store is not None:
+            saved = f"finished grids are saved in {out}; run the same command again to resume"
+        else:
+            saved = "no results were stored yet"
         raise SweepInterrupted(f"interrupted{' ' + how if how else ''}: {saved}",
                                getattr(err, "exit_code", 130)) from None
+    except Exception as err:
+        if store is not None:         # e.g. a full disk: what is stored stays, resumable
+            store.mark_failed(files.one_line(err))
+        raise
     finally:
         if own and evaluator is not None:
             close = getattr(evaluator, "close", None)
@@ -190,6 +217,14 @@ def run_sweep(config: SweepConfig, evaluator: Evaluator | None = None,
         lock.release()
         if created and store is None:
             _remove_if_empty(out)
+
+
+def _after(steps, out: Path) -> None:
+    for step in steps:
+        try:
+            step(out)
+        except ImportError as err:    # e.g. no matplotlib: the results stand without it
+            log.info("no report (%s)", err)
 
 
 def _run(config, evaluator, store, start, out, progress, refine_objective) -> SearchResult:

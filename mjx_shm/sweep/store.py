@@ -23,13 +23,15 @@ import logging
 import os
 import time
 from pathlib import Path
-from typing import Callable, Iterable
+from typing import Iterable
 
 import numpy as np
 import pandas as pd
 
+from mjx_shm.files import TEMP_FILE, atomic_write, short
 from mjx_shm.model import names
 from mjx_shm.search.loop import NodeCache, NodeRecords, PassSummary, SearchResult, StepResult
+from mjx_shm.sweep.lock import LOCK_NAME
 
 log = logging.getLogger(__name__)
 
@@ -96,18 +98,7 @@ def _num(v: float) -> str:
     return f"{float(v):.4g}"
 
 
-# --- Atomic writes. ------------------------------------------------------------------
-
-def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
-    """`write(tmp)` then `os.replace(tmp, path)`: readers see the old or the new file."""
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
+# --- Atomic writes (`files.atomic_write`: a link at the target is replaced, never followed).
 
 def _write_text(path: Path, text: str) -> None:
     atomic_write(path, lambda tmp: tmp.write_text(text))
@@ -123,8 +114,6 @@ def _now() -> str:
 
 def has_results(out: Path) -> bool:
     """Anything in `out` but its lock file."""
-    from mjx_shm.sweep.lock import LOCK_NAME
-
     return any(p.name != LOCK_NAME for p in Path(out).iterdir())
 
 
@@ -140,17 +129,40 @@ def move_aside(out: Path) -> Path:
 
 
 _ADVICE = "use a new output folder (--out) or --restart to move the old results aside"
+# What a sweep folder may hold before its manifest is written: the lock, the synthetic
+# reference's cache (search.evaluate.SYNTHETIC_REFERENCE), temporary files of atomic writes,
+# and the subfolders of `mjx-shm identify`, `refine` and `recover` run without --out.
+BEFORE_MANIFEST = (LOCK_NAME, "reference_synthetic.parquet", "identify", "refine",
+                   "recovery")
 
 
-def check_output(out: Path, definition_hash: str | None, restart: bool = False) -> None:
+def _foreign(out: Path) -> list[str]:
+    """Entries of `out` that no sweep writes before its manifest (empty: `out` may be one)."""
+    return sorted(p.name for p in out.iterdir()
+                  if p.name not in BEFORE_MANIFEST and not TEMP_FILE.fullmatch(p.name))
+
+
+def check_output(out: Path, definition_hash: str | None, restart: bool = False
+                 ) -> dict | None:
     """Read-only checks of an output folder before anything is written or simulated.
 
+    Returns:
+      The manifest found in `out` (None: a new or empty folder).
+
     Raises:
-      ValueError: `out` (or a folder above it) is a file, or it cannot be created/written.
+      ValueError: `out` is empty text, a link to nothing, a file (or a folder above it is), a
+        folder of other files (a sweep writes, and `--restart` moves, only a sweep's folder),
+        or it cannot be created/written.
       SweepMismatch: `out` holds results of another definition (unless `restart`).
     """
+    if not str(out):
+        raise ValueError("output folder: empty path; name a folder (--out or `output:`)")
     out = Path(out)
     for p in (out, *out.parents):
+        if p.is_symlink() and not p.exists():
+            raise ValueError(f"output folder {str(out)!r}: {str(p)!r} is a link to "
+                             f"{os.readlink(p)!r}, which does not exist; remove the link or "
+                             f"choose another output (--out)")
         if p.exists():
             if not p.is_dir():
                 raise ValueError(f"output folder {str(out)!r}: {str(p)!r} is a file, not a "
@@ -158,28 +170,42 @@ def check_output(out: Path, definition_hash: str | None, restart: bool = False) 
             if not os.access(p, os.W_OK | os.X_OK):
                 raise ValueError(f"output folder {str(out)!r}: {str(p)!r} is not writable")
             break
-    if restart or not out.is_dir():
-        return
+    if not out.is_dir():
+        return None
     manifest = out / MANIFEST
-    if not manifest.exists():
+    if not manifest.is_file():
         if (out / NODES).exists():
+            if restart:
+                return None            # a sweep's folder that lost its manifest: moved aside
             raise SweepMismatch(f"{out} has {NODES} but no {MANIFEST}; {_ADVICE}")
-        return
+        foreign = _foreign(out)
+        if foreign:
+            raise ValueError(f"{out} is not a sweep's output folder (it holds {len(foreign)} "
+                             f"other entr{'y' if len(foreign) == 1 else 'ies'}, e.g. "
+                             f"{short(foreign[0])}); a sweep writes only into a new, empty or "
+                             f"sweep folder: choose another output (--out)")
+        return None
+    if restart:
+        return None                    # a sweep's folder, moved aside whatever it holds
     try:
-        stored = json.loads(manifest.read_text()).get("definition_hash")
+        stored = json.loads(manifest.read_text())
+        if not isinstance(stored, dict):
+            raise ValueError("not a JSON object")
     except (OSError, ValueError) as err:
         raise ValueError(f"{manifest}: unreadable manifest ({err}); {_ADVICE}") from None
-    if definition_hash is not None and stored != definition_hash:
+    if definition_hash is not None and stored.get("definition_hash") != definition_hash:
         raise SweepMismatch(f"{out} holds results of a different sweep definition "
-                            f"(definition_hash {stored} != {definition_hash}); {_ADVICE}")
+                            f"(definition_hash {stored.get('definition_hash')} != "
+                            f"{definition_hash}); {_ADVICE}")
+    return stored
 
 
 def clean_temp_files(out: Path) -> int:
     """Removes `atomic_write`'s leftovers (``.NAME.tmp-PID``) of killed runs; call it only
     while holding the folder's lock (no other writer). Returns how many were removed."""
     n = 0
-    for tmp in Path(out).glob(".*.tmp-*"):
-        if tmp.is_file():
+    for tmp in Path(out).iterdir():
+        if TEMP_FILE.fullmatch(tmp.name) and (tmp.is_file() or tmp.is_symlink()):
             tmp.unlink(missing_ok=True)
             n += 1
     return n
@@ -250,6 +276,8 @@ class ResultStore:
         self.n_evaluated = self.n_skipped = 0     # this run
         self._counting = False                    # `counting` sets it: sends are counted
         self._evaluated_before = int(self.manifest.get("n_evaluated_total", 0))
+        for key in ("error", "interrupted_during", "report"):   # of the run found in the folder
+            self.manifest.pop(key, None)
         self._write_manifest(status="running", runs=int(self.manifest.get("runs", 0)) + 1,
                              stop_reason=None)
 
@@ -374,8 +402,20 @@ class ResultStore:
                          f"{int(counts.get(lab, 0))} {lab}" for lab in IDENTIFY_LABELS))
         _write_text(path, "\n".join(lines) + "\n")
 
-    def mark_interrupted(self) -> None:
-        self._write_manifest(status="interrupted")
+    def note_report(self, state: str) -> None:
+        """The manifest's `report`: "pending" while the report is written, then "written"
+        (a manifest of a finished sweep without "written" has no complete report)."""
+        self._write_manifest(report=state)
+
+    def mark_interrupted(self, during: str | None = None) -> None:
+        """Status "interrupted" (`during`: what was cut short, e.g. "report")."""
+        self._write_manifest(status="interrupted", last_resort=True,
+                             **({"interrupted_during": during} if during else {}))
+
+    def mark_failed(self, error: str) -> None:
+        """Status "failed" and the one-line `error` (e.g. a full disk): what is stored is
+        kept, and running the same command again resumes."""
+        self._write_manifest(status="failed", error=error, last_resort=True)
 
     def _write_nodes(self, keep_old: bool) -> int:
         new = pd.concat(self._frames, ignore_index=True) if self._frames else self._old.iloc[:0]
@@ -387,8 +427,28 @@ class ResultStore:
         _write_parquet(self.out / NODES, frame)
         return 0 if keep_old else len(rest)
 
-    def _write_manifest(self, **changes) -> None:
+    def _write_manifest(self, last_resort: bool = False, **changes) -> None:
+        """sweep.json, atomically; `last_resort` (a failed or interrupted run's status): where
+        the atomic write fails (a full disk has no room for the temporary file), the file is
+        overwritten in place, into the blocks it already has."""
         self.manifest.update(changes, updated=_now(),
                              n_evaluated_total=self._evaluated_before + self.n_evaluated,
                              run_evaluated=self.n_evaluated, run_skipped=self.n_skipped)
-        _write_text(self.out / MANIFEST, json.dumps(self.manifest, indent=2, sort_keys=True) + "\n")
+        text = json.dumps(self.manifest, indent=2, sort_keys=True) + "\n"
+        try:
+            _write_text(self.out / MANIFEST, text)
+        except OSError:
+            if not last_resort:
+                raise
+            _overwrite(self.out / MANIFEST, text.encode())
+
+
+def _overwrite(path: Path, data: bytes) -> None:
+    """`data` into the existing file `path` from its first byte, then cut to its length (no
+    link followed); a last resort that may leave a half-written file if it fails too."""
+    fd = os.open(path, os.O_WRONLY | os.O_NOFOLLOW | os.O_CLOEXEC)
+    try:
+        os.pwrite(fd, data, 0)
+        os.ftruncate(fd, len(data))
+    finally:
+        os.close(fd)
