@@ -1,7 +1,8 @@
 """`mjx-shm` command line: one subcommand per pipeline stage.
 
 Each stage's `commands.py` registers its own subcommands, so this file stays a list. The
-interrupt handlers are installed before the stages' modules (and JAX, MuJoCo) are imported.
+interrupt handlers (`mjx_shm.interrupt`) are installed first, before anything heavier than
+this file's imports (the stages' modules, YAML, JAX, MuJoCo) is loaded.
 """
 
 from __future__ import annotations
@@ -11,7 +12,8 @@ import importlib
 import os
 import sys
 
-from mjx_shm import __version__, files, interrupt
+from mjx_shm import __version__, interrupt
+from mjx_shm.console import bounded, one_line
 
 _COMMAND_MODULES = (
     "mjx_shm.model.commands",      # params, view, render
@@ -34,8 +36,7 @@ class Parser(argparse.ArgumentParser):
     """An argument parser whose usage errors are one line (exit 2), the help named in it."""
 
     def error(self, message: str):
-        self.exit(2, f"{self.prog}: error: {files.bounded(message)} (see {self.prog} "
-                     f"--help)\n")
+        self.exit(2, f"{self.prog}: error: {bounded(message)} (see {self.prog} --help)\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -94,18 +95,20 @@ def gl_import_error() -> str | None:
 def main(argv: list[str] | None = None) -> int:
     """Run one command; its exit status. Errors end with one line on stderr: 2 for refused
     input (a bad key, file, option; a run the machine cannot hold), 1 for a failure of the
-    system (a full disk, an unreadable file), 130/143 for SIGINT/SIGTERM.
+    system (a full disk, an unreadable file), 130/143 for SIGINT/SIGTERM at any instant.
 
     Args:
       argv: the arguments (default `sys.argv[1:]`). Given, as by a host process (tests, a
         notebook), the host's signal handlers are back when it returns.
     """
-    prog = "mjx-shm"
+    words = sys.argv[1:] if argv is None else list(argv)
+    # the command's name for a message before the parser has read it (an early Ctrl-C)
+    prog = f"mjx-shm {words[0]}" if words and words[0].isidentifier() else "mjx-shm"
     with interrupt.handled(restore=argv is not None):
         try:
             problem = gl_import_error()      # before the parser: its modules import mujoco
             if problem is not None:
-                print(f"{prog}: error: {problem}", file=sys.stderr)
+                _say(f"{prog}: error: {problem}")
                 return 2
             args = build_parser().parse_args(argv)
             prog = f"mjx-shm {args.command}"
@@ -113,18 +116,30 @@ def main(argv: list[str] | None = None) -> int:
                 args.before_jax(args)
             _float64_on_cpu()
             return int(args.func(args) or 0)
-        except KeyboardInterrupt as err:
-            # Ctrl-C (130) or SIGTERM (143): one line, no traceback; a sweep's message says
-            # where its saved results are.
-            _say(f"{prog}: {files.one_line(err) or 'interrupted'}")
-            return int(getattr(err, "exit_code", 130))
-        except (ValueError, FileNotFoundError, KeyError, MemoryError) as err:
-            # User errors (bad YAML key, missing file, ...) end with one clear line.
-            _say(f"{prog}: error: {files.one_line(err)}")
-            return 2
-        except OSError as err:                       # a full disk, a permission, ...
-            _say(f"{prog}: error: {files.one_line(err)}")
-            return 1
+        except BaseException as err:
+            outcome = _outcome(err)
+            if outcome is None:
+                raise                             # --help, a usage error; or a bug
+            code, line = outcome
+            _say(f"{prog}: {line}")
+            return code
+
+
+def _outcome(err: BaseException) -> tuple[int, str] | None:
+    """(exit status, message) of an error that ends a command with one line; None for
+    SystemExit (argparse's own exits) and for errors that are bugs (their traceback)."""
+    signum = interrupt.received()
+    if isinstance(err, KeyboardInterrupt) or signum is not None:
+        # Ctrl-C (130) or SIGTERM (143), whatever a library made of it: one line; a sweep's
+        # message says where its saved results are
+        text = one_line(err) if isinstance(err, KeyboardInterrupt) else ""
+        code = getattr(err, "exit_code", None) if isinstance(err, KeyboardInterrupt) else None
+        return code or interrupt.exit_code(signum), text or "interrupted"
+    if isinstance(err, (ValueError, FileNotFoundError, KeyError, MemoryError)):
+        return 2, f"error: {one_line(err)}"       # user errors: bad key, missing file, ...
+    if isinstance(err, OSError):                  # a full disk, a permission, ...
+        return 1, f"error: {one_line(err)}"
+    return None
 
 
 def _say(line: str) -> None:

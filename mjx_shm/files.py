@@ -6,56 +6,27 @@ output files the same way (issue 32):
     few hundred bytes of nested aliases expand to gigabytes), and files over `MAX_YAML_BYTES`;
   * `atomic_write`: a temporary file beside the target, then `os.replace`, which replaces a
     link at the target instead of writing through it; errors name the target;
-  * `short`: a value's repr cut to `MAX_VALUE_CHARS`, for error messages.
+  * errors quote values with `console.short` (cut to 200 characters).
 """
 
 from __future__ import annotations
 
 import os
 import re
-import reprlib
 from pathlib import Path
 from typing import Any, Callable
 
 import yaml
 
+from mjx_shm.console import short
+
 # A sweep or parameter file is a few kB; 1 MiB is generous and a 50 MB file (which hung the
 # pure-Python loader for minutes) is refused at once, naming the file (issue 25).
 MAX_YAML_BYTES = 1 << 20
-MAX_VALUE_CHARS = 200           # a value quoted in an error message is cut to this
-MAX_MESSAGE_CHARS = 1000        # a whole one-line error message is cut to this
 TEMP_FILE = re.compile(r"\..+\.tmp-\d+")   # `atomic_write`'s temporary names: .NAME.tmp-PID
-
-_REPR = reprlib.Repr()
-_REPR.maxlevel, _REPR.maxdict, _REPR.maxlist, _REPR.maxtuple = 3, 8, 8, 8
-_REPR.maxstring = _REPR.maxother = _REPR.maxlong = MAX_VALUE_CHARS
-
 
 class YamlError(ValueError):
     """A YAML file or text is not acceptable (message: ``WHERE: problem``)."""
-
-
-def short(value: Any, limit: int = MAX_VALUE_CHARS) -> str:
-    """`repr(value)` of at most `limit` characters (nested containers elided by `reprlib`)."""
-    return bounded(_REPR.repr(value), limit)
-
-
-def bounded(text: str, limit: int = MAX_MESSAGE_CHARS) -> str:
-    """`text` on one line (line breaks as spaces) of at most `limit` characters."""
-    text = " ".join(str(text).split())
-    return text if len(text) <= limit else text[:limit - 3] + "..."
-
-
-def one_line(err: BaseException) -> str:
-    """An error as the one line a user reads: an OSError as ``PATH: reason`` (the reason
-    without PyArrow's "[errno N]" details), anything else its bounded message."""
-    if isinstance(err, OSError) and err.filename is not None and err.strerror:
-        return bounded(f"{os.fsdecode(err.filename)}: {err.strerror}")
-    if isinstance(err, KeyError) and len(err.args) == 1:
-        return bounded(str(err.args[0]))
-    if isinstance(err, MemoryError):
-        return bounded(f"out of memory{f' ({err})' if str(err) else ''}")
-    return bounded(str(err))
 
 
 # --- YAML. ---------------------------------------------------------------------------

@@ -7,25 +7,30 @@ so every cleanup that Ctrl-C runs (a sweep's "interrupted" manifest, its workers
 for both.
 
 Python runs a signal handler between two bytecodes of the main thread, wherever they are.
-Where that is a garbage-collection callback (JAX's `_xla_gc_callback` runs at every
-collection) or a `__del__`, an exception raised there is printed as "Exception ignored in
-..." and dropped, and the run went on to its end. So the handler raises only outside such
-frames; inside one it asks for the signal again `RETRY_S` later
-(`_thread.interrupt_main`), and it is raised at the next ordinary bytecode.
+Some places cannot take an exception: in a garbage-collection callback (JAX's
+`_xla_gc_callback` runs at every collection) or a `__del__` it is printed as "Exception
+ignored in ..." and dropped, and the run went on to its end; in Python code that a C
+extension's initialisation runs (its own imports) it leaves the extension half made (a
+Cython module then fails with an AttributeError, a nanobind one aborts the process:
+"terminate called after throwing an instance of 'nanobind::python_error'"). So the handler
+raises only outside such frames; inside one it asks for the signal again `RETRY_S` later
+(`signal.pthread_kill`), until it lands in an ordinary bytecode (the callback returned,
+the extension made).
 """
 
 from __future__ import annotations
 
-import _thread
 import contextlib
 import gc
 import os
 import signal
 import sys
 import threading
+from importlib.machinery import ExtensionFileLoader
 
-RETRY_S = 0.05          # a signal deferred out of a gc callback or __del__ comes back after this
+RETRY_S = 0.05          # a signal deferred (`_cannot_raise`) comes back after this
 _SWALLOWING_NAMES = ("__del__",)
+_LOADER_STEPS = ("create_module", "exec_module")   # ExtensionFileLoader's, around a C init
 
 
 class Interrupted(KeyboardInterrupt):
@@ -41,25 +46,46 @@ class Terminated(Interrupted):
 
 
 _EXCEPTIONS = {signal.SIGINT: Interrupted, signal.SIGTERM: Terminated}
+_received: list[int] = []      # signals `handler` got while `handled` ran, in order
 
 
-def _in_swallowing_frame(frame) -> bool:
-    """Whether `frame` or a caller of it is a gc callback or a `__del__`: an exception
-    raised there would be printed and dropped."""
+def received() -> int | None:
+    """The first signal `handler` got in the current `handled` block (None: none). A library
+    may turn the KeyboardInterrupt into an error of its own (pybind11 makes one raised in a
+    module's initialisation an ImportError "initialization failed"); the CLI then still
+    reports the interrupt."""
+    return _received[0] if _received else None
+
+
+def exit_code(signum: int | None) -> int:
+    """128 + the signal, as a shell reports it (130 for SIGINT, 143 for SIGTERM)."""
+    return _EXCEPTIONS.get(signum, Interrupted).exit_code
+
+
+def _cannot_raise(frame) -> bool:
+    """Whether `frame` or a caller of it is a gc callback, a `__del__` (an exception raised
+    there is printed and dropped) or a C extension's initialisation (see the module
+    docstring)."""
     callbacks = {getattr(cb, "__code__", None) for cb in gc.callbacks}
     while frame is not None:
         code = frame.f_code
         if code in callbacks or code.co_name in _SWALLOWING_NAMES:
             return True
+        if code.co_name in _LOADER_STEPS and isinstance(frame.f_locals.get("self"),
+                                                        ExtensionFileLoader):
+            return True                  # a C extension being made (its init's imports)
         frame = frame.f_back
     return False
 
 
 def handler(signum, frame) -> None:
-    """Raise `Interrupted`/`Terminated`, or, inside a frame that would swallow it, deliver the
+    """Raise `Interrupted`/`Terminated`, or, inside a frame that cannot take it, deliver the
     signal again shortly."""
-    if _in_swallowing_frame(frame):
-        timer = threading.Timer(RETRY_S, _thread.interrupt_main, (signum,))
+    _received.append(signum)
+    if _cannot_raise(frame):
+        # a real signal to the main thread, so that a sleep or a lock wait it is in ends too
+        timer = threading.Timer(RETRY_S, signal.pthread_kill,
+                                (threading.main_thread().ident, signum))
         timer.daemon = True
         timer.start()
         return
@@ -71,7 +97,7 @@ def _exit_quietly(signum, frame) -> None:
     from the interpreter's clean-up."""
     sys.stderr.write("mjx-shm: interrupted\n")
     sys.stderr.flush()
-    os._exit(_EXCEPTIONS.get(signum, Interrupted).exit_code)
+    os._exit(exit_code(signum))
 
 
 def _install(function) -> dict:
@@ -92,6 +118,7 @@ def handled(restore: bool = True):
     """`handler` for SIGINT and SIGTERM while the block runs. After it, the previous handlers
     again (`restore`, for a host process: tests, a notebook), or, for the program itself, a
     handler that ends the process quietly during the interpreter's clean-up."""
+    _received.clear()
     old = _install(handler)
     try:
         yield

@@ -297,7 +297,7 @@ def test_known_answer_from_a_synthetic_reference_table(results, tmp_path):
 def test_progress_only_on_a_terminal(tmp_path, monkeypatch, tty, flag, expected):
     seen = {}
 
-    def fake_run_sweep(config, restart=False, progress=True):
+    def fake_run_sweep(config, restart=False, progress=True, **_):
         seen["progress"] = progress
 
     (tmp_path / "s.yaml").write_text(yaml.safe_dump(DEF))

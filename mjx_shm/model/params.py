@@ -27,7 +27,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from mjx_shm import files
-from mjx_shm.files import short
+from mjx_shm.console import short
 from mjx_shm.model import names
 
 # --- Units and meanings (Table 2-4) ----------------------------------------

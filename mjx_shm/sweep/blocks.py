@@ -14,7 +14,7 @@ from typing import Mapping
 
 import numpy as np
 
-from mjx_shm.files import short
+from mjx_shm.console import short
 from mjx_shm.model import names, params as params_lib
 from mjx_shm.search.grid import Axis, GridError, PairGrid
 from mjx_shm.search.least_squares import LeastSquaresSettings

@@ -15,7 +15,8 @@ from typing import Any, Mapping
 import numpy as np
 
 from mjx_shm import files
-from mjx_shm.files import MAX_YAML_BYTES, short
+from mjx_shm.console import MAX_VALUE_CHARS, short
+from mjx_shm.files import MAX_YAML_BYTES  # noqa: F401 - the sweep's limits, in one place
 from mjx_shm.model import names, params as params_lib
 from mjx_shm.search.grid import Axis
 
@@ -110,7 +111,7 @@ def load_param_file(path: Path) -> dict[str, float]:
 
 def suggest(word: str, choices) -> str:
     word = str(word)
-    if len(word) > files.MAX_VALUE_CHARS:
+    if len(word) > MAX_VALUE_CHARS:
         return ""
     close = difflib.get_close_matches(word, list(choices), n=1)
     return f"; did you mean {close[0]!r}?" if close else ""
@@ -204,6 +205,6 @@ class Ctx:
 
 
 def join_path(path: str, key) -> str:
-    key = key if isinstance(key, str) and len(key) <= files.MAX_VALUE_CHARS else short(key)
+    key = key if isinstance(key, str) and len(key) <= MAX_VALUE_CHARS else short(key)
     return f"{path}.{key}" if path else key
 

@@ -13,7 +13,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Callable, Sequence
 
-from mjx_shm import files
+from mjx_shm.console import one_line
 from mjx_shm.interrupt import Terminated
 from mjx_shm.search.loop import Evaluator, SearchResult, search
 from mjx_shm.sweep.config import SweepConfig
@@ -207,7 +207,7 @@ def run_sweep(config: SweepConfig, evaluator: Evaluator | None = None,
                                getattr(err, "exit_code", 130)) from None
     except Exception as err:
         if store is not None:         # e.g. a full disk: what is stored stays, resumable
-            store.mark_failed(files.one_line(err))
+            store.mark_failed(one_line(err))
         raise
     finally:
         if own and evaluator is not None:

@@ -28,7 +28,8 @@ from typing import Iterable
 import numpy as np
 import pandas as pd
 
-from mjx_shm.files import TEMP_FILE, atomic_write, short
+from mjx_shm.console import short
+from mjx_shm.files import TEMP_FILE, atomic_write
 from mjx_shm.model import names
 from mjx_shm.search.loop import NodeCache, NodeRecords, PassSummary, SearchResult, StepResult
 from mjx_shm.sweep.lock import LOCK_NAME
