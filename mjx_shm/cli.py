@@ -27,9 +27,9 @@ _COMMAND_MODULES = (
 
 DESCRIPTION = (
     "The simplified seated human model of Wu (TU Delft, 2022) on MuJoCo: shake it on a "
-    "seat, measure its seat-to-head gains, tune its 32 joint and contact parameters to "
-    "reference gains, and rate ride comfort (ISO 2631-1). `mjx-shm COMMAND --help` lists a "
-    "command's options; README.md and docs/ describe them.")
+    "seat, measure its seat-to-body gains (head, trunk, pelvis), tune its 32 joint and "
+    "contact parameters to reference gains, and rate ride comfort (ISO 2631-1). "
+    "`mjx-shm COMMAND --help` lists a command's options; README.md and docs/ describe them.")
 
 
 class Parser(argparse.ArgumentParser):

@@ -135,6 +135,37 @@ def read_yaml(path: str | os.PathLike, what: str = "file") -> Any:
 
 # --- Writing. ------------------------------------------------------------------------
 
+def check_target(path: str | os.PathLike, suffixes: tuple[str, ...] = (),
+                 what: str = "--out") -> Path:
+    """Read-only checks of a file a command is about to write, before it computes anything:
+    a name (not empty, not a folder), one of `suffixes` (lower case, e.g. (".parquet",
+    ".csv"); () for any) and a writable folder to hold it. Returns it as a Path.
+
+    Raises:
+      ValueError: one line naming `what`, the path and the problem.
+    """
+    if not str(path).strip():
+        raise ValueError(f"{what}: empty path; name the file to write")
+    p = Path(path)
+    if p.is_dir():
+        raise ValueError(f"{what} {str(p)!r} is a folder; name a file in it, e.g. "
+                         f"{str(p / ('out' + (suffixes[0] if suffixes else '')))!r}")
+    if suffixes and p.suffix.lower() not in suffixes:
+        raise ValueError(f"{what} {str(p)!r}: unknown file type {p.suffix or '(none)'!r}; "
+                         f"use {' or '.join(suffixes)}")
+    for parent in p.parents:
+        if parent.is_symlink() and not parent.exists():
+            raise ValueError(f"{what} {str(p)!r}: {str(parent)!r} is a link to "
+                             f"{os.readlink(parent)!r}, which does not exist")
+        if parent.exists():
+            if not parent.is_dir():
+                raise ValueError(f"{what} {str(p)!r}: {str(parent)!r} is a file, not a folder")
+            if not os.access(parent, os.W_OK | os.X_OK):
+                raise ValueError(f"{what} {str(p)!r}: folder {str(parent)!r} is not writable")
+            break
+    return p
+
+
 def path_error(err: OSError, path: str | os.PathLike) -> OSError:
     """`err` as an OSError of the same kind whose filename is `path` (the file the user
     knows, not a temporary one) and whose text is the system's short reason."""

@@ -5,14 +5,17 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-from pathlib import Path
 
 from mjx_shm.model import params as params_mod
 
 
 def register(subparsers) -> None:
     """Add the model subcommands to the `mjx-shm` parser."""
-    p = subparsers.add_parser("params", help="print a bundled parameter set as YAML")
+    p = subparsers.add_parser(
+        "params", help="print a bundled parameter set as YAML",
+        description="Print one of the bundled sets of the 32 Table 2-4 parameters as YAML "
+                    "(name: value  # unit), e.g. as the start of a parameter file for "
+                    "--params.")
     p.add_argument("name", choices=params_mod.SETS, help="bundled set")
     p.set_defaults(func=_params)
 
@@ -20,21 +23,44 @@ def register(subparsers) -> None:
     variant.add_argument("--subject-height", type=float, default=None,
                          help="erect standing height (m), default 1.805")
     variant.add_argument("--subject-mass", type=float, default=None, help="body mass (kg), default 77")
-    variant.add_argument("--backrest", choices=("two_blocks", "single"), default="two_blocks")
+    variant.add_argument("--backrest", choices=("two_blocks", "single"), default="two_blocks",
+                         help="backrest contact: two blocks (Sto, Dsb and Sth, Dss; the "
+                              "default) or a single block")
     variant.add_argument("--params", default="thesis_grid",
-                         help="bundled set name or YAML file for the joint values")
+                         help="bundled set name or YAML file for the joint values "
+                              "(default thesis_grid)")
 
-    v = subparsers.add_parser("view", parents=[variant], help="open the scene in the MuJoCo viewer")
+    v = subparsers.add_parser("view", parents=[variant], help="open the scene in the MuJoCo viewer",
+                              description="Open the seated model on its seat in MuJoCo's "
+                                          "interactive viewer (needs a display).")
     v.set_defaults(func=_view)
 
-    r = subparsers.add_parser("render", parents=[variant], help="render the seated model to a PNG")
-    r.add_argument("--out", type=Path, required=True, help="output PNG")
-    r.add_argument("--width", type=int, default=1280, help="image width in pixels (default 1280)")
-    r.add_argument("--height", type=int, default=960,
-                   help="image height in pixels (default 960)")
+    r = subparsers.add_parser("render", parents=[variant], help="render the seated model to a PNG",
+                              description="Render the seated model on its seat to a PNG "
+                                          "image, offscreen (MUJOCO_GL=egl or osmesa; unset, "
+                                          "egl is tried, then osmesa).")
+    r.add_argument("--out", required=True, help="output image (.png)")
+    r.add_argument("--width", type=_pixels, default=1280,
+                   help=f"image width in pixels, 1-{MAX_PIXELS} (default 1280)")
+    r.add_argument("--height", type=_pixels, default=960,
+                   help=f"image height in pixels, 1-{MAX_PIXELS} (default 960)")
     r.add_argument("--camera", default="front_left",
                    help="camera of the scene (shm_scene.xml) to render from (default front_left)")
     r.set_defaults(func=_render)
+
+
+MAX_PIXELS = 8192        # an image side; 8192 x 8192 RGB is 192 MiB
+
+
+def _pixels(text: str) -> int:
+    """An image side in pixels: an integer in 1..MAX_PIXELS (argparse type)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number of pixels, got {text!r}")
+    if not 1 <= value <= MAX_PIXELS:
+        raise argparse.ArgumentTypeError(f"must be 1-{MAX_PIXELS} pixels, got {value}")
+    return value
 
 
 def _params(args) -> int:
@@ -67,12 +93,34 @@ def _view(args) -> int:
     return 0
 
 
+def _checked(args):
+    """The model to render, after every check of the user's options (issue 32: each was
+    reported as a missing OpenGL): the output file, the parameter set, the camera.
+
+    Raises:
+      ValueError, FileNotFoundError: one line naming the option.
+    """
+    import mujoco
+
+    from mjx_shm import files
+
+    args.out = files.check_target(args.out, (".png",))
+    m = _load(args)
+    if mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, args.camera) < 0:
+        cameras = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(m.ncam)]
+        raise ValueError(f"--camera {args.camera!r}: no such camera in the scene "
+                         f"(shm_scene.xml has {', '.join(cameras) or 'none'})")
+    return m
+
+
 def _render(args) -> int:
-    """Offscreen render; tries MUJOCO_GL=egl, then osmesa, unless MUJOCO_GL is already set."""
+    """Offscreen render; tries MUJOCO_GL=egl, then osmesa, unless MUJOCO_GL is already set.
+    The user's options are checked first, here: a child's failure is then the OpenGL's."""
     import subprocess
 
     if "MUJOCO_GL" in os.environ:
         return _render_here(args)
+    _checked(args)
     # The GL backend is chosen when mujoco first creates a context; try each in a child.
     argv = [sys.executable, "-m", "mjx_shm", "render", "--out", str(args.out),
             "--width", str(args.width), "--height", str(args.height), "--camera", args.camera,
@@ -98,7 +146,9 @@ def _render_here(args) -> int:
     import mujoco
     import matplotlib.image
 
-    m = _load(args)
+    from mjx_shm import files
+
+    m = _checked(args)
     m.vis.global_.offwidth = max(m.vis.global_.offwidth, args.width)
     m.vis.global_.offheight = max(m.vis.global_.offheight, args.height)
     d = mujoco.MjData(m)
@@ -112,12 +162,9 @@ def _render_here(args) -> int:
               file=sys.stderr)
         return 2
     with renderer:
-        try:
-            renderer.update_scene(d, camera=args.camera)
-        except ValueError as err:     # an unknown camera name
-            raise ValueError(f"--camera {args.camera!r}: {err}") from None
+        renderer.update_scene(d, camera=args.camera)
         image = renderer.render()
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    matplotlib.image.imsave(args.out, image)
+    files.atomic_write(args.out, lambda tmp: matplotlib.image.imsave(tmp, image, format="png"))
     print(f"wrote {args.out} ({args.width}x{args.height}, MUJOCO_GL={os.environ['MUJOCO_GL']})")
     return 0

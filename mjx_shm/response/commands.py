@@ -8,8 +8,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from mjx_shm import files
 from mjx_shm.model import names
 from mjx_shm.response import spectra, table
+from mjx_shm.simulate import timeseries
 
 PLATFORM = "platform"
 _AXIS_MOTION = {names.motion_axis_letter(m): m for m in names.MOTIONS}  # x -> fore_aft
@@ -22,7 +24,9 @@ def register(subparsers) -> None:
         "gains", help="Welch H1 gains, phase and coherence of a simulated time series",
         description="Read a long-format time series (time, segment, dof, value[, sim]) whose "
                     "platform input is segment 'platform', and write the tidy gains table.")
-    p.add_argument("timeseries", type=Path, help="long-format time-series parquet")
+    p.add_argument("timeseries", type=Path,
+                   help="long-format time series (.parquet, or .csv as `mjx-shm simulate` "
+                        "writes it)")
     p.add_argument("--out", type=Path, required=True, help="output gains parquet")
     p.add_argument("--motion", choices=names.MOTIONS,
                    help="seat motion; default: inferred from the platform's dof (x, y or z)")
@@ -33,9 +37,8 @@ def register(subparsers) -> None:
 
 def _run(args: argparse.Namespace) -> int:
     path = Path(args.timeseries)
-    if not path.exists():
-        raise FileNotFoundError(f"{path}: no such file")
-    ts = pd.read_parquet(path)
+    files.check_target(args.out, (".parquet",))
+    ts, _ = timeseries.read_long_table(path)      # .parquet or .csv
     gains, info = timeseries_to_gains(ts, motion=args.motion, segment_s=args.nperseg_seconds,
                                       source=str(path))
     table.write_gains(gains, args.out, {"source": "model", "timeseries": path.name, **info})

@@ -29,8 +29,9 @@ def register(subparsers) -> None:
                    help="measured platform acceleration (columns time, acceleration) instead")
     p.add_argument("--backend", help="simulation backend (default: auto; the names are in "
                                      "docs/simulation.md, \"Backends\")")
-    p.add_argument("--out", type=Path, required=True,
-                   help="output time series (.parquet, long format)")
+    p.add_argument("--out", required=True,
+                   help="output time series, long format: .parquet, or .csv (its metadata in "
+                        "a .meta.json file beside it)")
     p.set_defaults(func=_run)
 
 
@@ -47,11 +48,13 @@ def load_params(spec: str):
 
 
 def _run(args: argparse.Namespace) -> int:
+    from mjx_shm import files
     from mjx_shm.model import names
     from mjx_shm.simulate import signal as signal_lib, timeseries
     from mjx_shm.simulate.settings import SimSettings
     from mjx_shm.simulate.simulation import Simulation
 
+    out = files.check_target(args.out, timeseries.SUFFIXES)   # before anything is simulated
     theta = load_params(args.params).to_array()
     given = {"timestep": args.timestep, "duration": args.duration,
              "sample_rate": args.sample_rate, "settle_time": args.settle_time,
@@ -76,8 +79,8 @@ def _run(args: argparse.Namespace) -> int:
     meta = {"motion": args.motion, "params": str(args.params), "synthetic": "true",
             "diverged": str(bool(resp.diverged[0])).lower(), "backend": sim.backend,
             "timestep": str(settings.timestep), "settle_time_s": str(float(resp.settle_time[0]))}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    timeseries.write_timeseries(df, args.out, meta)
-    print(f"wrote {args.out} ({len(resp.time)} samples at {settings.sample_rate:g} Hz, "
+    out.parent.mkdir(parents=True, exist_ok=True)
+    timeseries.write_timeseries(df, out, meta)
+    print(f"wrote {out} ({len(resp.time)} samples at {settings.sample_rate:g} Hz, "
           f"backend {sim.backend})")
     return 0

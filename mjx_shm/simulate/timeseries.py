@@ -1,4 +1,4 @@
-"""Simulated time series as long-format parquet: one row per (sim, segment, dof, time).
+"""Simulated time series as a long table, parquet or CSV: one row per (sim, segment, dof, time).
 
 Columns (docs/DESIGN.md, "Time-series parquet"):
   time     float64  s
@@ -10,21 +10,23 @@ The platform input is segment "platform" with dof the excited axis ("x", "y" or 
 displacement in m. Rows are grouped by sim, then channel, then time, so that every channel is
 a contiguous block and `df[df.sim == k]` is one complete simulation, platform included.
 
-File metadata (parquet schema metadata) holds strings only, as the reference table's
-`synthetic` key does: `units` ("m, rad" unless given), `motion`, `params`, `synthetic`
+File metadata (parquet schema metadata, or a CSV's ``<file>.meta.json`` sidecar) holds
+strings only, as the reference table's `synthetic` key does: `units` ("m, rad" unless given), `motion`, `params`, `synthetic`
 ("true"/"false"), and whatever else the writer passes.
 """
 
 from __future__ import annotations
 
+import json
 import os
-import tempfile
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from mjx_shm import files
 from mjx_shm.model.names import DOFS, RESPONSE_SEGMENTS
 
 PLATFORM = "platform"
@@ -32,6 +34,7 @@ SEGMENT_NAMES: tuple[str, ...] = (PLATFORM, *RESPONSE_SEGMENTS)
 AXES: tuple[str, ...] = ("x", "y", "z")
 COLUMNS: tuple[str, ...] = ("time", "segment", "dof", "value")
 DEFAULT_META: dict[str, str] = {"units": "m, rad"}
+SUFFIXES: tuple[str, ...] = (".parquet", ".csv")     # the formats `write_timeseries` writes
 
 _SEGMENT_TYPE = pd.CategoricalDtype(SEGMENT_NAMES)
 _DOF_TYPE = pd.CategoricalDtype(DOFS)
@@ -130,31 +133,71 @@ def from_long_table(df: pd.DataFrame):
 
 
 def write_timeseries(df: pd.DataFrame, path: str | os.PathLike, meta: dict | None = None) -> None:
-    """Writes the long table to parquet, atomically (a temporary file, then a rename).
+    """Writes the long table atomically (a temporary file, then a rename), as its suffix says:
+    `.parquet` with the metadata in the schema, or `.csv` with the metadata in a
+    ``<file>.meta.json`` sidecar (as reference tables keep theirs), written first.
 
     Args:
       df: table from `to_long_table` (columns time, segment, dof, value[, sim]).
-      path: output file.
+      path: output file, .parquet or .csv.
       meta: file metadata, e.g. {"motion": "fore_aft", "params": "table_4_1",
         "synthetic": True}. Values are stored as strings (booleans as "true"/"false");
         `units` defaults to "m, rad".
+
+    Raises:
+      ValueError: another suffix, or an unknown segment/dof name.
     """
+    path = Path(path)
+    if path.suffix.lower() not in SUFFIXES:
+        raise ValueError(f"{path}: unknown time-series format {path.suffix or '(none)'!r}; "
+                         f"use {' or '.join(SUFFIXES)}")
     _check_columns(df, os.fspath(path))
     df = df.astype({"segment": _SEGMENT_TYPE, "dof": _DOF_TYPE})
-    table = pa.Table.from_pandas(df, preserve_index=False)
     merged = {**DEFAULT_META, **{str(k): _meta_str(v) for k, v in (meta or {}).items()}}
+    if path.suffix.lower() == ".csv":
+        files.atomic_write(sidecar(path), lambda tmp: tmp.write_text(
+            json.dumps(merged, indent=1, sort_keys=True) + "\n"))
+        files.atomic_write(path, lambda tmp: df.to_csv(tmp, index=False))
+        return
+    table = pa.Table.from_pandas(df, preserve_index=False)
     table = table.replace_schema_metadata(
         {**(table.schema.metadata or {}), **{k.encode(): v.encode() for k, v in merged.items()}})
+    files.atomic_write(path, lambda tmp: pq.write_table(table, tmp))
+
+
+def sidecar(path: str | os.PathLike) -> Path:
+    """The metadata file of a CSV time series: ``<file>.meta.json``."""
+    path = Path(path)
+    return path.with_name(path.name + ".meta.json")
+
+
+def read_long_table(path: str | os.PathLike) -> tuple[pd.DataFrame, dict[str, str]]:
+    """The table of a .csv (metadata from its sidecar, if any) or parquet time series as
+    stored, without checking its names (`read_timeseries` checks them).
+
+    Raises:
+      FileNotFoundError: the file does not exist.
+      ValueError: the file is not readable CSV or parquet.
+    """
     path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp_", suffix=".parquet")
-    os.close(fd)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path}: no such file")
+    if path.lower().endswith(".csv"):
+        try:
+            df = pd.read_csv(path)
+            extra = sidecar(path)
+            meta = ({str(k): str(v) for k, v in json.loads(extra.read_text()).items()}
+                    if extra.is_file() else {})
+        except (ValueError, UnicodeDecodeError, AttributeError) as err:
+            raise ValueError(f"{path}: not a readable CSV time series ({err})") from None
+        return df, meta
     try:
-        pq.write_table(table, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
+        table = pq.read_table(path)
+    except pa.ArrowInvalid as err:
+        raise ValueError(f"{path}: not a readable parquet file ({err})") from err
+    meta = {k.decode(): v.decode() for k, v in (table.schema.metadata or {}).items()
+            if k != b"pandas"}
+    return table.to_pandas(), meta
 
 
 def read_timeseries(path: str | os.PathLike) -> tuple[pd.DataFrame, dict[str, str]]:
@@ -166,20 +209,11 @@ def read_timeseries(path: str | os.PathLike) -> tuple[pd.DataFrame, dict[str, st
 
     Raises:
       FileNotFoundError: the file does not exist.
-      ValueError: the file is not parquet or lacks a required column.
+      ValueError: the file is not CSV or parquet, or lacks a required column.
     """
-    path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"{path}: no such file")
-    try:
-        table = pq.read_table(path)
-    except pa.ArrowInvalid as err:
-        raise ValueError(f"{path}: not a readable parquet file ({err})") from err
-    df = table.to_pandas()
-    _check_columns(df, path)
+    df, meta = read_long_table(path)
+    _check_columns(df, os.fspath(path))
     df = df.astype({"segment": _SEGMENT_TYPE, "dof": _DOF_TYPE})
-    meta = {k.decode(): v.decode() for k, v in (table.schema.metadata or {}).items()
-            if k != b"pandas"}
     return df, meta
 
 

@@ -83,7 +83,9 @@ def register(subparsers) -> None:
     f.add_argument("--out", help="output folder (default: <the file's output>/refine)")
     f.set_defaults(func=_refine)
 
-    r = subparsers.add_parser("reference", help="reference gains tables")
+    r = subparsers.add_parser("reference", help="reference gains tables",
+                              description="Make reference gains tables for a sweep's "
+                                          "`reference: {file: ...}` (docs/sweeps.md).")
     rsub = r.add_subparsers(dest="reference_command", required=True)
     s = rsub.add_parser("synth", help="synthesise a reference from a bundled parameter set",
                         description="Simulate a bundled parameter set and write its gains, "

@@ -67,7 +67,7 @@ def register(subparsers) -> None:
                          "recovery study",
         description="Gauss-Newton identifiability of a parameter set against a sweep's "
                     "reference (docs/identify.md): Jacobian of the criterion's weighted "
-                    "residuals in log space, information matrix, standard errors, 95 %% "
+                    "residuals in log space, information matrix, standard errors, 95 % "
                     "intervals, correlations and labels; optionally a recovery study of N "
                     "hidden sets with SYNTHETIC references. Settings not given here come from "
                     "the sweep's `identify:` block, else the defaults.")
@@ -79,8 +79,12 @@ def register(subparsers) -> None:
     p.add_argument("--free", help="comma-separated free parameters, or 'all' (default: the "
                                   "sweep's pairs)")
     p.add_argument("--motions", help="comma-separated motions (default: all three)")
-    p.add_argument("--jacobian", choices=("central", "autodiff", "both"))
-    p.add_argument("--sigma", choices=("residuals", "coherence"))
+    p.add_argument("--jacobian", choices=("central", "autodiff", "both"),
+                   help="central differences, forward-mode autodiff (MJX), or both compared "
+                        "(default central)")
+    p.add_argument("--sigma", choices=("residuals", "coherence"),
+                   help="the gains' noise level: from the fit's residuals, or from the "
+                        "reference's coherence (default residuals)")
     p.add_argument("--step", type=float, help="central-difference step in log space")
     p.add_argument("--recovery", type=int, metavar="N", help="hidden sets of a recovery study")
     p.add_argument("--noise", type=float, help="recovery references' relative noise")
