@@ -118,6 +118,8 @@ def read_yaml(path: str | os.PathLike, what: str = "file") -> Any:
       FileNotFoundError: no such file. YamlError: too large, not UTF-8, not acceptable YAML.
     """
     path = Path(path)
+    if path.is_dir():
+        raise YamlError(f"{what} {str(path)!r} is a folder, not a file")
     if not path.is_file():
         raise FileNotFoundError(f"{what} {str(path)!r} not found")
     size = path.stat().st_size

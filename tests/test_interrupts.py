@@ -145,16 +145,15 @@ def _handler_installed(pid: int) -> bool:
 @pytest.mark.parametrize("sig, at", [(signal.SIGINT, 0.2), (signal.SIGINT, 0.5),
                                      (signal.SIGINT, 1.0), (signal.SIGINT, 2.0),
                                      (signal.SIGTERM, 0.3), (signal.SIGTERM, 3.0)])
-def test_sweep_signalled_during_its_start(sig, at, tmp_path):
+def test_sweep_signalled_during_its_start(sig, at, tmp_path, sigint_raises):
     path = tmp_path / "tiny.yaml"
     path.write_text(yaml.safe_dump(TINY))
     out = tmp_path / "out"
     proc = subprocess.Popen(
         [sys.executable, "-m", "mjx_shm", "sweep", str(path), "--out", str(out),
          "--no-progress"], cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-        text=True, env=os.environ | {"PYTHONPATH": str(REPO)},
-        # Ctrl-C as at a terminal, whatever the suite inherited (see `sigint_raises`)
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+        text=True, env=os.environ | {"PYTHONPATH": str(REPO)})   # SIGINT as at a terminal:
+    # this process handles it (`sigint_raises`), so the child starts with the default
     t0 = time.monotonic()
     # the instant, or later where the interpreter itself has not started the CLI by then
     # (a loaded machine): no program can handle a signal before its own code runs

@@ -189,7 +189,8 @@ def test_cli_sweep_and_reference(tmp_path, monkeypatch):
     (name, seed, noise, out, sim), = calls
     assert (name, seed, noise, out.name) == ("thesis_grid", 3, 0.05, "ref.parquet")
     assert sim.duration == 8.0 and sim.sample_rate == 50.0
-    args = _parser().parse_args(["reference", "synth", "--out", "x", "--sample-rate", "7"])
+    args = _parser().parse_args(["reference", "synth", "--out", "x.parquet", "--sample-rate",
+                                 "7"])
     with pytest.raises(ValueError, match="sample_rate"):
         args.func(args)
 

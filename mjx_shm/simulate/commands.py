@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from mjx_shm.model import names
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
@@ -27,8 +29,8 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=int, help="signal seed (random vibration)")
     p.add_argument("--signal-csv", type=Path, default=None,
                    help="measured platform acceleration (columns time, acceleration) instead")
-    p.add_argument("--backend", help="simulation backend (default: auto; the names are in "
-                                     "docs/simulation.md, \"Backends\")")
+    p.add_argument("--backend", choices=names.BACKENDS,
+                   help="simulation backend (default: auto; docs/simulation.md, \"Backends\")")
     p.add_argument("--out", required=True,
                    help="output time series, long format: .parquet, or .csv (its metadata in "
                         "a .meta.json file beside it)")
@@ -49,7 +51,6 @@ def load_params(spec: str):
 
 def _run(args: argparse.Namespace) -> int:
     from mjx_shm import files
-    from mjx_shm.model import names
     from mjx_shm.simulate import signal as signal_lib, timeseries
     from mjx_shm.simulate.settings import SimSettings
     from mjx_shm.simulate.simulation import Simulation

@@ -75,12 +75,24 @@ class SimSettings:
     ensemble_transient: float = 2.0
 
     def __post_init__(self):
-        problem = self._ensemble_problem()
+        problem = self._range_problem() or self._ensemble_problem()
         if problem is not None:
             raise SettingsError(*problem)
         # plain int and float (a NumPy integer would not go into a JSON cache key)
         object.__setattr__(self, "ensemble", int(self.ensemble))
         object.__setattr__(self, "ensemble_transient", float(self.ensemble_transient))
+
+    def _range_problem(self) -> tuple[str, str] | None:
+        """(key, why) of a step, length or rate that is not a finite number > 0 (a settling
+        cap: >= 0), or None; before anything divides by them."""
+        for key, low, unit in (("timestep", 0.0, "s"), ("duration", 0.0, "s"),
+                               ("sample_rate", 0.0, "Hz"), ("settle_time", None, "s")):
+            v = getattr(self, key)
+            if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v) \
+                    or (v < 0 if low is None else v <= low):
+                return key, (f"expected a finite number {'>= 0' if low is None else '> 0'} "
+                             f"({unit}), got {v!r}")
+        return None
 
     def _ensemble_problem(self) -> tuple[str, str] | None:
         """(key, why) of an ensemble that cannot be analysed like the long record, or None."""

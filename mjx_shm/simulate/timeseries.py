@@ -11,8 +11,9 @@ displacement in m. Rows are grouped by sim, then channel, then time, so that eve
 a contiguous block and `df[df.sim == k]` is one complete simulation, platform included.
 
 File metadata (parquet schema metadata, or a CSV's ``<file>.meta.json`` sidecar) holds
-strings only, as the reference table's `synthetic` key does: `units` ("m, rad" unless given), `motion`, `params`, `synthetic`
-("true"/"false"), and whatever else the writer passes.
+strings only, as the reference table's `synthetic` key does: `units` ("m, rad" unless
+given), `motion`, `params`, `synthetic` ("true"/"false"), and whatever else the writer
+passes.
 """
 
 from __future__ import annotations

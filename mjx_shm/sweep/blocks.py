@@ -27,6 +27,12 @@ from mjx_shm.sweep.inputs import (
 )
 
 CRITERIA = ("new", "original")            # Eqs 6.1-6.4 / Eqs 3.2-3.7
+
+
+def _block(value):
+    """An optional block: absent or `null` is empty; anything else (`[]` and `""` too) is
+    checked as given."""
+    return {} if value is None else value
 CHUNK_SIZE = 128                          # `batch.chunk_size` unless given
 
 # Stiffness -> its damping, for the same joint (Table 2-4) or contact (Table 2-5).
@@ -148,7 +154,7 @@ def parse_reference(ctx: Ctx, value) -> ReferenceSpec:
     if "file" in d:
         path, how = ctx.file_path(d["file"], "reference.file")
         return ReferenceSpec(file=path, found_via=how)
-    s = ctx.mapping(d["synthetic"] or {}, "reference.synthetic", ("params", "seed", "noise"))
+    s = ctx.mapping(_block(d["synthetic"]), "reference.synthetic", ("params", "seed", "noise"))
     return ReferenceSpec(synthetic=SyntheticSpec(
         params=ctx.set_name(s.get("params", "thesis_grid"), "reference.synthetic.params"),
         seed=ctx.number(s.get("seed", 0), "reference.synthetic.seed", integer=True),
@@ -168,7 +174,7 @@ def parse_start(ctx: Ctx, value) -> StartSpec:
     d = ctx.mapping(value, "start", ("set", "file", "values"))
     if ("set" in d) == ("file" in d):
         raise ctx.error("start", "give exactly one of 'set' or 'file' (plus optional 'values')")
-    values = _values(ctx, d.get("values") or {}, "start.values")
+    values = _values(ctx, _block(d.get("values")), "start.values")
     if "set" in d:
         return StartSpec(set=ctx.set_name(d["set"], "start.set"), values=values)
     path, _ = ctx.file_path(d["file"], "start.file")
@@ -186,8 +192,8 @@ BATCH_KEYS = ("chunk_size", "devices")        # the YAML's `batch:` block
 
 def parse_simulation(ctx: Ctx, value, batch) -> SimSettings:
     """`SimSettings` from the `simulation:` and `batch:` blocks."""
-    d = ctx.mapping(value or {}, "simulation", SIMULATION_KEYS)
-    b = ctx.mapping(batch or {}, "batch", BATCH_KEYS)
+    d = ctx.mapping(_block(value), "simulation", SIMULATION_KEYS)
+    b = ctx.mapping(_block(batch), "batch", BATCH_KEYS)
     base = SimSettings()
     p = lambda k: f"simulation.{k}"  # noqa: E731
     devices = b.get("devices")
@@ -337,7 +343,7 @@ LEAST_SQUARES_KEYS = tuple(f.name for f in dataclasses.fields(LeastSquaresSettin
 
 def parse_strategy(ctx: Ctx, value) -> tuple[str, LeastSquaresSettings | None]:
     """`loop.strategy` and, for least_squares, `loop.least_squares` (its settings)."""
-    d = ctx.mapping(value or {}, "loop", LOOP_KEYS)
+    d = ctx.mapping(_block(value), "loop", LOOP_KEYS)
     strategy = ctx.string(d.get("strategy", STRATEGIES[0]), "loop.strategy", STRATEGIES)
     block = d.get("least_squares")
     if strategy != "least_squares":
@@ -345,7 +351,7 @@ def parse_strategy(ctx: Ctx, value) -> tuple[str, LeastSquaresSettings | None]:
             raise ctx.error("loop.least_squares", f"settings of the least_squares strategy, "
                                                   f"but loop.strategy is {strategy}")
         return strategy, None
-    b = ctx.mapping(block or {}, "loop.least_squares", LEAST_SQUARES_KEYS)
+    b = ctx.mapping(_block(block), "loop.least_squares", LEAST_SQUARES_KEYS)
     base = LeastSquaresSettings()
     kinds = {f.name: f.type for f in dataclasses.fields(LeastSquaresSettings)}
     values = {}
@@ -360,7 +366,7 @@ def parse_strategy(ctx: Ctx, value) -> tuple[str, LeastSquaresSettings | None]:
 
 
 def parse_loop(ctx: Ctx, value) -> SearchSettings:
-    d = ctx.mapping(value or {}, "loop", LOOP_KEYS)
+    d = ctx.mapping(_block(value), "loop", LOOP_KEYS)
     base = SearchSettings()
     factor = ctx.number(d.get("refine_factor", base.refine_factor), "loop.refine_factor",
                         strict=True)

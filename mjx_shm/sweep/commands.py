@@ -182,8 +182,10 @@ def _refine(args: argparse.Namespace) -> int:
 def _synth(args: argparse.Namespace) -> int:
     from dataclasses import asdict
 
+    from mjx_shm import files
     from mjx_shm.sweep.config import SIMULATION_KEYS, load_config, simulation_spec
 
+    files.check_target(args.out, (".parquet", ".csv"))    # before anything is simulated
     _logging()
     base = asdict(load_config(args.sweep).simulation) if args.sweep else {}
     for key in SIMULATION_KEYS:   # no flags for the ensemble keys: references are long records

@@ -55,8 +55,9 @@ def preflight(config: SweepConfig, out: Path, restart: bool = False,
               force: bool = False) -> None:
     """Everything checkable before a byte is written or a run simulated (issues 25, 32): the
     output path (a sweep's folder or a new one), a stored definition in it, stored passes a
-    lower max_passes would drop (unless `force`), and a reference file's coverage of every motion, segment and dof the criterion needs. The
-    definition itself was checked by `load_config`.
+    lower max_passes would drop (unless `force`), and a reference file's coverage of every
+    motion, segment and dof the criterion needs. The definition itself was checked by
+    `load_config`.
 
     Raises:
       ValueError (SweepMismatch among them), FileNotFoundError: one line naming the problem.
