@@ -5,7 +5,8 @@ output files the same way (issue 32):
   * `load_yaml` / `read_yaml`: a safe loader that refuses duplicate keys and YAML aliases (a
     few hundred bytes of nested aliases expand to gigabytes), and files over `MAX_YAML_BYTES`;
   * `atomic_write`: a temporary file beside the target, then `os.replace`, which replaces a
-    link at the target instead of writing through it; errors name the target;
+    link at the target instead of writing through it; errors name the target; `own_folder`
+    does the same for a subfolder of the output;
   * errors quote values with `console.short` (cut to 200 characters).
 """
 
@@ -173,6 +174,16 @@ def path_error(err: OSError, path: str | os.PathLike) -> OSError:
     knows, not a temporary one) and whose text is the system's short reason."""
     reason = os.strerror(err.errno) if err.errno else (str(err) or type(err).__name__)
     return OSError(err.errno, reason, os.fspath(path))   # OSError(errno, ...) picks the subclass
+
+
+def own_folder(path: str | os.PathLike) -> Path:
+    """`path` made as a folder of its own: a link there (planted, say, ``plots -> ~``) is
+    removed first, so that what is written into it stays inside the output folder."""
+    path = Path(path)
+    if path.is_symlink():
+        path.unlink()
+    path.mkdir(parents=True, exist_ok=True)
+    return path
 
 
 def atomic_write(path: str | os.PathLike, write: Callable[[Path], None]) -> None:

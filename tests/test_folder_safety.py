@@ -213,3 +213,19 @@ def test_a_full_disk_is_one_line_status_failed_and_resumes(tmp_path, sweep, monk
     got, want = (pd.read_parquet(p / "nodes.parquet").sort_values(key).reset_index(drop=True)
                  for p in (out, tmp_path / "ref"))
     pd.testing.assert_frame_equal(got, want)
+
+
+def test_a_linked_plots_folder_is_replaced_not_written_into(tmp_path, sweep):
+    from mjx_shm.plot import make_report
+
+    out = tmp_path / "out"
+    assert sweep("--out", out, "--max-passes", 1, "--force")[0] == 0
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    (elsewhere / "criterion_history.png").write_text("someone's figure")
+    (out / "plots").symlink_to(elsewhere)
+    make_report(out, surfaces="none")
+    assert [p.name for p in elsewhere.iterdir()] == ["criterion_history.png"]
+    assert (elsewhere / "criterion_history.png").read_text() == "someone's figure"
+    assert not (out / "plots").is_symlink()
+    assert (out / "plots" / "criterion_history.png").read_bytes()[:4] == b"\x89PNG"

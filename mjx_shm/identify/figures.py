@@ -13,14 +13,17 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
+from mjx_shm import files  # noqa: E402
+
 
 def _tag(synthetic: bool) -> str:
     return " (SYNTHETIC reference)" if synthetic else ""
 
 
 def _save(fig, path: Path) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110, bbox_inches="tight")
+    files.own_folder(path.parent)
+    files.atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, bbox_inches="tight",
+                                                     format="png"))
     plt.close(fig)
     return path
 

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from mjx_shm import files
 from mjx_shm.criterion import reference as reference_lib
 from mjx_shm.identify import excitation as excitation_lib, figures, information
 from mjx_shm.identify import jacobian as jacobian_lib, recovery as recovery_lib
@@ -224,8 +225,8 @@ def identify_at(settings: SimSettings, reference: reference_lib.Reference, theta
     wall["total_s"] = time.perf_counter() - t0
     exc = {"draws": n_draws, "scale": scale, "why": why, "relation": relation,
            "seeds": () if draws is None else draws.seeds, "table": exc_table}
-    (out / REPORT).write_text("\n".join(report_lines(an, summary, cmp, rec, synthetic, ids,
-                                                     wall, exc)) + "\n")
+    text = "\n".join(report_lines(an, summary, cmp, rec, synthetic, ids, wall, exc)) + "\n"
+    files.atomic_write(out / REPORT, lambda tmp: tmp.write_text(text))
     log.info("identify: %d parameters, %d residuals, sigma %.3g: %s -> %s", space.size, lay.size,
              an.sigma, ", ".join(f"{lab}: {list(summary['label']).count(lab)}"
                                  for lab in information.LABELS), out)

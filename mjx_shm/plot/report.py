@@ -290,7 +290,8 @@ def _unreachable(out: Path, manifest: dict) -> list[str]:
 
 
 def _save(fig, path: Path) -> None:
-    fig.savefig(path, dpi=110)
+    """The figure as PNG, replacing (never writing through) a link at `path`."""
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
 
 
 def make_report(out_dir: str | Path, *, surfaces: str = "all", all_dofs: bool = False) -> Path:
@@ -320,8 +321,7 @@ def make_report(out_dir: str | Path, *, surfaces: str = "all", all_dofs: bool = 
     gains, gains_syn = load_gains(out)
     synthetic, ref_text = reference_info(out, manifest, gains_syn)
     crit_name = str(nodes["criterion_name"].iloc[0]) if len(nodes) else ""
-    plots = out / PLOTS
-    plots.mkdir(parents=True, exist_ok=True)
+    plots = files.own_folder(out / PLOTS)        # a link there is replaced, not followed
     for pattern in _OUR_PNGS:              # a previous report's figures (e.g. dropped passes)
         for old in plots.glob(pattern):
             old.unlink()
