@@ -6,9 +6,13 @@ import os
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import jax  # noqa: E402
+import numpy as np  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
+
+from mjx_shm.model import names  # noqa: E402
+from mjx_shm.search.loop import EvalResult  # noqa: E402
 
 
 # A small two-pair sweep definition for the sweep-machinery tests (run with fake evaluators
@@ -31,3 +35,19 @@ def small_sweep(name: str, max_passes: int, **extra) -> dict:
         ],
         "loop": {"strategy": "pairwise", "max_passes": max_passes, "rel_tol": None},
     }
+
+
+class QuadraticEvaluator:
+    """A fake evaluator for the sweep machinery: the criterion is 1 + the squared log
+    distance to SMALL_SWEEP_TARGET, nothing diverges, nothing is simulated."""
+
+    def __init__(self, fingerprint: str = "fake"):
+        self._fingerprint = fingerprint
+
+    def evaluate(self, motion, thetas):
+        c = [1 + sum((np.log1p(t[names.PARAM_INDEX[n]]) - np.log1p(v)) ** 2
+                     for n, v in SMALL_SWEEP_TARGET.items()) for t in thetas]
+        return EvalResult(np.array(c), np.zeros(len(thetas), bool))
+
+    def fingerprint(self):
+        return self._fingerprint

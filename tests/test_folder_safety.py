@@ -16,29 +16,20 @@ import json
 import os
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
 import pytest
 import yaml
 
-from conftest import SMALL_SWEEP_TARGET, small_sweep
+from conftest import QuadraticEvaluator, small_sweep
 from mjx_shm import cli
-from mjx_shm.model import names
-from mjx_shm.search.loop import EvalResult
 from mjx_shm.sweep import config as config_lib, runner, store as store_lib
 from mjx_shm.sweep.lock import LOCK_NAME, FolderLock, FolderLocked
 
 DEF = small_sweep("folders", 3)
 
 
-class Fake:
-    def evaluate(self, motion, thetas):
-        c = [1 + sum((np.log1p(t[names.PARAM_INDEX[n]]) - np.log1p(v)) ** 2
-                     for n, v in SMALL_SWEEP_TARGET.items()) for t in thetas]
-        return EvalResult(np.array(c), np.zeros(len(thetas), bool))
-
-    def fingerprint(self):
-        return "fake-folders"
+def Fake():
+    return QuadraticEvaluator("fake-folders")
 
 
 def _snapshot(folder: Path) -> dict:

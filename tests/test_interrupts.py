@@ -22,14 +22,11 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 import yaml
 
-from conftest import small_sweep
+from conftest import QuadraticEvaluator, small_sweep
 from mjx_shm import cli, interrupt
-from mjx_shm.model import names
-from mjx_shm.search.loop import EvalResult
 from mjx_shm.plot import commands as plot_commands
 from mjx_shm.sweep import commands as sweep_commands, runner
 
@@ -51,13 +48,6 @@ TINY = {
 }
 
 
-class Fake:
-    def evaluate(self, motion, thetas):
-        c = [1 + abs(np.log1p(t[names.PARAM_INDEX["Sp"]]) - np.log1p(95000)) for t in thetas]
-        return EvalResult(np.array(c), np.zeros(len(thetas), bool))
-
-    def fingerprint(self):
-        return "fake-interrupts"
 
 
 # --- The handler: nothing swallows the exception. ----------------------------------------
@@ -184,7 +174,7 @@ def test_interrupt_during_the_report(tmp_path, monkeypatch, capsys):
 
     path = tmp_path / "s.yaml"
     path.write_text(yaml.safe_dump(small_sweep("report", 1)))
-    monkeypatch.setattr(runner, "build_default_evaluator", lambda cfg: Fake())
+    monkeypatch.setattr(runner, "build_default_evaluator", lambda cfg: QuadraticEvaluator("fake-interrupts"))
     # the plot stage's report step, as `plot.commands.register` adds it to the sweep's
     monkeypatch.setattr(sweep_commands, "AFTER_SWEEP", [])
     monkeypatch.setattr(plot_commands, "_report_after_sweep", report)

@@ -20,11 +20,10 @@ import pandas as pd
 import pytest
 import yaml
 
-from conftest import SMALL_SWEEP_TARGET, small_sweep
+from conftest import SMALL_SWEEP_TARGET, QuadraticEvaluator, small_sweep
 from mjx_shm import cli
 from mjx_shm.criterion import reference as reference_lib
 from mjx_shm.model import names
-from mjx_shm.search.loop import EvalResult
 from mjx_shm.sweep import config as config_lib, runner
 from mjx_shm.sweep.lock import LOCK_NAME, FolderLock, FolderLocked
 
@@ -59,14 +58,7 @@ class Fake:
 ''' % (TARGET,)
 
 
-class Fake:
-    def evaluate(self, motion, thetas):
-        c = [1 + sum((np.log1p(t[names.PARAM_INDEX[n]]) - np.log1p(v)) ** 2
-                     for n, v in TARGET.items()) for t in thetas]
-        return EvalResult(np.array(c), np.zeros(len(thetas), bool))
-
-    def fingerprint(self):
-        return "fake"
+Fake = QuadraticEvaluator
 
 
 def _write(path, definition):
