@@ -198,7 +198,7 @@ def run_sweep(config: SweepConfig, evaluator: Evaluator | None = None,
             store.mark_interrupted(during)
         how = "by SIGTERM" if isinstance(err, Terminated) else ""
         if during == "report":
-            saved = (f"the results are saved in {out} but its report is not complete; run the "
+            saved = (f"the results are saved in {out}, the report is not complete: run the "
                      f"same command again, or `mjx-shm plot {out}`")
         elif store is not None:
             saved = f"finished grids are saved in {out}; run the same command again to resume"
