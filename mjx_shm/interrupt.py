@@ -95,6 +95,11 @@ def handler(signum, frame) -> None:
 def _exit_quietly(signum, frame) -> None:
     """After the command returned: the signal ends the process at once, without a traceback
     from the interpreter's clean-up."""
+    for stream in (sys.stdout, sys.stderr):      # what the command printed is kept
+        try:
+            stream.flush()
+        except (OSError, ValueError, AttributeError):
+            pass
     sys.stderr.write("mjx-shm: interrupted\n")
     sys.stderr.flush()
     os._exit(exit_code(signum))
