@@ -14,6 +14,7 @@ seconds for all.
 """
 
 import copy
+import functools
 import io
 import json
 import math
@@ -283,9 +284,11 @@ def _reach(what):
 
 @pytest.fixture
 def guarded(monkeypatch):
-    """No case may reach the evaluator or a simulation."""
+    """No case may reach the evaluator or a simulation. The parser is built once (argparse
+    takes most of a case's time building it; `parse_args` makes a new namespace each time)."""
     monkeypatch.setattr(runner, "build_default_evaluator", _reach("the evaluator"))
     monkeypatch.setattr(simulation, "make_backend", _reach("a simulator"))
+    monkeypatch.setattr(cli, "build_parser", functools.cache(cli.build_parser))
 
 
 def _snapshot(folder: Path) -> dict:
