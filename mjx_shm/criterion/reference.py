@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from mjx_shm import files
 from mjx_shm.model import names
 from mjx_shm.response import table as gtable
 from mjx_shm.response.spectra import band_mask
@@ -177,9 +178,10 @@ def write_reference(df: pd.DataFrame, path: str | os.PathLike, synthetic: bool,
         gtable.write_table(df, path, {"synthetic": flag, "units": gtable.UNITS_TEXT, **meta})
     elif path.suffix.lower() == ".csv":
         path.parent.mkdir(parents=True, exist_ok=True)
-        df.assign(synthetic=flag).to_csv(path, index=False)
-        if meta:
-            _sidecar(path).write_text(json.dumps(meta, indent=1, sort_keys=True))
+        if meta:                  # first: a reader never sees the table without its metadata
+            files.atomic_write(_sidecar(path), lambda tmp: tmp.write_text(
+                json.dumps(meta, indent=1, sort_keys=True)))
+        files.atomic_write(path, lambda tmp: df.assign(synthetic=flag).to_csv(tmp, index=False))
     else:
         raise ValueError(
             f"write_reference: unsupported format {path.suffix!r}; use .csv or .parquet")
