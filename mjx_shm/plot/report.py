@@ -24,8 +24,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pyarrow.parquet as pq
-import yaml
 
+from mjx_shm import files
 from mjx_shm.model import names
 from mjx_shm.plot import figures
 from mjx_shm.sweep.store import MANIFEST, NODES, PASSES, REFINE_HISTORY as REFINE, atomic_write
@@ -96,8 +96,8 @@ def _reference_spec(out: Path, manifest: dict):
     spec = manifest.get("reference")
     if spec is None and (out / "sweep.yaml").exists():
         try:
-            spec = (yaml.safe_load((out / "sweep.yaml").read_text()) or {}).get("reference")
-        except yaml.YAMLError:
+            spec = (files.read_yaml(out / "sweep.yaml") or {}).get("reference")
+        except (files.YamlError, AttributeError):     # not a mapping either
             spec = None
     return spec
 
@@ -295,7 +295,8 @@ def _unreachable(out: Path, manifest: dict) -> list[str]:
 
 
 def _save(fig, path: Path) -> None:
-    fig.savefig(path, dpi=110)
+    """The figure as PNG, replacing (never writing through) a link at `path`."""
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
 
 
 def make_report(out_dir: str | Path, *, surfaces: str = "all", all_dofs: bool = False) -> Path:
@@ -325,8 +326,7 @@ def make_report(out_dir: str | Path, *, surfaces: str = "all", all_dofs: bool = 
     gains, gains_syn = load_gains(out)
     synthetic, ref_text = reference_info(out, manifest, gains_syn)
     crit_name = str(nodes["criterion_name"].iloc[0]) if len(nodes) else ""
-    plots = out / PLOTS
-    plots.mkdir(parents=True, exist_ok=True)
+    plots = files.own_folder(out / PLOTS)        # a link there is replaced, not followed
     for pattern in _OUR_PNGS:              # a previous report's figures (e.g. dropped passes)
         for old in plots.glob(pattern):
             old.unlink()

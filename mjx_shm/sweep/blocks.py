@@ -16,18 +16,25 @@ from typing import Mapping
 
 import numpy as np
 
+from mjx_shm.console import short
 from mjx_shm.model import names, params as params_lib
 from mjx_shm.search.grid import Axis, GridError, PairGrid
 from mjx_shm.search.least_squares import LeastSquaresSettings
 from mjx_shm.search.loop import SCHEDULES, SearchSettings
 from mjx_shm.search.settings import BAND, MODES as REFINE_MODES, RefineSettings
-from mjx_shm.simulate.settings import FADE_IN_S, SettingsError, SimSettings
+from mjx_shm.simulate.settings import FADE_IN_S, SettingsError, SimSettings, check_memory
 from mjx_shm.sweep.inputs import (
     MAX_TABLE_FACTOR, ConfigError, Ctx, bundled_set, join_path, load_param_file,
     params_to_vector, table_axis,
 )
 
 CRITERIA = ("new", "original")            # Eqs 6.1-6.4 / Eqs 3.2-3.7
+
+
+def _block(value):
+    """An optional block: absent or `null` is empty; anything else (`[]` and `""` too) is
+    checked as given."""
+    return {} if value is None else value
 CHUNK_SIZE = 128                          # `batch.chunk_size` unless given
 
 # Stiffness -> its damping, for the same joint (Table 2-4) or contact (Table 2-5).
@@ -155,7 +162,7 @@ def parse_reference(ctx: Ctx, value) -> ReferenceSpec:
     if "file" in d:
         path, how = ctx.file_path(d["file"], "reference.file")
         return ReferenceSpec(file=path, found_via=how)
-    s = ctx.mapping(d["synthetic"] or {}, "reference.synthetic", ("params", "seed", "noise"))
+    s = ctx.mapping(_block(d["synthetic"]), "reference.synthetic", ("params", "seed", "noise"))
     return ReferenceSpec(synthetic=SyntheticSpec(
         params=ctx.set_name(s.get("params", "thesis_grid"), "reference.synthetic.params"),
         seed=ctx.number(s.get("seed", 0), "reference.synthetic.seed", integer=True),
@@ -175,7 +182,7 @@ def parse_start(ctx: Ctx, value) -> StartSpec:
     d = ctx.mapping(value, "start", ("set", "file", "values"))
     if ("set" in d) == ("file" in d):
         raise ctx.error("start", "give exactly one of 'set' or 'file' (plus optional 'values')")
-    values = _values(ctx, d.get("values") or {}, "start.values")
+    values = _values(ctx, _block(d.get("values")), "start.values")
     if "set" in d:
         return StartSpec(set=ctx.set_name(d["set"], "start.set"), values=values)
     path, _ = ctx.file_path(d["file"], "start.file")
@@ -193,8 +200,8 @@ BATCH_KEYS = ("chunk_size", "devices")        # the YAML's `batch:` block
 
 def parse_simulation(ctx: Ctx, value, batch) -> SimSettings:
     """`SimSettings` from the `simulation:` and `batch:` blocks."""
-    d = ctx.mapping(value or {}, "simulation", SIMULATION_KEYS)
-    b = ctx.mapping(batch or {}, "batch", BATCH_KEYS)
+    d = ctx.mapping(_block(value), "simulation", SIMULATION_KEYS)
+    b = ctx.mapping(_block(batch), "batch", BATCH_KEYS)
     base = SimSettings()
     p = lambda k: f"simulation.{k}"  # noqa: E731
     devices = b.get("devices")
@@ -230,6 +237,10 @@ def parse_simulation(ctx: Ctx, value, batch) -> SimSettings:
     if per_sample < 1 - 1e-9 or abs(per_sample - round(per_sample)) > 1e-9 * per_sample:
         raise ctx.error(p("sample_rate"), f"{spec.sample_rate:g} Hz is not the simulation rate "
                                           f"{1 / spec.timestep:g} Hz divided by an integer")
+    try:                    # before anything is allocated: a record the machine can hold
+        check_memory(spec, spec.chunk_size * spec.ensemble)
+    except SettingsError as err:
+        raise ctx.error(p(err.key), err.problem) from None
     band_hz = BAND[1]                 # sampling must resolve the criterion band
     if spec.sample_rate <= 2 * band_hz:
         raise ctx.error(p("sample_rate"), f"{spec.sample_rate:g} Hz cannot resolve the "
@@ -340,7 +351,7 @@ LEAST_SQUARES_KEYS = tuple(f.name for f in dataclasses.fields(LeastSquaresSettin
 
 def parse_strategy(ctx: Ctx, value) -> tuple[str, LeastSquaresSettings | None]:
     """`loop.strategy` and, for least_squares, `loop.least_squares` (its settings)."""
-    d = ctx.mapping(value or {}, "loop", LOOP_KEYS)
+    d = ctx.mapping(_block(value), "loop", LOOP_KEYS)
     strategy = ctx.string(d.get("strategy", STRATEGIES[0]), "loop.strategy", STRATEGIES)
     block = d.get("least_squares")
     if strategy != "least_squares":
@@ -348,7 +359,7 @@ def parse_strategy(ctx: Ctx, value) -> tuple[str, LeastSquaresSettings | None]:
             raise ctx.error("loop.least_squares", f"settings of the least_squares strategy, "
                                                   f"but loop.strategy is {strategy}")
         return strategy, None
-    b = ctx.mapping(block or {}, "loop.least_squares", LEAST_SQUARES_KEYS)
+    b = ctx.mapping(_block(block), "loop.least_squares", LEAST_SQUARES_KEYS)
     base = LeastSquaresSettings()
     kinds = {f.name: f.type for f in dataclasses.fields(LeastSquaresSettings)}
     values = {}
@@ -363,7 +374,7 @@ def parse_strategy(ctx: Ctx, value) -> tuple[str, LeastSquaresSettings | None]:
 
 
 def parse_loop(ctx: Ctx, value) -> SearchSettings:
-    d = ctx.mapping(value or {}, "loop", LOOP_KEYS)
+    d = ctx.mapping(_block(value), "loop", LOOP_KEYS)
     base = SearchSettings()
     factor = ctx.number(d.get("refine_factor", base.refine_factor), "loop.refine_factor",
                         strict=True)
@@ -484,5 +495,5 @@ def _excitation_draws(ctx: Ctx, value) -> int | None:
         return None
     if isinstance(value, str):
         raise ctx.error("identify.excitation_draws", f"expected auto or an integer >= 0, "
-                                                     f"got {value!r}")
+                                                     f"got {short(value)}")
     return ctx.number(value, "identify.excitation_draws", integer=True)

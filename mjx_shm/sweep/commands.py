@@ -3,11 +3,8 @@
 from __future__ import annotations
 
 import argparse
-import contextlib
 import logging
-import signal
 import sys
-import threading
 from pathlib import Path
 
 from mjx_shm.console import log_to_stderr
@@ -37,7 +34,8 @@ def register(subparsers) -> None:
                    help="override loop.strategy (pairwise: the thesis's two-parameter grid "
                         "search; least_squares: every parameter at once, the default)")
     p.add_argument("--force", action="store_true",
-                   help="accept more grid nodes per pass than max_nodes (default 1,000,000)")
+                   help="accept more grid nodes per pass than max_nodes (default 1,000,000), "
+                        "and drop the stored passes beyond a lower --max-passes")
     p.add_argument("--no-progress", action="store_true",
                    help="no progress bars (the default when stderr is not a terminal)")
     p.add_argument("--no-report", action="store_true", help="skip the plot report")
@@ -85,7 +83,9 @@ def register(subparsers) -> None:
     f.add_argument("--out", help="output folder (default: <the file's output>/refine)")
     f.set_defaults(func=_refine)
 
-    r = subparsers.add_parser("reference", help="reference gains tables")
+    r = subparsers.add_parser("reference", help="reference gains tables",
+                              description="Make reference gains tables for a sweep's "
+                                          "`reference: {file: ...}` (docs/sweeps.md).")
     rsub = r.add_subparsers(dest="reference_command", required=True)
     s = rsub.add_parser("synth", help="synthesise a reference from a bundled parameter set",
                         description="Simulate a bundled parameter set and write its gains, "
@@ -113,27 +113,6 @@ def _distributed(args: argparse.Namespace) -> None:
         distributed.initialize(args.coordinator, args.num_processes, args.process_id)
 
 
-@contextlib.contextmanager
-def terminate_on_sigterm():
-    """SIGTERM raises `runner.Terminated` (a KeyboardInterrupt) in the main thread, so a
-    terminated sweep saves its manifest as "interrupted" and ends its workers, as Ctrl-C
-    does, instead of dying with status "running" and orphaned workers (issue 25)."""
-    from mjx_shm.sweep.runner import Terminated
-
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def handler(signum, frame):
-        raise Terminated()
-
-    old = signal.signal(signal.SIGTERM, handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, old)
-
-
 def _sweep(args: argparse.Namespace) -> int:
     from tqdm.contrib.logging import logging_redirect_tqdm
 
@@ -151,14 +130,11 @@ def _sweep(args: argparse.Namespace) -> int:
         log_to_stderr(logging.WARNING)
     # tqdm's bars are escape sequences in a redirected log: bars only on a terminal
     progress = primary and not args.no_progress and sys.stderr.isatty()
-    with terminate_on_sigterm(), logging_redirect_tqdm():
-        run_sweep(config, restart=args.restart, progress=progress)
-    if primary and not args.no_report:
-        for step in AFTER_SWEEP:
-            try:
-                step(config.output)
-            except ImportError as err:
-                logging.getLogger(__name__).info("no report (%s)", err)
+    # SIGTERM and Ctrl-C are the CLI's (`mjx_shm.interrupt`): the sweep saves its manifest
+    # as "interrupted" and ends its workers for both
+    with logging_redirect_tqdm():
+        run_sweep(config, restart=args.restart, progress=progress, force=args.force,
+                  after=AFTER_SWEEP if primary and not args.no_report else ())
     return 0
 
 
@@ -207,8 +183,10 @@ def _refine(args: argparse.Namespace) -> int:
 def _synth(args: argparse.Namespace) -> int:
     from dataclasses import asdict
 
+    from mjx_shm import files
     from mjx_shm.sweep.config import SIMULATION_KEYS, load_config, simulation_spec
 
+    files.check_target(args.out, (".parquet", ".csv"))    # before anything is simulated
     _logging()
     base = asdict(load_config(args.sweep).simulation) if args.sweep else {}
     for key in SIMULATION_KEYS:   # no flags for the ensemble keys: references are long records
