@@ -32,7 +32,7 @@ class RideRecord:
       segments: (N, T, 3, 6) head/trunk/pelvis x (x, y, z, roll, pitch, yaw), m and rad from
         the settled pose (`rollout.Responses`).
       which: (N,) the ride of each row.
-      diverged: (N,) bool.
+      diverged: (N,) bool; a diverged row's segments are NaN.
       settle_time: (N,) s.
       backend: the backend that ran.
     """
@@ -91,6 +91,7 @@ def simulate_rides(thetas, rides, which=None, backend: str = "auto",
     div, reasons = divergence.judge(div, segs, platform, float(time[1] - time[0]))
     for i in np.flatnonzero(div)[:5]:
         _log.warning("diverged: ride row %d of %d: %s", i + 1, n, reasons[i])
+    segs = divergence.blank(segs, div)                      # a diverged row's responses: NaN
     return RideRecord(time=time, platform=platform, segments=segs, which=which, diverged=div,
                       settle_time=np.asarray(t_settle), backend=name)
 

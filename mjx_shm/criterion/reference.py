@@ -26,6 +26,7 @@ from mjx_shm.response.spectra import band_mask
 REQUIRED_COLUMNS: tuple[str, ...] = ("motion", "segment", "dof", "freq_hz", "gain")
 OPTIONAL_COLUMNS: tuple[str, ...] = ("phase_deg", "coherence")
 _RANGE_RTOL = 1e-9   # a model bin this close to the reference's end counts as inside
+_COHERENCE_TOL = 1e-9  # round-off of a computed coherence beyond [0, 1] that is accepted
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -65,8 +66,10 @@ def validate_reference(df: pd.DataFrame, where: str = "reference") -> pd.DataFra
       Copy with float numeric columns and str name columns, sorted by motion, segment, dof, freq.
 
     Raises:
-      ValueError: missing column, non-numeric / non-finite / negative values, unknown names,
-        duplicate rows, or an empty table.
+      ValueError: missing column, non-numeric / non-finite / negative values, coherence
+        outside [0, 1], rows of a diverged simulation (a `diverged` column), gains 0
+        everywhere or over a whole required channel, unknown names, duplicate rows, or an
+        empty table; the message names the file, the column and the row.
     """
     missing = [c for c in REQUIRED_COLUMNS if c not in df.columns]
     if missing:
@@ -74,6 +77,16 @@ def validate_reference(df: pd.DataFrame, where: str = "reference") -> pd.DataFra
             f"{where}: missing column(s) {missing}; required: {', '.join(REQUIRED_COLUMNS)}")
     if df.empty:
         raise ValueError(f"{where}: no rows")
+    df = df.reset_index(drop=True)
+    if "diverged" in df.columns:
+        # a table of model gains (`mjx-shm gains`, a sweep's gains.parquet) flags the rows of
+        # a diverged simulation: their NaN (or, in older files, zero) gains are no reference
+        flags = df["diverged"].map(lambda v: str(v).strip().lower() in ("true", "1", "1.0"))
+        if flags.any():
+            raise ValueError(f"{where}: {int(flags.sum())} rows come from a diverged simulation "
+                             f"(column diverged is true, {_rows(flags.to_numpy())}); a diverged "
+                             f"run is no reference")
+        df = df.drop(columns="diverged")
     df = df.copy()
     for col in ("freq_hz", "gain") + tuple(c for c in OPTIONAL_COLUMNS if c in df.columns):
         num = pd.to_numeric(df[col], errors="coerce")
@@ -83,21 +96,30 @@ def validate_reference(df: pd.DataFrame, where: str = "reference") -> pd.DataFra
                              f"{df.loc[bad, col].iloc[0]!r} (row {bad.to_numpy().argmax()})")
         df[col] = num.astype(float)
     for col in ("freq_hz", "gain"):
-        if not np.isfinite(df[col].to_numpy()).all():
-            raise ValueError(f"{where}: column {col!r} has missing or non-finite values")
+        bad = ~np.isfinite(df[col].to_numpy())
+        if bad.any():
+            raise ValueError(f"{where}: column {col!r} has a missing or non-finite value "
+                             f"{_at(df, bad)}")
     if (df["freq_hz"] < 0).any():
-        raise ValueError(f"{where}: negative frequencies in freq_hz")
+        raise ValueError(f"{where}: negative frequency in freq_hz {_at(df, df['freq_hz'] < 0)}")
     if (df["gain"] < 0).any():
         row = df.index[(df["gain"] < 0).to_numpy()][0]
         raise ValueError(f"{where}: negative gain {df.at[row, 'gain']:g} "
                          f"({df.at[row, 'motion']}/{df.at[row, 'segment']}/{df.at[row, 'dof']} "
                          f"at {df.at[row, 'freq_hz']:g} Hz); gains are magnitudes")
+    if "coherence" in df.columns:
+        coh = df["coherence"].to_numpy()
+        bad = np.isfinite(coh) & ((coh < -_COHERENCE_TOL) | (coh > 1 + _COHERENCE_TOL))
+        if bad.any():
+            raise ValueError(f"{where}: coherence {coh[bad][0]:g} outside [0, 1] "
+                             f"{_at(df, bad)}; a magnitude-squared coherence lies in [0, 1]")
     for col, valid in (("motion", names.MOTIONS), ("segment", names.RESPONSE_SEGMENTS),
                        ("dof", names.DOFS)):
         df[col] = df[col].astype(str)
         unknown = sorted(set(df[col]) - set(valid))
         if unknown:
             raise ValueError(f"{where}: unknown {col} name(s) {unknown}; valid: {', '.join(valid)}")
+    _check_not_degenerate(df, where)
     key = ["motion", "segment", "dof", "freq_hz"]
     dup = df.duplicated(key)
     if dup.any():
@@ -105,6 +127,37 @@ def validate_reference(df: pd.DataFrame, where: str = "reference") -> pd.DataFra
         raise ValueError(
             f"{where}: duplicate rows for {r.motion}/{r.segment}/{r.dof} at {r.freq_hz:g} Hz")
     return df.sort_values(key, ignore_index=True)
+
+
+def _rows(mask: np.ndarray) -> str:
+    """The rows of a boolean mask, e.g. "rows 0-8999" or "rows 3, 7, 12 and 40 more"."""
+    idx = np.flatnonzero(mask)
+    if idx.size == 1:
+        return f"row {idx[0]}"
+    if idx[-1] - idx[0] + 1 == idx.size:
+        return f"rows {idx[0]}-{idx[-1]}"
+    more = f" and {idx.size - 3} more" if idx.size > 3 else ""
+    return "rows " + ", ".join(str(i) for i in idx[:3]) + more
+
+
+def _at(df: pd.DataFrame, mask) -> str:
+    """Where the first row of `mask` is: "(row 12: lateral/head/y at 0.3 Hz)"."""
+    i = int(np.flatnonzero(np.asarray(mask))[0])
+    r = df.iloc[i]
+    return f"(row {i}: {r['motion']}/{r['segment']}/{r['dof']} at {r['freq_hz']} Hz)"
+
+
+def _check_not_degenerate(df: pd.DataFrame, where: str) -> None:
+    """Refuses a table whose gains are 0 everywhere, or 0 at every frequency of a channel the
+    criterion needs (`names.REQUIRED_DOFS`): no body responds so, and the criterion would
+    take it as data (an all-zero table of a diverged run once scored 174004, issue 32)."""
+    if not (df["gain"] > 0).any():
+        raise ValueError(f"{where}: every gain is 0 ({_rows(np.ones(len(df), bool))}); a "
+                         f"reference of a body that does not move is no reference")
+    for (motion, seg, dof), g in df.groupby(["motion", "segment", "dof"], sort=False):
+        if dof in names.REQUIRED_DOFS[motion] and not (g["gain"] > 0).any():
+            raise ValueError(f"{where}: gain {motion}/{seg}/{dof} is 0 at every frequency "
+                             f"({_rows(df.index.isin(g.index))}); the criterion needs it")
 
 
 def _sidecar(path: Path) -> Path:

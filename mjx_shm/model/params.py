@@ -222,6 +222,117 @@ def get_set(name: str) -> Params:
     return sets[name]
 
 
+# --- Parameter sets named on a command line ---------------------------------
+# One rule for every command that takes a parameter set (simulate, comfort, render, view,
+# identify, sweep refine; a sweep's `start: {file: ...}` too): a parameter file gives all 32
+# Table 2-4 names, or the names it lacks come from a bundled set the user names (`--base
+# NAME` on the command line), and every output names that base. A file is never completed
+# silently (issue 32: `simulate` once took the missing names from thesis_grid unasked while
+# `sweep` refused the same file).
+
+@dataclasses.dataclass(frozen=True)
+class ParamSource:
+    """A parameter set as a command line named it.
+
+    Attributes:
+      params: the 32 values.
+      spec: what was given: a bundled set name or a YAML file path.
+      base: the bundled set the missing names came from, or None (a bundled set, or a
+        complete file).
+      completed: the names taken from `base` (empty when it is None).
+    """
+
+    params: Params
+    spec: str
+    base: str | None = None
+    completed: tuple[str, ...] = ()
+
+    def label(self) -> str:
+        """How outputs name the set, e.g. "swx.yaml" or "swx.yaml (30 of 32 values from
+        thesis_grid)"."""
+        if self.base is None:
+            return self.spec
+        return f"{self.spec} ({len(self.completed)} of {len(names.PARAM_NAMES)} values from " \
+               f"{self.base})"
+
+    def meta(self) -> dict[str, str]:
+        """File metadata naming the set: `params` and, where a base completed it,
+        `params_base` and `params_from_base` (the names it gave)."""
+        out = {"params": self.spec}
+        if self.base is not None:
+            out |= {"params_base": self.base, "params_from_base": ",".join(self.completed)}
+        return out
+
+
+def complete(values: Mapping[str, Any], where: str, base: str | None = None,
+             base_option: str | None = "--base") -> tuple[Params, tuple[str, ...]]:
+    """The rule above on a mapping read from a file: (the set, the names taken from `base`).
+
+    Args:
+      values: name -> value, as read from `where`.
+      where: the file, for messages.
+      base: a bundled set name (`SETS`) to take missing names from, or None to refuse them.
+      base_option: how the user names a base, for the refusal (None: where there is none,
+        a sweep's files).
+
+    Raises:
+      ValueError: naming `where` and the problem (unknown or missing names, a bad value,
+        an unknown base).
+    """
+    if not isinstance(values, Mapping):
+        raise ValueError(f"{where}: expected a mapping of Table 2-4 names to values")
+    unknown = [str(k) for k in values if k not in names.PARAM_INDEX]
+    if unknown:
+        raise ValueError(f"{where}: unknown parameter name {unknown[0]!r} "
+                         f"(Table 2-4 names: {', '.join(names.PARAM_NAMES)})")
+    missing = tuple(n for n in names.PARAM_NAMES if n not in values)
+    try:
+        if not missing:
+            return Params.from_dict(values), ()
+        if base is None:
+            how = (f" or name a bundled set to complete them from ({base_option} "
+                   f"{' | '.join(SETS)})" if base_option else "")
+            raise ValueError(
+                f"missing parameters {', '.join(missing)} ({len(missing)} of "
+                f"{len(names.PARAM_NAMES)}); give all {len(names.PARAM_NAMES)} (`mjx-shm params "
+                f"thesis_grid` prints a complete file){how}")
+        return Params.from_dict(values, base=get_set(base)), missing
+    except ValueError as err:
+        raise ValueError(f"{where}: {err}") from None
+
+
+def load_params(spec: str, base: str | None = None) -> ParamSource:
+    """A bundled set name or a YAML file of `name: value` lines, by the rule above.
+
+    Args:
+      spec: a name of `SETS`, or the path of a YAML file (`mjx-shm params NAME` writes one).
+      base: a bundled set that completes a file lacking names (the command line's --base);
+        None refuses such a file.
+
+    Raises:
+      FileNotFoundError: `spec` looks like a file (.yaml/.yml) that does not exist.
+      ValueError: an unknown set name, an unknown base, or a file that breaks the rule
+        (the message names the file and the names).
+    """
+    if base is not None and base not in SETS:
+        raise ValueError(f"--base {base!r}: unknown parameter set (bundled: {', '.join(SETS)})")
+    if spec in SETS:
+        return ParamSource(get_set(spec), spec)
+    path = Path(spec)
+    if not path.is_file():
+        if path.suffix in (".yaml", ".yml"):
+            raise FileNotFoundError(f"parameter file {path} does not exist")
+        raise ValueError(f"unknown parameter set {spec!r} (bundled: {', '.join(SETS)}; or a "
+                         f"YAML file of Table 2-4 values)")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except (yaml.YAMLError, UnicodeDecodeError) as err:
+        raise ValueError(f"{path}: not a YAML parameter file "
+                         f"({' '.join(str(err).split())[:200]})") from None
+    params, completed = complete(data, str(path), base)
+    return ParamSource(params, spec, base if completed else None, completed)
+
+
 # --- Grid bounds and resolutions -------------------------------------------
 # Table 3-5 exactly as printed: name -> (lower, upper, resolutions).
 GRID_TABLE_PRINTED: dict[str, tuple[float, float, tuple[float, ...]]] = {

@@ -7,9 +7,13 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
 
 from mjx_shm.model import names
 from mjx_shm.response import spectra, table
+from mjx_shm.simulate import timeseries
+from mjx_shm.simulate.commands import diverged_refusal
 
 PLATFORM = "platform"
 _AXIS_MOTION = {names.motion_axis_letter(m): m for m in names.MOTIONS}  # x -> fore_aft
@@ -28,6 +32,9 @@ def register(subparsers) -> None:
                    help="seat motion; default: inferred from the platform's dof (x, y or z)")
     p.add_argument("--nperseg-seconds", type=float, default=spectra.DEFAULT_SEGMENT_S,
                    help="Welch segment length in s (resolution 1/this Hz; default %(default)s)")
+    p.add_argument("--keep-diverged", action="store_true",
+                   help="write the gains of diverged simulations as NaN rows with diverged = "
+                        "true instead of refusing")
     p.set_defaults(func=_run)
 
 
@@ -35,13 +42,30 @@ def _run(args: argparse.Namespace) -> int:
     path = Path(args.timeseries)
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such file")
-    ts = pd.read_parquet(path)
+    try:
+        schema = pq.read_schema(path)
+        ts = pd.read_parquet(path)
+    except (pa.ArrowInvalid, OSError) as err:
+        raise ValueError(f"{path}: not a readable parquet file ({err})") from None
+    meta = {k.decode(): v.decode() for k, v in (schema.metadata or {}).items()
+            if k != b"pandas"}
+    if not {"segment", "value"} <= set(ts.columns):
+        raise ValueError(f"{path}: missing column(s) segment/value; need time, segment, dof, "
+                         f"value")
+    diverged = timeseries.diverged_sims(ts, meta)
+    if diverged and not args.keep_diverged:
+        raise ValueError(diverged_refusal(f"{path}: the time series", {
+            f"sim {k}": why for k, why in diverged.items()}))
     gains, info = timeseries_to_gains(ts, motion=args.motion, segment_s=args.nperseg_seconds,
-                                      source=str(path))
-    table.write_gains(gains, args.out, {"source": "model", "timeseries": path.name, **info})
+                                      source=str(path), diverged=diverged)
+    carried = {k: meta[k] for k in ("params", "params_base", "params_from_base") if k in meta}
+    table.write_gains(gains, args.out, {"source": "model", "timeseries": path.name, **carried,
+                                        **info, "diverged": str(bool(diverged)).lower()})
     n_ch = gains.groupby(["segment", "dof"]).ngroups
-    print(f"gains: {info['motion']}, {n_ch} channels x {gains['node'].nunique()} sims, "
-          f"{info['fs_hz']} Hz sampling, {info['resolution_hz']} Hz bins -> {args.out}")
+    flagged = f", {len(diverged)} diverged (NaN, diverged = true)" if diverged else ""
+    print(f"gains: {info['motion']}, {n_ch} channels x {gains['node'].nunique()} sims"
+          f"{flagged}, {info['fs_hz']} Hz sampling, {info['resolution_hz']} Hz bins -> "
+          f"{args.out}")
     return 0
 
 
@@ -89,7 +113,7 @@ def _wide(sub: pd.DataFrame, source: str) -> pd.DataFrame:
 
 def timeseries_to_gains(ts: pd.DataFrame, motion: str | None = None,
                         segment_s: float = spectra.DEFAULT_SEGMENT_S,
-                        source: str = "time series") -> tuple[pd.DataFrame, dict]:
+                        source: str = "time series", diverged=()) -> tuple[pd.DataFrame, dict]:
     """Tidy gains table of every (segment, dof) present in a long-format time series.
 
     Args:
@@ -98,9 +122,12 @@ def timeseries_to_gains(ts: pd.DataFrame, motion: str | None = None,
       motion: seat motion; None infers it from the platform dof (x fore_aft, y lateral, z vertical).
       segment_s: Welch segment length (s).
       source: name used in error messages.
+      diverged: sim ids that diverged (`simulate.timeseries.diverged_sims`); a sim whose
+        body values are not finite is one too. Their gains are NaN, flagged diverged.
 
     Returns:
-      (gains table with node = sim id (0 without a sim column), info dict for file metadata).
+      (gains table with node = sim id (0 without a sim column) and its `diverged` flag,
+      info dict for file metadata).
     """
     missing = [c for c in ("time", "segment", "dof", "value") if c not in ts.columns]
     if missing:
@@ -127,6 +154,9 @@ def timeseries_to_gains(ts: pd.DataFrame, motion: str | None = None,
         where = f"{source} (sim {sim})" if has_sim else source
         if p.empty:
             raise ValueError(f"{where}: no platform rows for this sim")
+        bad = int(sim) in set(diverged) or not np.isfinite(body["value"].to_numpy(float)).all()
+        if bad:   # a diverged run's values are no response: the table's layout, NaN gains
+            body = body.assign(value=0.0)
         wide = _wide(pd.concat([p, body]), where)
         time = wide.index.to_numpy(dtype=float)
         fs = _sampling_rate(time, where)
@@ -139,9 +169,11 @@ def timeseries_to_gains(ts: pd.DataFrame, motion: str | None = None,
         y = wide[channels].to_numpy(dtype=float).T                  # (C, T)
         freqs, h, coh = spectra.frequency_response(u, y, cfg)
         gain, phase = spectra.gain_phase(h)
+        nan = np.nan if bad else 1.0
         frames.append(table.channels_to_table(
-            motion, freqs, channels, np.asarray(gain)[None], np.asarray(phase)[None],
-            np.asarray(coh)[None], node_ids=np.array([sim]), source="model"))
+            motion, freqs, channels, np.asarray(gain)[None] * nan, np.asarray(phase)[None] * nan,
+            np.asarray(coh)[None] * nan, node_ids=np.array([sim]), source="model",
+            diverged=[bad]))
         fs_all.append(fs)
     info = {"motion": motion, "fs_hz": f"{np.mean(fs_all):g}", "nperseg_seconds": f"{segment_s:g}",
             "resolution_hz": f"{cfg.resolution_hz:g}", "window": cfg.window,

@@ -1,7 +1,8 @@
 """Tidy gains table <-> arrays, and parquet I/O with file metadata.
 
 One row per (node, segment, dof, frequency); columns (DESIGN.md):
-`motion, segment, dof, freq_hz, gain, phase_deg, coherence, node, source`.
+`motion, segment, dof, freq_hz, gain, phase_deg, coherence, node, source, diverged`
+(`diverged`: the node's simulation diverged, its gain, phase and coherence are NaN).
 Translational gains are m/m of platform displacement, rotational gains rad/m.
 """
 
@@ -19,7 +20,8 @@ import pyarrow.parquet as pq
 from mjx_shm.model import names
 
 COLUMNS: tuple[str, ...] = (
-    "motion", "segment", "dof", "freq_hz", "gain", "phase_deg", "coherence", "node", "source")
+    "motion", "segment", "dof", "freq_hz", "gain", "phase_deg", "coherence", "node", "source",
+    "diverged")
 UNITS_TEXT = "translational m/m, rotational rad/m"
 _TRANSLATIONS = ("x", "y", "z")
 
@@ -32,7 +34,8 @@ def units_for_dof(dof: str) -> str:
 
 
 def channels_to_table(motion: str, freqs, channels: Sequence[tuple[str, str]], gain, phase_deg,
-                      coherence, node_ids=None, source: str = "model") -> pd.DataFrame:
+                      coherence, node_ids=None, source: str = "model",
+                      diverged=None) -> pd.DataFrame:
     """Tidy table from per-channel arrays.
 
     Args:
@@ -42,6 +45,7 @@ def channels_to_table(motion: str, freqs, channels: Sequence[tuple[str, str]], g
       gain, phase_deg, coherence: (B, C, F).
       node_ids: (B,) node / simulation ids; default 0..B-1.
       source: "model" or "reference".
+      diverged: (B,) bool, each node's simulation diverged (default: none did).
 
     Returns:
       DataFrame with `COLUMNS`, ordered node, channel, frequency.
@@ -59,6 +63,9 @@ def channels_to_table(motion: str, freqs, channels: Sequence[tuple[str, str]], g
     if node_ids.shape != (b,):
         raise ValueError(
             f"channels_to_table: node_ids must have shape ({b},), got {node_ids.shape}")
+    flags = np.zeros(b, bool) if diverged is None else np.asarray(diverged, bool).reshape(-1)
+    if flags.shape != (b,):
+        raise ValueError(f"channels_to_table: diverged must have shape ({b},), got {flags.shape}")
     seg = np.array([s for s, _ in channels], dtype=object)
     dof = np.array([d for _, d in channels], dtype=object)
     return pd.DataFrame({
@@ -71,12 +78,13 @@ def channels_to_table(motion: str, freqs, channels: Sequence[tuple[str, str]], g
         "coherence": arrays[2].reshape(-1),
         "node": np.repeat(node_ids, c * f),
         "source": source,
+        "diverged": np.repeat(flags, c * f),
     }, columns=list(COLUMNS))
 
 
 def gains_to_table(motion: str, freqs, gain, phase_deg, coherence, node_ids=None,
                    source: str = "model", segments: Sequence[str] = names.RESPONSE_SEGMENTS,
-                   dofs: Sequence[str] = names.DOFS) -> pd.DataFrame:
+                   dofs: Sequence[str] = names.DOFS, diverged=None) -> pd.DataFrame:
     """Tidy table from gains arrays in the DESIGN.md layout.
 
     Args:
@@ -86,6 +94,7 @@ def gains_to_table(motion: str, freqs, gain, phase_deg, coherence, node_ids=None
       node_ids: (B,) node / simulation ids; default 0..B-1.
       source: "model" or "reference".
       segments, dofs: names of the S and D axes.
+      diverged: (B,) bool (default: none diverged).
 
     Returns:
       DataFrame with `COLUMNS`.
@@ -99,7 +108,8 @@ def gains_to_table(motion: str, freqs, gain, phase_deg, coherence, node_ids=None
                          f"segments and {len(dofs)} dofs were named")
     channels = [(seg, dof) for seg in segments for dof in dofs]
     flat = [a.reshape(b, s * d, f) for a in arrays]
-    return channels_to_table(motion, freqs, channels, *flat, node_ids=node_ids, source=source)
+    return channels_to_table(motion, freqs, channels, *flat, node_ids=node_ids, source=source,
+                             diverged=diverged)
 
 
 class TableArrays(NamedTuple):

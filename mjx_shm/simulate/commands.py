@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import logging
 from pathlib import Path
 
 
@@ -12,8 +13,7 @@ def register(subparsers) -> None:
         description="Settle the model on the seat, shake the platform along one axis and write "
                     "the head/trunk/pelvis responses (m, rad) and the platform displacement as a "
                     "long-format parquet table (time, segment, dof, value).")
-    p.add_argument("--params", default="thesis_grid",
-                   help="bundled set name (see `mjx-shm params`) or a YAML file of values")
+    add_params_arguments(p)
     p.add_argument("--motion", required=True, choices=("fore_aft", "lateral", "vertical"),
                    help="seat motion: the platform shakes along x, y or z")
     # Unset settings take `simulate.settings.SimSettings`' defaults (the sweep's, docs/sweeps.md).
@@ -31,28 +31,45 @@ def register(subparsers) -> None:
                                      "docs/simulation.md, \"Backends\")")
     p.add_argument("--out", type=Path, required=True,
                    help="output time series (.parquet, long format)")
+    add_keep_diverged_argument(p, "write a diverged run's rows (values NaN, diverged = true) "
+                                  "instead of refusing")
     p.set_defaults(func=_run)
 
 
-def load_params(spec: str):
-    """A bundled set name, or a YAML file of `name: value` (missing names from thesis_grid)."""
-    from mjx_shm.model import params as params_lib
+def add_params_arguments(p, default: str | None = "thesis_grid") -> None:
+    """--params and --base: a parameter set by the one rule of every command
+    (`model.params.load_params`)."""
+    p.add_argument("--params", default=default,
+                   help="bundled set name (see `mjx-shm params`) or a YAML file of all 32 "
+                        "values" + (f" (default {default})" if default else ""))
+    p.add_argument("--base", metavar="SET",
+                   help="bundled set that completes a --params file lacking some names "
+                        "(default: such a file is refused); outputs name it")
 
-    path = Path(spec)
-    if path.suffix in (".yaml", ".yml"):
-        if not path.is_file():
-            raise FileNotFoundError(f"parameter file {path} does not exist")
-        return params_lib.Params.from_yaml(path, base=params_lib.get_set("thesis_grid"))
-    return params_lib.get_set(spec)
+
+def add_keep_diverged_argument(p, what: str) -> None:
+    """--keep-diverged: without it a command refuses to turn a diverged run into output."""
+    p.add_argument("--keep-diverged", action="store_true", help=what)
+
+
+def diverged_refusal(what: str, reasons: dict) -> str:
+    """One line for a refused diverged run: `what` (e.g. "the lateral simulation of
+    'swx.yaml'"), the runs (name -> reason, e.g. {"sim 0": "non-finite response"}) and
+    the way to keep them."""
+    listed = "; ".join(f"{k}: {why}" if k else str(why) for k, why in list(reasons.items())[:3])
+    more = f" and {len(reasons) - 3} more" if len(reasons) > 3 else ""
+    return (f"{what} diverged ({listed}{more}): a diverged run is no response, so nothing "
+            f"was written; --keep-diverged writes its rows as NaN with diverged = true")
 
 
 def _run(args: argparse.Namespace) -> int:
-    from mjx_shm.model import names
+    from mjx_shm.model import names, params as params_lib
     from mjx_shm.simulate import signal as signal_lib, timeseries
     from mjx_shm.simulate.settings import SimSettings
     from mjx_shm.simulate.simulation import Simulation
 
-    theta = load_params(args.params).to_array()
+    source = params_lib.load_params(args.params, args.base)
+    theta = source.params.to_array()
     given = {"timestep": args.timestep, "duration": args.duration,
              "sample_rate": args.sample_rate, "settle_time": args.settle_time,
              "signal_seed": args.seed, "backend": args.backend}
@@ -62,22 +79,29 @@ def _run(args: argparse.Namespace) -> int:
     if args.signal_csv is not None:
         signals[args.motion] = signal_lib.from_csv(args.signal_csv, dt=settings.timestep,
                                                    axis=axis)
+    # the one run's divergence is told in this command's own line, not also logged
+    logging.getLogger("mjx_shm.simulate.simulation").setLevel(logging.ERROR)
     sim = Simulation(settings, workers=1, signals=signals)
     try:
         resp = sim.run(args.motion, theta[None])
     finally:
         sim.close()
-    if resp.diverged[0]:
-        # the reason is in the log (simulate.simulation.judged); the file is kept, flagged
-        print(f"warning: the simulation of {args.params!r} diverged (the reason is logged); "
-              f"its responses are not a valid model output (metadata diverged=true)")
-    df = timeseries.to_long_table(resp.time, resp.platform, axis, resp.segments)
+    diverged = bool(resp.diverged[0])
+    why = (resp.reasons or (None,))[0] or "flagged by the simulation"
+    if diverged and not args.keep_diverged:
+        raise ValueError(diverged_refusal(f"the {args.motion} simulation of {source.label()!r}",
+                                          {"": why}))
+    if diverged:
+        print(f"warning: the simulation of {source.label()!r} diverged ({why}); its responses "
+              f"are written as NaN (diverged = true)")
+    df = timeseries.to_long_table(resp.time, resp.platform, axis, resp.segments,
+                                  diverged=resp.diverged)
     # Model output: labelled synthetic, so gains made from it are never mistaken for data.
-    meta = {"motion": args.motion, "params": str(args.params), "synthetic": "true",
-            "diverged": str(bool(resp.diverged[0])).lower(), "backend": sim.backend,
+    meta = {"motion": args.motion, **source.meta(), "synthetic": "true",
+            "diverged": str(diverged).lower(), "backend": sim.backend,
             "timestep": str(settings.timestep), "settle_time_s": str(float(resp.settle_time[0]))}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     timeseries.write_timeseries(df, args.out, meta)
     print(f"wrote {args.out} ({len(resp.time)} samples at {settings.sample_rate:g} Hz, "
-          f"backend {sim.backend})")
+          f"backend {sim.backend}, parameters {source.label()})")
     return 0

@@ -139,6 +139,27 @@ def warnings_reason(counts: dict[str, int]) -> str | None:
     return f"MuJoCo found the state unstable and reset it ({listed})"
 
 
+def blank(segments, diverged):
+    """`segments` with every row of a diverged run NaN: a diverged run's responses are no
+    numbers (the backends hand back zeros or a reset body's motion, which would read as a
+    valid answer downstream; issue 32). The array is changed in place where it is a
+    writeable NumPy array, else copied, and only when some row diverged.
+
+    Args:
+      segments: (B, ...) responses, `rollout.Responses.segments` (a long record's or an
+        ensemble's).
+      diverged: (B,) bool.
+    """
+    flags = np.asarray(diverged, dtype=bool).reshape(-1)
+    if not flags.any():
+        return segments
+    out = segments if (isinstance(segments, np.ndarray) and segments.flags.writeable
+                       and np.issubdtype(segments.dtype, np.floating)) else np.array(
+                           segments, dtype=np.result_type(np.asarray(segments).dtype, np.float32))
+    out[flags] = np.nan
+    return out
+
+
 def judge(diverged, segments, platform, sample_dt: float, warnings=None,
           limits: DivergenceLimits = LIMITS) -> tuple[np.ndarray, list[str | None]]:
     """The backend's flags combined with `check_responses` and engine warnings.

@@ -99,6 +99,8 @@ class Responses:
         relative to the settled state (rotations: Cardan x-y-z angles of R_settled^T R(t)).
       diverged: (B,) bool.
       settle_time: (B,) s taken to settle (= cap if it never came to rest).
+      reasons: B one-line reasons, None where a run is valid (`divergence.judge`, set by
+        `simulation.Simulation`); None where the runs were not judged.
 
     An ensemble (`SimSettings.ensemble` K > 1, `simulation.Simulation`) adds a record axis
     after the batch axis: `segments (B, K, T_k, 3, 6)`, `platform (K, T_k)` (or
@@ -112,6 +114,7 @@ class Responses:
     segments: np.ndarray
     diverged: np.ndarray
     settle_time: np.ndarray
+    reasons: tuple | None = None
 
 
 class Settled(NamedTuple):

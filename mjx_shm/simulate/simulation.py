@@ -32,7 +32,8 @@ def _key(motion: str, row: np.ndarray) -> tuple[str, bytes]:
 def _row(resp: rollout.Responses, i: int) -> rollout.Responses:
     return dataclasses.replace(resp, segments=resp.segments[i:i + 1],
                                diverged=resp.diverged[i:i + 1],
-                               settle_time=resp.settle_time[i:i + 1])
+                               settle_time=resp.settle_time[i:i + 1],
+                               reasons=None if resp.reasons is None else resp.reasons[i:i + 1])
 
 
 def _own_row(resp: rollout.Responses, i: int) -> rollout.Responses:
@@ -42,8 +43,11 @@ def _own_row(resp: rollout.Responses, i: int) -> rollout.Responses:
 
 
 def _stack(rows: list[rollout.Responses]) -> rollout.Responses:
-    return dataclasses.replace(rows[0], **{f: np.concatenate([getattr(r, f) for r in rows])
-                                           for f in ("segments", "diverged", "settle_time")})
+    reasons = (None if any(r.reasons is None for r in rows)
+               else tuple(why for r in rows for why in r.reasons))
+    return dataclasses.replace(rows[0], reasons=reasons,
+                               **{f: np.concatenate([getattr(r, f) for r in rows])
+                                  for f in ("segments", "diverged", "settle_time")})
 
 
 def _varying(thetas: np.ndarray, i: int) -> str:
@@ -55,8 +59,9 @@ def _varying(thetas: np.ndarray, i: int) -> str:
 
 def judged(motion: str, thetas: np.ndarray, resp: rollout.Responses,
            warnings=None) -> rollout.Responses:
-    """`resp` with `divergence.judge`'s flags; each newly flagged run is named in the log
-    (the backend's own flags are logged too: a diverged row never passes silently).
+    """`resp` with `divergence.judge`'s flags and reasons and a diverged run's segments NaN
+    (`divergence.blank`); each newly flagged run is named in the log (the backend's own
+    flags are logged too: a diverged row never passes silently).
 
     An ensemble's rows (segments (N, K, T, 3, 6)) are judged record by record: then
     `resp.diverged` holds the backend's N K flags and `warnings` N K dicts, in row-major
@@ -80,7 +85,9 @@ def judged(motion: str, thetas: np.ndarray, resp: rollout.Responses,
     if len(bad) > _LOGGED_DIVERGED:
         _log.warning("diverged: %d more %s runs of this batch", len(bad) - _LOGGED_DIVERGED,
                      motion)
-    return dataclasses.replace(resp, diverged=flags)
+    # a diverged run's responses are NaN from here on, for every backend (issue 32)
+    return dataclasses.replace(resp, diverged=flags, reasons=tuple(reasons),
+                               segments=divergence.blank(resp.segments, flags))
 
 
 _LOGGED_DIVERGED = 5           # diverged runs named per request; the rest are counted

@@ -6,13 +6,16 @@ Columns (docs/DESIGN.md, "Time-series parquet"):
   dof      category "x", "y", "z", "roll", "pitch", "yaw"
   value    float64  m for translations and the platform, rad for rotations
   sim      int32    simulation id (only for batches)
+  diverged bool     the simulation diverged: its body values are NaN (written by
+                    `mjx-shm simulate --keep-diverged`; absent: none diverged)
 The platform input is segment "platform" with dof the excited axis ("x", "y" or "z"), its
 displacement in m. Rows are grouped by sim, then channel, then time, so that every channel is
 a contiguous block and `df[df.sim == k]` is one complete simulation, platform included.
 
 File metadata (parquet schema metadata) holds strings only, as the reference table's
 `synthetic` key does: `units` ("m, rad" unless given), `motion`, `params`, `synthetic`
-("true"/"false"), and whatever else the writer passes.
+("true"/"false"), `diverged` ("true" where a simulation diverged), and whatever else the
+writer passes. `diverged_sims` reads the flag back, whichever way a file says it.
 """
 
 from __future__ import annotations
@@ -37,7 +40,8 @@ _SEGMENT_TYPE = pd.CategoricalDtype(SEGMENT_NAMES)
 _DOF_TYPE = pd.CategoricalDtype(DOFS)
 
 
-def to_long_table(time, platform, axis: str, segments, sim_ids=None) -> pd.DataFrame:
+def to_long_table(time, platform, axis: str, segments, sim_ids=None,
+                  diverged=None) -> pd.DataFrame:
     """Flattens simulated responses into the long table.
 
     Args:
@@ -49,9 +53,12 @@ def to_long_table(time, platform, axis: str, segments, sim_ids=None) -> pd.DataF
         `DOFS` (m, rad).
       sim_ids: (B,) integer ids of the simulations (default 0..B-1 for a batch). For a single
         (T, 3, 6) record, pass one id to get a `sim` column; none gives no `sim` column.
+      diverged: (B,) bool, or None: a `diverged` column (each simulation's flag on its
+        rows) only where given.
 
     Returns:
-      DataFrame with columns time, segment, dof, value[, sim] and B * T * 19 rows.
+      DataFrame with columns time, segment, dof, value[, sim][, diverged] and B * T * 19
+      rows.
     """
     if axis not in AXES:
         raise ValueError(f"axis must be one of {AXES}, got {axis!r}")
@@ -97,7 +104,37 @@ def to_long_table(time, platform, axis: str, segments, sim_ids=None) -> pd.DataF
     }
     if ids is not None:
         data["sim"] = np.repeat(ids.astype(np.int32), n_ch * n_t)
+    if diverged is not None:
+        flags = np.asarray(diverged, dtype=bool).reshape(-1)
+        if flags.shape != (n_b,):
+            raise ValueError(f"diverged must have {n_b} entries, got {flags.shape[0]}")
+        data["diverged"] = np.repeat(flags, n_ch * n_t)
     return pd.DataFrame(data)
+
+
+def diverged_sims(df: pd.DataFrame, meta: dict | None = None) -> dict:
+    """Which simulations of a long table diverged: sim id (0 without a `sim` column) -> the
+    reason, for each one that did.
+
+    A simulation diverged where its `diverged` column is true on any row, where the file's
+    metadata says `diverged: true` (files written before the column: one simulation per
+    file, whose diverged rows were stored as zeros), or where any of its body values is
+    not finite (NaN is what a diverged run's responses are, `simulate.divergence.blank`).
+    """
+    sims = (df["sim"].to_numpy() if "sim" in df.columns
+            else np.zeros(len(df), dtype=np.int64))
+    out: dict = {}
+    if str((meta or {}).get("diverged", "false")).strip().lower() == "true":
+        out.update({int(k): "the file's metadata says diverged=true" for k in np.unique(sims)})
+    if "diverged" in df.columns:
+        flagged = df["diverged"].fillna(False).astype(bool).to_numpy()
+        out.update({int(k): "its rows have diverged = true" for k in np.unique(sims[flagged])
+                    if int(k) not in out})
+    body = (df["segment"].astype(str) != PLATFORM).to_numpy()
+    bad = body & ~np.isfinite(df["value"].to_numpy(dtype=np.float64))
+    out.update({int(k): "its responses are not finite" for k in np.unique(sims[bad])
+                if int(k) not in out})
+    return dict(sorted(out.items()))
 
 
 def from_long_table(df: pd.DataFrame):

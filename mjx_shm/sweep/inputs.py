@@ -139,17 +139,21 @@ def table_axis(name: str, finer: int = 1) -> Axis:
 
 
 def load_param_file(path: Path) -> dict[str, float]:
-    """A parameter file (`name: value` per line, e.g. a sweep's params.yaml), all 32 names."""
+    """A parameter file (`name: value` per line, e.g. a sweep's params.yaml), all 32 names
+    (`model.params.complete`, the rule of every command, without a base: a sweep's file
+    is never completed)."""
     data = read_yaml(path, "parameter file")
     if not isinstance(data, Mapping):
         raise ConfigError(f"{path}: expected a mapping of parameter name -> value")
     unknown = [k for k in data if k not in names.PARAM_INDEX]
-    missing = [n for n in names.PARAM_NAMES if n not in data]
     if unknown:
         hint = suggest(unknown[0], names.PARAM_NAMES)
         raise ConfigError(f"{path}: {unknown[0]}: unknown parameter{hint}")
-    if missing:
-        raise ConfigError(f"{path}: missing parameters {', '.join(missing)}")
+    if any(n not in data for n in names.PARAM_NAMES):
+        try:
+            params_lib.complete(data, str(path), base_option=None)
+        except ValueError as err:
+            raise ConfigError(str(err)) from None
     out = {}
     for n in names.PARAM_NAMES:
         v = data[n]
