@@ -55,7 +55,7 @@ def test_ride_file_with_angular_columns_warns_and_names_them(tmp_path):
 def _args(**kw):
     base = dict(seat=None, params=None, ride=None, sweep=None, backend="mujoco", skip=0.5,
                 road=None, speed=80.0, duration=2.0, seed=0, write_ride=None, timeseries=None,
-                method="fft", tau=1.0, out=None)
+                method="fft", tau=1.0, out=None, base=None, keep_diverged=False)
     return argparse.Namespace(**{**base, **kw})
 
 

@@ -14,6 +14,7 @@ The model driven by a combined three-axis ride (`--out` is a folder: table, plot
 from __future__ import annotations
 
 import argparse
+import logging
 import math
 from pathlib import Path
 
@@ -21,7 +22,8 @@ import numpy as np
 import pandas as pd
 
 TABLE_COLUMNS = ("source", "sim", "location", "axis", "weighting", "k", "metric", "value",
-                 "unit", "text", "synthetic")
+                 "unit", "text", "synthetic", "diverged")
+DIVERGED_TEXT = "diverged: no value"       # a diverged run's rows (value NaN)
 TRANSLATIONS = ("x", "y", "z")
 ROTATIONS = ("roll", "pitch", "yaw")
 
@@ -36,8 +38,12 @@ def register(subparsers) -> None:
                     "head, trunk and pelvis (docs/comfort.md).")
     p.add_argument("--seat", type=Path, help="seat acceleration file (.csv/.parquet): time "
                    "(s) and any of ax, ay, az (m/s^2); its metrics only")
-    p.add_argument("--params", help="simulate the model (bundled set name or params YAML) "
-                   "driven by --ride or --road; --out is then a folder")
+    p.add_argument("--params", help="simulate the model (bundled set name or a YAML file of "
+                   "all 32 values) driven by --ride or --road; --out is then a folder")
+    p.add_argument("--base", metavar="SET",
+                   help="bundled set that completes a --params file (or a --sweep's params "
+                        "file) lacking some names (default: such a file is refused); outputs "
+                        "name it")
     p.add_argument("--ride", type=Path, help="with --params: measured seat-frame acceleration "
                    "file (time, ax, ay, az) moving the platform along x, y, z at once")
     p.add_argument("--sweep", type=Path, help="comfort sweep definition (YAML, see "
@@ -63,6 +69,9 @@ def register(subparsers) -> None:
     p.add_argument("--tau", type=float, default=1.0, help="running rms time constant, s")
     p.add_argument("--out", type=Path, help="output table (.parquet or .csv); a folder with "
                    "--params or --sweep")
+    p.add_argument("--keep-diverged", action="store_true",
+                   help="write the rows of a diverged simulation (--params, --timeseries) as "
+                        "NaN with diverged = true instead of refusing")
     p.set_defaults(func=_run)
 
 
@@ -70,7 +79,7 @@ def register(subparsers) -> None:
 
 def location_rows(location: str, acc: dict[str, np.ndarray], fs: float, *, method: str = "fft",
                   tau: float = 1.0, source: str = "", sim: int = 0,
-                  synthetic: bool = False) -> list[dict]:
+                  synthetic: bool = False, diverged: bool = False) -> list[dict]:
     """Tidy rows of every metric for one measuring location.
 
     Args:
@@ -82,16 +91,23 @@ def location_rows(location: str, acc: dict[str, np.ndarray], fs: float, *, metho
     MSDV (Wf) for z. Per location: the comfort vibration total value of the translations
     ("xyz"), of the rotations and of all six (where given), the health total (7.2.3, x/y
     k = 1.4), and the Annex C comfort band(s) of the totals.
+    A diverged run (`diverged`) gets the same rows with every value NaN and the text
+    `DIVERGED_TEXT`: never 0 m/s^2, "not uncomfortable".
     """
     from mjx_shm.comfort import metrics
 
     factors = metrics.COMFORT_FACTORS["seat"]
     rows: list[dict] = []
+    if diverged:       # the table's rows, from a still record, then every value NaN
+        acc = {ax: np.zeros(np.shape(a)) for ax, a in acc.items()}
 
     def row(axis, weighting, k, metric, value, unit, text=""):
+        if diverged and metric != "duration":
+            value, text = math.nan, DIVERGED_TEXT
         rows.append(dict(source=source, sim=int(sim), location=location, axis=axis,
                          weighting=weighting, k=float(k), metric=metric, value=float(value),
-                         unit=unit, text=text, synthetic=bool(synthetic)))
+                         unit=unit, text=text, synthetic=bool(synthetic),
+                         diverged=bool(diverged)))
 
     aw: dict[str, float] = {}
     for axis, a in acc.items():
@@ -147,12 +163,20 @@ def second_difference(x: np.ndarray, fs: float) -> np.ndarray:
 
 
 def timeseries_rows(path: Path, *, method: str = "fft", tau: float = 1.0,
-                    include_platform: bool = True) -> list[dict]:
-    """Rows for head, trunk, pelvis (and the platform as "seat") of a simulated time series."""
+                    include_platform: bool = True, keep_diverged: bool = False) -> list[dict]:
+    """Rows for head, trunk, pelvis (and the platform as "seat") of a simulated time series.
+
+    A diverged simulation (`simulate.timeseries.diverged_sims`) is refused, or with
+    `keep_diverged` given NaN rows flagged diverged."""
     from mjx_shm.model.names import DOFS, RESPONSE_SEGMENTS
     from mjx_shm.simulate import timeseries
+    from mjx_shm.simulate.commands import diverged_refusal
 
     df, meta = timeseries.read_timeseries(path)
+    diverged = timeseries.diverged_sims(df, meta)
+    if diverged and not keep_diverged:
+        raise ValueError(diverged_refusal(f"{path}: the time series", {
+            f"sim {k}": why for k, why in diverged.items()}))
     time, platform, axis, segments, sims = timeseries.from_long_table(df)
     step = np.diff(time)
     if time.size < 3 or np.ptp(step) > 1e-6 * np.median(step):
@@ -161,16 +185,19 @@ def timeseries_rows(path: Path, *, method: str = "fft", tau: float = 1.0,
     synthetic = meta.get("synthetic", "true").lower() == "true"   # model output by default
     ids = list(sims) if sims is not None else [0]
     rows: list[dict] = []
+    present = {(str(s), str(d)) for s, d in df[["segment", "dof"]].drop_duplicates()
+               .itertuples(index=False)}
     for b, sim in enumerate(ids):
+        bad = int(sim) in diverged
         if include_platform:
             rows += location_rows("seat", {axis: second_difference(platform[b], fs)}, fs,
                                   method=method, tau=tau, source=f"{path.name} (platform)",
                                   sim=sim, synthetic=synthetic)
         for s, seg in enumerate(RESPONSE_SEGMENTS):
             acc = {dof: second_difference(segments[b, :, s, d], fs) for d, dof in enumerate(DOFS)
-                   if np.all(np.isfinite(segments[b, :, s, d]))}
+                   if (seg, dof) in present}
             rows += location_rows(seg, acc, fs, method=method, tau=tau, source=path.name,
-                                  sim=sim, synthetic=synthetic)
+                                  sim=sim, synthetic=synthetic, diverged=bad)
     return rows
 
 
@@ -229,6 +256,9 @@ def summary(df: pd.DataFrame) -> str:
     lines = []
     for (source, sim, loc), g in df.groupby(["source", "sim", "location"], sort=False):
         tag = " SYNTHETIC" if g["synthetic"].any() else ""
+        if "diverged" in g and g["diverged"].any():
+            lines.append(f"{loc:>6} [{source}, sim {sim}]{tag}: DIVERGED, no values")
+            continue
         rms = g[g.metric == "rms"]
         parts = [f"{r.axis} {r.value:.3g}" for r in rms.itertuples()]
         band = g[g.metric == "comfort_band"]
@@ -267,8 +297,9 @@ def model_ride(*, road: str | None = None, speed: float = 80.0, duration: float 
 def _run_model(args: argparse.Namespace) -> int:
     """--params with --ride/--road: simulate, then the table, figures and report in --out."""
     from mjx_shm.comfort import plots, run as run_lib
-    from mjx_shm.simulate import rollout
-    from mjx_shm.simulate.commands import load_params
+    from mjx_shm.model import params as params_lib
+    from mjx_shm.simulate import rollout, stability
+    from mjx_shm.simulate.commands import diverged_refusal
 
     if (args.ride is None) == (args.road is None):
         raise ValueError("--params needs one of --ride FILE or --road CLASS (with --speed)")
@@ -282,16 +313,26 @@ def _run_model(args: argparse.Namespace) -> int:
         source = f"SYNTHETIC road {args.road} {args.speed:g} km/h seed {args.seed}"
     else:
         source = args.ride.name
-    theta = load_params(args.params).to_array()
-    record = run_lib.simulate_rides(theta[None], [r], None, args.backend or "auto",
-                                    rollout.SimConfig(chunk_size=1))
-    if record.diverged[0]:
-        print("warning: the simulation diverged; its metrics are not a valid model output")
+    params = params_lib.load_params(args.params, args.base)
+    theta = params.params.to_array()
+    config = rollout.SimConfig(chunk_size=1)
+    stability.check_timestep(config.timestep, theta, repr(params.label()),
+                             key="the simulation's timestep")
+    # the one ride's divergence is told in this command's own line, not also logged
+    logging.getLogger("mjx_shm.comfort.run").setLevel(logging.ERROR)
+    record = run_lib.simulate_rides(theta[None], [r], None, args.backend or "auto", config)
+    diverged = bool(record.diverged[0])
+    if diverged and not args.keep_diverged:
+        raise ValueError(diverged_refusal(f"the ride simulation of {params.label()!r}",
+                                          {"": record.reasons[0]}))
+    if diverged:
+        print(f"warning: the simulation diverged ({record.reasons[0]}); its rows are NaN "
+              f"(diverged = true)")
     rows = run_lib.response_rows(record, 0, source=source, skip=args.skip, method=args.method,
                                  tau=args.tau, synthetic=True)
     df = pd.DataFrame(rows, columns=list(TABLE_COLUMNS))
     meta = {"standard": "ISO 2631-1:1997", "method": args.method, "tau_s": f"{args.tau:g}",
-            "synthetic": "true", "params": str(args.params), "ride": source,
+            "synthetic": "true", **params.meta(), "ride": source,
             "backend": record.backend, "skip_s": f"{args.skip:g}",
             "diverged": str(bool(record.diverged[0])).lower()}
     out.mkdir(parents=True, exist_ok=True)
@@ -302,7 +343,8 @@ def _run_model(args: argparse.Namespace) -> int:
     first = int(round(args.skip * fs))
     acc = {loc: {ax: a[first:] for ax, a in d.items()}
            for loc, d in run_lib.response_accelerations(record, 0).items()}
-    title = f"{args.params}, {source}"
+    title = f"{params.label()}, {source}" + (
+        "\nDIVERGED: no valid response (NaN)" if diverged else "")
     figures = {"spectra.png": plots.spectra_figure(acc, fs, title=title, method=args.method),
                "running_rms.png": plots.running_rms_figure(acc, fs, tau=args.tau, title=title,
                                                            method=args.method),
@@ -332,8 +374,10 @@ def model_report(df: pd.DataFrame, meta: dict[str, str], figures: list[str]) -> 
         row["VDV z (m/s^1.75)"] = float(vdv.value.iloc[0]) if len(vdv) else math.nan
         row["Annex C"] = band.text.iloc[0] if len(band) else ""
         rows.append(row)
+    base = (f" (completed from `{meta['params_base']}`: {meta['params_from_base']})"
+            if meta.get("params_base") else "")
     lines = ["# Motion comfort (SYNTHETIC model output)", "",
-             f"Parameters `{meta['params']}`; ride: {meta['ride']}; backend "
+             f"Parameters `{meta['params']}`{base}; ride: {meta['ride']}; backend "
              f"{meta['backend']}; the first {meta['skip_s']} s left out; weighting by "
              f"{meta['method']}. The seat is the platform (the seat frame under the model's "
              "cushion contact); head, trunk and pelvis take the seat-surface weightings and "
@@ -365,10 +409,13 @@ def _run_sweep(args: argparse.Namespace) -> int:
                           duration=float(r.get("duration", 12.0)), seed=int(r.get("seed", 0)),
                           dt=dt)
 
-    grid, _, record = sweep.run(spec, out, ride_for)
+    grid, _, record = sweep.run(spec, out, ride_for, base=args.base)
     print(sweep.markdown_table(grid.drop(columns=["metric"])))
     print(f"{grid.metric.iloc[0]} over {len(grid)} grid points in one batch (backend "
           f"{record.backend}) -> {out}")
+    if grid.diverged.any():      # the others are valid: kept, the diverged marked
+        print(f"warning: {int(grid.diverged.sum())} of {len(grid)} grid points diverged; their "
+              f"values are NaN (diverged = true) in {out / 'sweep.csv'} and marked in the figure")
     return 0
 
 
@@ -407,10 +454,12 @@ def _run(args: argparse.Namespace) -> int:
             print(f"wrote the SYNTHETIC ride to {args.write_ride}")
     if args.timeseries is not None:
         rows += timeseries_rows(args.timeseries, method=args.method, tau=args.tau,
-                                include_platform=args.seat is None and args.road is None)
+                                include_platform=args.seat is None and args.road is None,
+                                keep_diverged=args.keep_diverged)
         meta["timeseries"] = str(args.timeseries)
     df = pd.DataFrame(rows, columns=list(TABLE_COLUMNS))
     meta["synthetic"] = "true" if df["synthetic"].any() else "false"
+    meta["diverged"] = "true" if df["diverged"].any() else "false"
     write_table(df, args.out, meta)
     print(summary(df))
     print(f"{len(df)} rows -> {args.out}")

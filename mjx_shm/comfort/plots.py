@@ -105,18 +105,30 @@ def _axis_label(name: str) -> str:
 
 def sweep_figure(grid: pd.DataFrame, axes_names: list[str], value: str, label: str, *,
                  title: str = "") -> Figure:
-    """The swept metric over a 1-D (line) or 2-D (colour map with values) grid."""
+    """The swept metric over a 1-D (line) or 2-D (colour map with values) grid; points
+    whose simulation diverged (a true `diverged` column; their value is NaN) are marked
+    with a red cross and "diverged"."""
     fig = _figure(figsize=(6.4, 4.6), layout="constrained")
     ax = fig.subplots()
+    div = (grid["diverged"].astype(bool) if "diverged" in grid
+           else pd.Series(False, index=grid.index))
     if len(axes_names) == 1:
         g = grid.sort_values(axes_names[0])
         ax.plot(g[axes_names[0]], g[value], "o-")
+        bad = grid[div]
+        if len(bad):
+            ax.plot(bad[axes_names[0]], np.zeros(len(bad)), "x", color="tab:red", ms=9,
+                    mew=2, transform=ax.get_xaxis_transform(), clip_on=False,
+                    label=f"diverged ({len(bad)}): no value")
+            ax.legend(fontsize=8)
         ax.set_xlabel(_axis_label(axes_names[0]))
         ax.set_ylabel(label)
         ax.grid(True, alpha=0.3)
     else:
         a, b = axes_names
-        table = grid.pivot_table(index=b, columns=a, values=value)
+        table = grid.pivot_table(index=b, columns=a, values=value, dropna=False)
+        flags = grid.assign(_div=div.astype(float)).pivot_table(index=b, columns=a,
+                                                                 values="_div")
         im = ax.imshow(table.to_numpy(), origin="lower", aspect="auto", cmap="viridis")
         ax.set_xticks(range(table.shape[1]), [f"{v:g}" for v in table.columns])
         ax.set_yticks(range(table.shape[0]), [f"{v:g}" for v in table.index])
@@ -124,8 +136,13 @@ def sweep_figure(grid: pd.DataFrame, axes_names: list[str], value: str, label: s
         ax.set_ylabel(_axis_label(b))
         for i in range(table.shape[0]):
             for j in range(table.shape[1]):
-                ax.text(j, i, f"{table.iat[i, j]:.3g}", ha="center", va="center",
-                        fontsize=8, color="w")
+                if flags.iat[i, j] > 0:
+                    ax.plot(j, i, "x", color="tab:red", ms=14, mew=2)
+                    ax.text(j, i - 0.3, "diverged", ha="center", va="center", fontsize=7,
+                            color="tab:red")
+                else:
+                    ax.text(j, i, f"{table.iat[i, j]:.3g}", ha="center", va="center",
+                            fontsize=8, color="w")
         fig.colorbar(im, ax=ax, label=label)
     if title:
         ax.set_title(title, fontsize=9)

@@ -35,6 +35,7 @@ class RideRecord:
       diverged: (N,) bool; a diverged row's segments are NaN.
       settle_time: (N,) s.
       backend: the backend that ran.
+      reasons: N one-line reasons, None where a row is valid (`divergence.judge`).
     """
 
     time: np.ndarray
@@ -44,6 +45,7 @@ class RideRecord:
     diverged: np.ndarray
     settle_time: np.ndarray
     backend: str
+    reasons: tuple = ()
 
 
 def resolve(backend: str) -> str:
@@ -93,7 +95,7 @@ def simulate_rides(thetas, rides, which=None, backend: str = "auto",
         _log.warning("diverged: ride row %d of %d: %s", i + 1, n, reasons[i])
     segs = divergence.blank(segs, div)                      # a diverged row's responses: NaN
     return RideRecord(time=time, platform=platform, segments=segs, which=which, diverged=div,
-                      settle_time=np.asarray(t_settle), backend=name)
+                      settle_time=np.asarray(t_settle), backend=name, reasons=tuple(reasons))
 
 
 def response_accelerations(record: RideRecord, row: int) -> dict[str, dict[str, np.ndarray]]:
@@ -120,7 +122,8 @@ def response_rows(record: RideRecord, row: int, *, source: str, skip: float = 0.
                   method: str = "fft", tau: float = 1.0, synthetic: bool = True) -> list[dict]:
     """The tidy ISO 2631-1 rows (`commands.location_rows`) of one row of `record`, at the
     seat (platform) and at head, trunk and pelvis, over the record after its first `skip` s
-    (the ramp-in and the body's transient)."""
+    (the ramp-in and the body's transient). A diverged row's rows are NaN, flagged
+    diverged (`commands.location_rows`)."""
     from mjx_shm.comfort.commands import location_rows
 
     fs = sample_rate(record)
@@ -129,5 +132,6 @@ def response_rows(record: RideRecord, row: int, *, source: str, skip: float = 0.
     for loc, acc in response_accelerations(record, row).items():
         rows += location_rows(loc, {ax: a[first:] for ax, a in acc.items()}, fs,
                               method=method, tau=tau, source=source, sim=row,
-                              synthetic=synthetic)
+                              synthetic=synthetic,
+                              diverged=bool(record.diverged[row]) and loc != "seat")
     return rows

@@ -74,18 +74,23 @@ def grid_points(grid: dict[str, list[float]]) -> pd.DataFrame:
     return pd.DataFrame(list(itertools.product(*grid.values())), columns=names)
 
 
-def run(spec: dict, out: Path, ride_for) -> tuple[pd.DataFrame, pd.DataFrame, object]:
+def run(spec: dict, out: Path, ride_for, base: str | None = None
+        ) -> tuple[pd.DataFrame, pd.DataFrame, object]:
     """Simulates the grid as one batch and writes the table, the figure and a report.
 
     ride_for(speed_kmh or None) -> the ride (`comfort.commands` builds it from spec["ride"]).
-    Returns (grid table, full tidy table, the `run.RideRecord`).
+    base: the bundled set completing a `params` file that lacks names (`model.params.
+    load_params`; the command line's --base), named in the report.
+    Returns (grid table, full tidy table, the `run.RideRecord`). Diverged rows are kept,
+    their values NaN and flagged `diverged` (the table, the figure, the report).
     """
     from mjx_shm.comfort import plots, run as run_lib
-    from mjx_shm.model import names
-    from mjx_shm.simulate import rollout
-    from mjx_shm.simulate.commands import load_params
+    from mjx_shm.model import names, params as params_lib
+    from mjx_shm.simulate import rollout, stability
 
-    base = load_params(spec["params"]).to_array()
+    source = params_lib.load_params(spec["params"], base)
+    spec = dict(spec, params=source.label())
+    base = source.params.to_array()
     points = grid_points(spec["grid"])
     thetas = np.tile(base, (len(points), 1))
     for name in points.columns:
@@ -100,6 +105,8 @@ def run(spec: dict, out: Path, ride_for) -> tuple[pd.DataFrame, pd.DataFrame, ob
                                sample_rate=float(sim.get("sample_rate", 100.0)),
                                settle_time=float(sim.get("settle_time", 3.0)),
                                chunk_size=len(points))
+    stability.check_timestep(config.timestep, base, f"the base set {source.label()!r}",
+                             key="simulation.timestep")
     record = run_lib.simulate_rides(thetas, rides, which, sim.get("backend", "auto"), config)
     synthetic = all(getattr(r, "synthetic", True) for r in rides)
     tidy = []

@@ -108,25 +108,28 @@ def sensitivity_table(lay: residuals_lib.ResidualLayout, jac: np.ndarray,
     return pd.DataFrame(rows)
 
 
-def _write(df: pd.DataFrame, path: Path, synthetic: bool) -> Path:
+def _write(df: pd.DataFrame, path: Path, synthetic: bool, meta: dict | None = None) -> Path:
     df = df.copy()
     df["reference"] = "SYNTHETIC" if synthetic else "measured"
-    table_lib.write_table(df, path, {"synthetic": str(synthetic).lower()})
+    table_lib.write_table(df, path, {"synthetic": str(synthetic).lower(), **(meta or {})})
     return path
 
 
 def identify_at(settings: SimSettings, reference: reference_lib.Reference, theta,
                 ids: IdentifySettings, out: str | Path, band=evaluate.BAND,
-                base_recovery=None) -> dict:
+                base_recovery=None, label: str = "this parameter set") -> dict:
     """The analysis at `theta` (32,) against `reference`, written to `out` (module docstring).
 
     base_recovery: (32,) start and fixed values of the recovery fits (default: theta).
+    label: how messages name `theta` (e.g. "params.yaml").
+    Raises ValueError, before anything is written, where `theta` itself diverges (no
+    Jacobian exists there), and apart from that where a perturbed simulation of the
+    central differences diverged (a smaller `step` may do).
     Returns {"analysis": Identifiability, "summary": DataFrame, "compare": DataFrame or None,
     "recovery": dict or None, "excitation": {"draws", "scale", "why", "relation", "seeds",
     "table"}, "wall_s": {...}}.
     """
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     if settings.ensemble > 1:      # autodiff runs one MJX rollout per motion: long records
         log.info("identify: long records of %g s, not the sweep's ensemble of %d records "
                  "(docs/identify.md)", settings.duration, settings.ensemble)
@@ -143,13 +146,23 @@ def identify_at(settings: SimSettings, reference: reference_lib.Reference, theta
     log.info("identify: simulation backend %s, %d residuals, %d free parameters", sim.backend,
              lay.size, space.size)
     try:
+        # the set itself first: its rows are remembered, so the Jacobian's batch reuses them
+        centre = space.embed(u0[None], theta)
+        own = [(m, r.reasons[0] if r.reasons else None) for m, r in
+               zip(lay.motions, sim.run_many([(m, centre) for m in lay.motions]))
+               if r.diverged[0]]
+        if own:
+            raise ValueError(f"identify: {label} itself diverges ({own[0][0]} motion: "
+                             f"{own[0][1] or 'flagged by the simulation'}); a diverged set has "
+                             f"no Jacobian: analyse another set (--params)")
         fn = jacobian_lib.simulated_residuals(sim, lay, space, theta)
         j_ad = None
         if ids.jacobian in ("central", "both"):
             r0, jac, div = jacobian_lib.central_difference(fn, u0, ids.step)
             if div:
-                raise ValueError("identify: a perturbed simulation diverged at this parameter "
-                                 "set; try a smaller step")
+                raise ValueError(f"identify: a perturbed simulation (u +- {ids.step:g} in log "
+                                 f"space) diverged although {label} itself does not; try a "
+                                 f"smaller step (--step, identify.step)")
             wall["central_s"] = time.perf_counter() - t0
         if ids.jacobian in ("autodiff", "both"):
             t1 = time.perf_counter()
@@ -196,7 +209,8 @@ def identify_at(settings: SimSettings, reference: reference_lib.Reference, theta
     summary["sigma_noise"] = an.sigma_noise
     summary["residuals"] = lay.size
     summary["excitation_scale"] = an.excitation_scale
-    _write(summary, out / SUMMARY, synthetic)
+    out.mkdir(parents=True, exist_ok=True)
+    _write(summary, out / SUMMARY, synthetic, {"params": label})
     exc_table = None
     if draws is not None:
         exc_table = excitation_lib.excitation_table(draws, jac)
@@ -225,7 +239,7 @@ def identify_at(settings: SimSettings, reference: reference_lib.Reference, theta
     exc = {"draws": n_draws, "scale": scale, "why": why, "relation": relation,
            "seeds": () if draws is None else draws.seeds, "table": exc_table}
     (out / REPORT).write_text("\n".join(report_lines(an, summary, cmp, rec, synthetic, ids,
-                                                     wall, exc)) + "\n")
+                                                     wall, exc, label)) + "\n")
     log.info("identify: %d parameters, %d residuals, sigma %.3g: %s -> %s", space.size, lay.size,
              an.sigma, ", ".join(f"{lab}: {list(summary['label']).count(lab)}"
                                  for lab in information.LABELS), out)
@@ -258,11 +272,12 @@ def excitation_line(an, exc: dict | None) -> str:
 
 
 def report_lines(an, summary, cmp, rec, synthetic: bool, ids: IdentifySettings, wall,
-                 exc: dict | None = None) -> list[str]:
-    """The markdown section (also embedded in a sweep's report.md)."""
+                 exc: dict | None = None, label: str | None = None) -> list[str]:
+    """The markdown section (also embedded in a sweep's report.md); `label` names the set."""
     tag = " (SYNTHETIC reference)" if synthetic else ""
+    named = f" ({label})" if label else ""
     md = [f"## Identifiability{tag}", "",
-          f"Gauss-Newton analysis at the parameter set below, {ids.criterion} criterion's "
+          f"Gauss-Newton analysis at the parameter set below{named}, {ids.criterion} criterion's "
           f"weighted residuals ({int(summary['residuals'].iloc[0])} of them over "
           f"{', '.join(ids.motions)}), Jacobian by {ids.jacobian} in u = log(theta + offset) "
           f"(docs/identify.md); noise sigma {an.sigma:.4g} from the {ids.sigma}. The intervals "

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 from pathlib import Path
@@ -17,12 +18,16 @@ def register(subparsers) -> None:
     p.set_defaults(func=_params)
 
     variant = argparse.ArgumentParser(add_help=False)
-    variant.add_argument("--subject-height", type=float, default=None,
-                         help="erect standing height (m), default 1.805")
-    variant.add_argument("--subject-mass", type=float, default=None, help="body mass (kg), default 77")
+    variant.add_argument("--subject-height", type=positive, default=None,
+                         help="erect standing height (m, > 0), default 1.805")
+    variant.add_argument("--subject-mass", type=positive, default=None,
+                         help="body mass (kg, > 0), default 77")
     variant.add_argument("--backrest", choices=("two_blocks", "single"), default="two_blocks")
     variant.add_argument("--params", default="thesis_grid",
-                         help="bundled set name or YAML file for the joint values")
+                         help="bundled set name or a YAML file of all 32 joint and contact values")
+    variant.add_argument("--base", metavar="SET",
+                         help="bundled set that completes a --params file lacking some names "
+                              "(default: such a file is refused)")
 
     v = subparsers.add_parser("view", parents=[variant], help="open the scene in the MuJoCo viewer")
     v.set_defaults(func=_view)
@@ -37,6 +42,17 @@ def register(subparsers) -> None:
     r.set_defaults(func=_render)
 
 
+def positive(text: str) -> float:
+    """argparse type of a body size: a finite number > 0 (0 is no default, issue 32)."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
+    return value
+
+
 def _params(args) -> int:
     header = f"{args.name}: {params_mod.SET_SOURCES[args.name]}\nUnits as noted (Table 2-4)."
     sys.stdout.write(params_mod.get_set(args.name).to_yaml(header))
@@ -46,14 +62,11 @@ def _params(args) -> int:
 def _load(args):
     from mjx_shm.model import anthropometry, builder
 
-    if args.params in params_mod.SETS:
-        theta = params_mod.get_set(args.params)
-    else:
-        theta = params_mod.Params.from_yaml(args.params)
-    return builder.load_model(
-        height=args.subject_height or anthropometry.DEFAULT_HEIGHT,
-        mass=args.subject_mass or anthropometry.DEFAULT_MASS,
-        backrest=args.backrest, params=theta)
+    source = params_mod.load_params(args.params, args.base)
+    return source, builder.load_model(
+        height=anthropometry.DEFAULT_HEIGHT if args.subject_height is None else args.subject_height,
+        mass=anthropometry.DEFAULT_MASS if args.subject_mass is None else args.subject_mass,
+        backrest=args.backrest, params=source.params)
 
 
 def _view(args) -> int:
@@ -63,7 +76,7 @@ def _view(args) -> int:
         return 1
     import mujoco.viewer
 
-    mujoco.viewer.launch(_load(args))
+    mujoco.viewer.launch(_load(args)[1])
     return 0
 
 
@@ -71,14 +84,17 @@ def _render(args) -> int:
     """Offscreen render; tries MUJOCO_GL=egl, then osmesa, unless MUJOCO_GL is already set."""
     import subprocess
 
+    # a bad parameter set is the user's error, told here, not as a GL failure of the children
+    params_mod.load_params(args.params, args.base)
     if "MUJOCO_GL" in os.environ:
         return _render_here(args)
     # The GL backend is chosen when mujoco first creates a context; try each in a child.
     argv = [sys.executable, "-m", "mjx_shm", "render", "--out", str(args.out),
             "--width", str(args.width), "--height", str(args.height), "--camera", args.camera,
             "--backrest", args.backrest, "--params", args.params]
-    argv += [f"--subject-height={args.subject_height}"] if args.subject_height else []
-    argv += [f"--subject-mass={args.subject_mass}"] if args.subject_mass else []
+    argv += [f"--subject-height={args.subject_height}"] if args.subject_height is not None else []
+    argv += [f"--subject-mass={args.subject_mass}"] if args.subject_mass is not None else []
+    argv += [f"--base={args.base}"] if args.base is not None else []
     errors = []
     for backend in ("egl", "osmesa"):
         run = subprocess.run(argv, env=os.environ | {"MUJOCO_GL": backend},
@@ -98,7 +114,7 @@ def _render_here(args) -> int:
     import mujoco
     import matplotlib.image
 
-    m = _load(args)
+    source, m = _load(args)
     m.vis.global_.offwidth = max(m.vis.global_.offwidth, args.width)
     m.vis.global_.offheight = max(m.vis.global_.offheight, args.height)
     d = mujoco.MjData(m)
@@ -119,5 +135,6 @@ def _render_here(args) -> int:
         image = renderer.render()
     args.out.parent.mkdir(parents=True, exist_ok=True)
     matplotlib.image.imsave(args.out, image)
-    print(f"wrote {args.out} ({args.width}x{args.height}, MUJOCO_GL={os.environ['MUJOCO_GL']})")
+    print(f"wrote {args.out} ({args.width}x{args.height}, MUJOCO_GL={os.environ['MUJOCO_GL']}, "
+          f"parameters {source.label()})")
     return 0

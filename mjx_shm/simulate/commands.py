@@ -64,7 +64,7 @@ def diverged_refusal(what: str, reasons: dict) -> str:
 
 def _run(args: argparse.Namespace) -> int:
     from mjx_shm.model import names, params as params_lib
-    from mjx_shm.simulate import signal as signal_lib, timeseries
+    from mjx_shm.simulate import signal as signal_lib, stability, timeseries
     from mjx_shm.simulate.settings import SimSettings
     from mjx_shm.simulate.simulation import Simulation
 
@@ -74,6 +74,10 @@ def _run(args: argparse.Namespace) -> int:
              "sample_rate": args.sample_rate, "settle_time": args.settle_time,
              "signal_seed": args.seed, "backend": args.backend}
     settings = SimSettings(**{k: v for k, v in given.items() if v is not None}, chunk_size=1)
+    # the step's stability limit first, before a simulator is built (issue 32)
+    stability.check_timestep(settings.timestep, theta, repr(source.label()),
+                             key="--timestep" if args.timestep is not None else
+                             "the default timestep")
     axis = names.motion_axis_letter(args.motion)
     signals = {}
     if args.signal_csv is not None:

@@ -80,8 +80,11 @@ def register(subparsers) -> None:
                     "its `start` set or --start, without the grid search (docs/refine.md). "
                     "Writes refine.parquet and params_refined.yaml.")
     f.add_argument("file", help="sweep definition: reference, simulation, criterion, refine")
-    f.add_argument("--start", help="bundled parameter set name or a params YAML file "
-                                   "(default: the file's `start`)")
+    f.add_argument("--start", help="bundled parameter set name or a YAML file of all 32 "
+                                   "values (default: the file's `start`)")
+    f.add_argument("--base", metavar="SET",
+                   help="bundled set that completes a --start file lacking some names "
+                        "(default: such a file is refused)")
     f.add_argument("--out", help="output folder (default: <the file's output>/refine)")
     f.set_defaults(func=_refine)
 
@@ -168,6 +171,8 @@ def _recover(args: argparse.Namespace) -> int:
 
     _logging()
     config = load_config(args.sweep)
+    if not args.noise >= 0:
+        raise ValueError(f"--noise: expected a relative noise level >= 0, got {args.noise:g}")
     split = lambda text: tuple(x.strip() for x in text.split(",") if x.strip())  # noqa: E731
     spec = RecoverySpec(hidden=args.hidden, seed=args.seed, noise=args.noise,
                         conditions=split(args.conditions),
@@ -186,6 +191,7 @@ def _refine(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
     from mjx_shm.model import params as params_lib
+    from mjx_shm.simulate import stability
     from mjx_shm.sweep.config import default_refine, load_config
     from mjx_shm.sweep.refine_step import refine_after_search
 
@@ -193,11 +199,11 @@ def _refine(args: argparse.Namespace) -> int:
     config = load_config(args.file)
     if config.refine is None:
         config = replace(config, refine=default_refine(config.pairs))
-    theta = config.start_theta()
+    theta, label = config.start_theta(), "the start set"
     if args.start:
-        start = Path(args.start)
-        theta = (params_lib.Params.from_yaml(start) if start.is_file()
-                 else params_lib.get_set(args.start)).to_array()
+        source = params_lib.load_params(args.start, args.base)
+        theta, label = source.params.to_array(), repr(source.label())
+    stability.check_timestep(config.simulation.timestep, theta, label, key="simulation.timestep")
     out = Path(args.out) if args.out else config.output / "refine"
     refine_after_search(config, theta, out)
     return 0
@@ -214,6 +220,13 @@ def _synth(args: argparse.Namespace) -> int:
         if getattr(args, key, None) is not None:
             base[key] = getattr(args, key)
     sim = simulation_spec(base, source="command line")
+    if not args.noise >= 0:
+        raise ValueError(f"--noise: expected a relative noise level >= 0, got {args.noise:g}")
+    from mjx_shm.model import params as params_lib
+    from mjx_shm.simulate import stability
+
+    stability.check_timestep(sim.timestep, params_lib.get_set(args.params).to_array(),
+                             repr(args.params), key="simulation.timestep")
     try:
         from mjx_shm.search.evaluate import synthesize_reference
     except ModuleNotFoundError as err:

@@ -16,14 +16,18 @@ from pathlib import Path
 import numpy as np
 
 from mjx_shm.console import log_to_stderr
+from mjx_shm.model import names
+from mjx_shm.sweep.blocks import parse_identify
 from mjx_shm.sweep.config import IdentifySpec
+from mjx_shm.sweep.inputs import ConfigError, Ctx
 
 log = logging.getLogger(__name__)
 
 
 def identify_after_search(config, theta, out: str | Path, reference=None,
                           spec: IdentifySpec | None = None,
-                          reference_folder: str | Path | None = None) -> dict:
+                          reference_folder: str | Path | None = None,
+                          label: str = "the sweep's result") -> dict:
     """The analysis at `theta` (32,) with `config`'s settings, written into `out`
     (identify.parquet, plots/identify_*.png, identify_report.md; `identify.study`).
 
@@ -34,6 +38,7 @@ def identify_after_search(config, theta, out: str | Path, reference=None,
       reference: the evaluator's reference (None: the sweep's, from its file or cached).
       spec: settings (default `config.identify`, or the defaults when it has none).
       reference_folder: where a synthetic reference is cached (default `out`).
+      label: how messages name `theta` (`identify.study.identify_at`).
     """
     from mjx_shm.identify import recovery, study
     from mjx_shm.search.evaluate import sweep_reference
@@ -57,7 +62,7 @@ def identify_after_search(config, theta, out: str | Path, reference=None,
              "auto" if ids.excitation_draws is None else ids.excitation_draws,
              f", recovery study of {rs.n} hidden sets" if rs else "", out)
     return study.identify_at(settings, reference, np.asarray(theta, dtype=float), ids, out,
-                             base_recovery=config.start_theta())
+                             base_recovery=config.start_theta(), label=label)
 
 
 def register(subparsers) -> None:
@@ -73,8 +78,12 @@ def register(subparsers) -> None:
                     "the sweep's `identify:` block, else the defaults.")
     p.add_argument("--sweep", required=True, help="sweep definition (reference, simulation, "
                                                   "criterion, pairs)")
-    p.add_argument("--params", help="bundled parameter set or params YAML file (default: the "
-                                    "sweep's params.yaml if it finished, else its start)")
+    p.add_argument("--params", help="bundled parameter set or a YAML file of all 32 values "
+                                    "(default: the sweep's params.yaml if it finished, else "
+                                    "its start)")
+    p.add_argument("--base", metavar="SET",
+                   help="bundled set that completes a --params file lacking some names "
+                        "(default: such a file is refused); the report names it")
     p.add_argument("--out", help="output folder (default: <the sweep's output>/identify)")
     p.add_argument("--free", help="comma-separated free parameters, or 'all' (default: the "
                                   "sweep's pairs)")
@@ -112,40 +121,61 @@ def _draws(text: str) -> str | int:
     return value
 
 
-def _theta(config, given: str | None) -> tuple[np.ndarray, str]:
+def _theta(config, given: str | None, base: str | None = None) -> tuple[np.ndarray, str]:
+    """The analysed set and how to name it: --params by the rule of every command
+    (`model.params.load_params`), else the finished sweep's params.yaml, else its start."""
     from mjx_shm.model import params as params_lib
     from mjx_shm.sweep.store import PARAMS
 
     if given:
-        path = Path(given)
-        p = params_lib.Params.from_yaml(path) if path.is_file() else params_lib.get_set(given)
-        return p.to_array(), given
+        source = params_lib.load_params(given, base)
+        return source.params.to_array(), source.label()
     done = Path(config.output) / PARAMS
     if done.is_file():
-        return params_lib.Params.from_yaml(done).to_array(), str(done)
+        return params_lib.load_params(str(done)).params.to_array(), str(done)
     return config.start_theta(), "the sweep's start"
 
 
+class _Flags(Ctx):
+    """The `identify:` parser's checks on command-line values: errors name the flag."""
+
+    FLAGS = {"params": "--free"}
+
+    def error(self, path: str, problem: str) -> ConfigError:
+        key = path.split(".", 1)[-1].split("[", 1)[0]
+        return ConfigError(f"{self.FLAGS.get(key, '--' + key.replace('_', '-'))}: {problem}")
+
+
+def identify_spec(config, args: argparse.Namespace) -> IdentifySpec:
+    """The sweep's `identify:` settings with the command line's on top, checked by the
+    same parser as the YAML (`sweep.blocks.parse_identify`): an unknown --free name, a
+    --step <= 0 or a negative --noise is refused before anything runs or is written."""
+    base = config.identify or IdentifySpec()
+    d = {f.name: getattr(base, f.name) for f in dataclasses.fields(IdentifySpec)}
+    d["params"], d["motions"] = list(d["params"]), list(d["motions"])
+    if args.free:
+        d["params"] = list(names.PARAM_NAMES) if args.free == "all" else [
+            n.strip() for n in args.free.split(",") if n.strip()]
+    if args.motions:
+        d["motions"] = [m.strip() for m in args.motions.split(",")]
+    for key in ("jacobian", "sigma", "step", "recovery", "noise", "iterations", "seed",
+                "same_excitation", "excitation_draws"):
+        if getattr(args, key) is not None:
+            d[key] = getattr(args, key)
+    if d["excitation_draws"] is None:
+        d["excitation_draws"] = "auto"
+    return parse_identify(_Flags("mjx-shm identify", Path.cwd()), d)
+
+
 def _identify(args: argparse.Namespace) -> int:
-    from mjx_shm.model import names
+    from mjx_shm.simulate import stability
     from mjx_shm.sweep.config import load_config, simulation_spec
 
     log_to_stderr()
     config = load_config(args.sweep)
-    spec = config.identify or IdentifySpec()
-    if args.free:
-        free = tuple(names.PARAM_NAMES) if args.free == "all" else tuple(
-            n.strip() for n in args.free.split(",") if n.strip())
-        spec = replace(spec, params=free)
-    if args.motions:
-        spec = replace(spec, motions=tuple(m.strip() for m in args.motions.split(",")))
-    for key in ("jacobian", "sigma", "step", "recovery", "noise", "iterations", "seed",
-                "same_excitation"):
-        if getattr(args, key) is not None:
-            spec = replace(spec, **{key: getattr(args, key)})
-    if args.excitation_draws is not None:
-        spec = replace(spec, excitation_draws=(None if args.excitation_draws == "auto"
-                                               else args.excitation_draws))
+    spec = identify_spec(config, args)
+    if args.chunk_size is not None and args.chunk_size < 1:
+        raise ValueError(f"--chunk-size: expected an integer >= 1, got {args.chunk_size}")
     # identify simulates long records (identify.study.identify_at): an override of the
     # duration then need not suit the sweep's ensemble
     sim = dataclasses.asdict(config.simulation.long_record())
@@ -155,7 +185,8 @@ def _identify(args: argparse.Namespace) -> int:
     config = replace(config, simulation=simulation_spec(sim, source="command line"))
     if args.chunk_size is not None:
         config = replace(config, simulation=replace(config.simulation, chunk_size=args.chunk_size))
-    theta, where = _theta(config, args.params)
+    theta, where = _theta(config, args.params, args.base)
+    stability.check_timestep(config.simulation.timestep, theta, where, key="simulation.timestep")
     out = Path(args.out) if args.out else Path(config.output) / "identify"
     log.info("identify: parameter set from %s", where)
     # a synthetic reference the sweep has already simulated is reused from its folder (never
@@ -163,7 +194,8 @@ def _identify(args: argparse.Namespace) -> int:
     cached = Path(config.output) / "reference_synthetic.parquet"
     folder = (config.output if cached.is_file() and args.duration is None
               and args.settle_time is None else out)
-    res = identify_after_search(config, theta, out, spec=spec, reference_folder=folder)
+    res = identify_after_search(config, theta, out, spec=spec, reference_folder=folder,
+                                label=where)
     labels = res["summary"]["label"].value_counts().to_dict()
     print(f"wrote {out / 'identify.parquet'} and {out / 'identify_report.md'}: "
           + ", ".join(f"{v} {k}" for k, v in labels.items()))

@@ -12,8 +12,11 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
+
 from mjx_shm.search.loop import Evaluator, SearchResult, search
 from mjx_shm.sweep.config import SweepConfig
+from mjx_shm.sweep.inputs import bundled_set
 from mjx_shm.sweep.fitting import fit_sweep
 from mjx_shm.sweep.identify_step import identify_after_search
 from mjx_shm.sweep.refine_step import refine_after_search
@@ -87,6 +90,41 @@ def preflight(config: SweepConfig, out: Path, restart: bool = False) -> None:
             raise ValueError(f"{where}reference.file: {err}") from None
 
 
+def check_step(config: SweepConfig) -> None:
+    """The time step's stability limit (`simulate.stability`) at the sets whose divergence
+    would end the sweep, the start set and a synthetic reference's set, before the evaluator
+    is built (issue 32); grid nodes above the limit only diverge, so they are named in the
+    log (the stiffest node of each pair's stiffness axis, the other values the start's).
+
+    Raises:
+      stability.StepError: one line naming the file, the key, the limit and the spring.
+    """
+    from mjx_shm.model import names
+    from mjx_shm.simulate import stability      # lazy: MuJoCo
+
+    where = f"{config.source}: " if config.source is not None else ""
+    dt = config.simulation.timestep
+    sets = [("the start set", config.start_theta())]
+    if config.reference.synthetic is not None:
+        name = config.reference.synthetic.params
+        sets.append((f"the synthetic reference's set {name!r}", bundled_set(name)))
+    for label, theta in sets:
+        try:
+            stability.check_timestep(dt, theta, label, key="simulation.timestep")
+        except stability.StepError as err:
+            raise stability.StepError(f"{where}{err}") from None
+    start = config.start_theta()
+    for g in config.pairs:
+        theta = start.copy()
+        theta[names.PARAM_INDEX[g.stiffness.name]] = float(np.max(g.stiffness.values))
+        lim = stability.step_limit(theta)
+        if dt > lim.limit:
+            log.warning("%s %s: at %s = %g the step %g s is above the stability limit %.3g s "
+                        "(mostly %s): such nodes will diverge", g.motion, g.label,
+                        g.stiffness.name, float(np.max(g.stiffness.values)), dt, lim.limit,
+                        lim.spring)
+
+
 def _lock(out: Path) -> tuple[FolderLock, bool]:
     """(the held lock, whether `out` was created for it)."""
     created = not out.exists()
@@ -155,6 +193,8 @@ def run_sweep(config: SweepConfig, evaluator: Evaluator | None = None,
         out = distributed.output_folder(out)
     start = config.start_theta()      # fails early on an unknown start set
     preflight(config, out, restart)
+    if evaluator is None:             # the real simulator: the step must be stable
+        check_step(config)
     lock, created = _lock(out)
     own = evaluator is None
     store, ok = None, False
@@ -240,8 +280,6 @@ def write_gains(evaluator: Evaluator, result: SearchResult, out: Path) -> Path |
     table = getattr(evaluator, "gains_table", None)
     if table is None:
         return None
-    import numpy as np
-
     from mjx_shm.response import table as table_lib
 
     thetas = np.stack([p.theta for p in result.passes])
