@@ -298,8 +298,8 @@ def _run_model(args: argparse.Namespace) -> int:
     """--params with --ride/--road: simulate, then the table, figures and report in --out."""
     from mjx_shm.comfort import plots, run as run_lib
     from mjx_shm.model import params as params_lib
-    from mjx_shm.simulate import rollout, stability
-    from mjx_shm.simulate.commands import diverged_refusal
+    from mjx_shm.simulate import rollout
+    from mjx_shm.simulate.commands import check_step, diverged_refusal
 
     if (args.ride is None) == (args.road is None):
         raise ValueError("--params needs one of --ride FILE or --road CLASS (with --speed)")
@@ -316,8 +316,8 @@ def _run_model(args: argparse.Namespace) -> int:
     params = params_lib.load_params(args.params, args.base)
     theta = params.params.to_array()
     config = rollout.SimConfig(chunk_size=1)
-    stability.check_timestep(config.timestep, theta, repr(params.label()),
-                             key="the simulation's timestep")
+    check_step(config.timestep, theta, repr(params.label()), args.keep_diverged,
+               key="the simulation's timestep")
     # the one ride's divergence is told in this command's own line, not also logged
     logging.getLogger("mjx_shm.comfort.run").setLevel(logging.ERROR)
     record = run_lib.simulate_rides(theta[None], [r], None, args.backend or "auto", config)

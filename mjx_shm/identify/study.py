@@ -115,13 +115,40 @@ def _write(df: pd.DataFrame, path: Path, synthetic: bool, meta: dict | None = No
     return path
 
 
+def check_set(sim, theta, motions, label: str = "this parameter set", space=None) -> None:
+    """Refuses a parameter set that itself diverges in any of `motions` (one row per motion
+    on `sim`, the analysis's simulation; the rows are remembered, so the Jacobian's batch
+    reuses them): a diverged set has no Jacobian, whatever the step.
+
+    Args:
+      sim: a `Simulation` (`jacobian.fixed_settle_simulation`).
+      theta: (32,); with `space`, the set as the analysis's log coordinates give it back
+        (`LogSpace.embed` of its own free values: the same bytes as the Jacobian's centre).
+      label: how the message names the set.
+
+    Raises:
+      ValueError: naming the set, the motion and the reason.
+    """
+    theta = np.asarray(theta, dtype=float)
+    centre = (space.embed(space.to_u(space.free_of(theta))[None], theta) if space is not None
+              else theta[None])
+    for m, r in zip(motions, sim.run_many([(m, centre) for m in motions])):
+        if r.diverged[0]:
+            why = (r.reasons or (None,))[0] or "flagged by the simulation"
+            raise ValueError(f"identify: {label} itself diverges ({m} motion: {why}); a "
+                             f"diverged set has no Jacobian: analyse another set (--params)")
+
+
 def identify_at(settings: SimSettings, reference: reference_lib.Reference, theta,
                 ids: IdentifySettings, out: str | Path, band=evaluate.BAND,
-                base_recovery=None, label: str = "this parameter set") -> dict:
+                base_recovery=None, label: str = "this parameter set",
+                simulation=None) -> dict:
     """The analysis at `theta` (32,) against `reference`, written to `out` (module docstring).
 
     base_recovery: (32,) start and fixed values of the recovery fits (default: theta).
     label: how messages name `theta` (e.g. "params.yaml").
+    simulation: the analysis's `jacobian.fixed_settle_simulation(settings)`, kept open (None:
+      one of its own, closed at the end).
     Raises ValueError, before anything is written, where `theta` itself diverges (no
     Jacobian exists there), and apart from that where a perturbed simulation of the
     central differences diverged (a smaller `step` may do).
@@ -142,19 +169,11 @@ def identify_at(settings: SimSettings, reference: reference_lib.Reference, theta
     u0 = space.to_u(space.free_of(theta))
     wall, cmp = {}, None
     t0 = time.perf_counter()
-    sim = jacobian_lib.fixed_settle_simulation(settings)
+    sim = simulation or jacobian_lib.fixed_settle_simulation(settings)
     log.info("identify: simulation backend %s, %d residuals, %d free parameters", sim.backend,
              lay.size, space.size)
     try:
-        # the set itself first: its rows are remembered, so the Jacobian's batch reuses them
-        centre = space.embed(u0[None], theta)
-        own = [(m, r.reasons[0] if r.reasons else None) for m, r in
-               zip(lay.motions, sim.run_many([(m, centre) for m in lay.motions]))
-               if r.diverged[0]]
-        if own:
-            raise ValueError(f"identify: {label} itself diverges ({own[0][0]} motion: "
-                             f"{own[0][1] or 'flagged by the simulation'}); a diverged set has "
-                             f"no Jacobian: analyse another set (--params)")
+        check_set(sim, theta, lay.motions, label, space)
         fn = jacobian_lib.simulated_residuals(sim, lay, space, theta)
         j_ad = None
         if ids.jacobian in ("central", "both"):
@@ -196,7 +215,8 @@ def identify_at(settings: SimSettings, reference: reference_lib.Reference, theta
             rec = recovery_lib.recovery_study(settings, space, base, ids.recovery, ids.motions,
                                               ids.criterion, band, ids.g_ref, simulation=sim)
     finally:
-        sim.close()
+        if simulation is None:
+            sim.close()
     sigma = (residuals_lib.coherence_sigma(lay, n_welch_segments(settings))
              if ids.sigma == "coherence" else None)
     if ids.sigma == "coherence" and sigma is None:

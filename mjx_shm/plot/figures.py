@@ -106,7 +106,8 @@ def gains_figure(gains_df: pd.DataFrame, motion: str, passes: Sequence[int] | No
         "reference_synthetic".
 
     Returns:
-      The figure (title and legend say "SYNTHETIC reference" when synthetic).
+      The figure (title and legend say "SYNTHETIC reference" when synthetic; a pass whose
+      rows are flagged `diverged` says "DIVERGED, no gains" in the legend).
 
     Raises:
       ValueError: unknown motion or no rows for it.
@@ -134,9 +135,13 @@ def gains_figure(gains_df: pd.DataFrame, motion: str, passes: Sequence[int] | No
     ref_label = f"{SYNTHETIC_LABEL} (not measured)" if synthetic else "reference"
     curves = [(ref, ref_label, dict(color="black", lw=1.8, marker=".", ms=4))] if len(ref) else []
     colours = ["tab:blue", "tab:orange", "tab:green", "tab:purple", "tab:brown", "tab:olive"]
+    diverged = (model["diverged"].eq(True) if "diverged" in model
+                else pd.Series(False, index=model.index))
     if passes:
         for i, p in enumerate(passes):
             label = "model, start set (pass 0)" if p == 0 else f"model, pass {p}"
+            if diverged[np.isclose(model["node"], p)].any():      # its gains are NaN
+                label += ": DIVERGED, no gains"
             style = dict(color="tab:gray", lw=1.3, ls="--") if p == 0 else \
                 dict(color=colours[i % len(colours)] if p != passes[-1] else "tab:red", lw=1.5)
             curves.append((model[np.isclose(model["node"], p)], label, style))

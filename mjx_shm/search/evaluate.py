@@ -183,11 +183,13 @@ class SimEvaluator:
         """Tidy gains of `thetas` in all three motions plus the reference (for gains.parquet)."""
         frames = []
         many = self.gains_many([(m, thetas) for m in names.MOTIONS])
-        for motion, (g, _) in zip(names.MOTIONS, many):
+        for motion, (g, div) in zip(names.MOTIONS, many):
             frames.append(table_lib.gains_to_table(motion, g.freqs, g.gain, g.phase_deg,
-                                                   g.coherence, node_ids=list(node_ids)))
+                                                   g.coherence, node_ids=list(node_ids),
+                                                   diverged=div))
         ref = self.reference.table.copy()
         ref["source"] = "reference_synthetic" if self.reference.synthetic else "reference"
+        ref["diverged"] = False
         frames.append(ref)
         return pd.concat(frames, ignore_index=True)
 

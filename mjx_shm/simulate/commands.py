@@ -62,9 +62,22 @@ def diverged_refusal(what: str, reasons: dict) -> str:
             f"was written; --keep-diverged writes its rows as NaN with diverged = true")
 
 
+def check_step(timestep: float, theta, label: str, keep_diverged: bool, key: str) -> None:
+    """`simulate.stability.check_timestep`, or with --keep-diverged its message as a warning
+    (the run is simulated, and written NaN where it diverges)."""
+    from mjx_shm.simulate import stability
+
+    try:
+        stability.check_timestep(timestep, theta, label, key=key)
+    except stability.StepError as err:
+        if not keep_diverged:
+            raise
+        print(f"warning: {err}; simulated anyway (--keep-diverged)")
+
+
 def _run(args: argparse.Namespace) -> int:
     from mjx_shm.model import names, params as params_lib
-    from mjx_shm.simulate import signal as signal_lib, stability, timeseries
+    from mjx_shm.simulate import signal as signal_lib, timeseries
     from mjx_shm.simulate.settings import SimSettings
     from mjx_shm.simulate.simulation import Simulation
 
@@ -74,10 +87,10 @@ def _run(args: argparse.Namespace) -> int:
              "sample_rate": args.sample_rate, "settle_time": args.settle_time,
              "signal_seed": args.seed, "backend": args.backend}
     settings = SimSettings(**{k: v for k, v in given.items() if v is not None}, chunk_size=1)
-    # the step's stability limit first, before a simulator is built (issue 32)
-    stability.check_timestep(settings.timestep, theta, repr(source.label()),
-                             key="--timestep" if args.timestep is not None else
-                             "the default timestep")
+    # the step's stability limit first, before a simulator is built (issue 32); a run the
+    # user keeps though it diverge is only warned of
+    check_step(settings.timestep, theta, repr(source.label()), args.keep_diverged,
+               key="--timestep" if args.timestep is not None else "the default timestep")
     axis = names.motion_axis_letter(args.motion)
     signals = {}
     if args.signal_csv is not None:

@@ -180,6 +180,6 @@ def check_timestep(timestep: float, theta, label: str, key: str = "timestep",
             f"{key}: {timestep:g} s is above the stability limit of the time step, "
             f"{lim.limit:.3g} s, for {label}: its stiffest mode ({lim.frequency_hz:.0f} Hz, "
             f"mostly {lim.spring}) needs dt <= 2 / omega with the explicit (semi-implicit "
-            f"Euler) springs; use a step <= {lim.limit:.3g} s (the thesis's 0.001 s) or a "
-            f"softer set (docs/simulation.md, \"Time step\")")
+            f"Euler) springs; use a step <= {lim.limit:.3g} s or a softer set "
+            f"(docs/simulation.md, \"Time step\")")
     return lim

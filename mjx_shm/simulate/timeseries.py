@@ -127,7 +127,7 @@ def diverged_sims(df: pd.DataFrame, meta: dict | None = None) -> dict:
     if str((meta or {}).get("diverged", "false")).strip().lower() == "true":
         out.update({int(k): "the file's metadata says diverged=true" for k in np.unique(sims)})
     if "diverged" in df.columns:
-        flagged = df["diverged"].fillna(False).astype(bool).to_numpy()
+        flagged = df["diverged"].eq(True).to_numpy()
         out.update({int(k): "its rows have diverged = true" for k in np.unique(sims[flagged])
                     if int(k) not in out})
     body = (df["segment"].astype(str) != PLATFORM).to_numpy()

@@ -40,14 +40,30 @@ def identify_after_search(config, theta, out: str | Path, reference=None,
       reference_folder: where a synthetic reference is cached (default `out`).
       label: how messages name `theta` (`identify.study.identify_at`).
     """
-    from mjx_shm.identify import recovery, study
+    from mjx_shm.identify import jacobian, study
     from mjx_shm.search.evaluate import sweep_reference
+    from mjx_shm.search.space import LogSpace
 
     spec = spec or config.identify or IdentifySpec()
     out = Path(out)
     settings = config.simulation
-    if reference is None:
-        reference = sweep_reference(config.reference, settings, out)
+    sim = jacobian.fixed_settle_simulation(settings.long_record())
+    try:
+        # a set that itself diverges is refused before a synthetic reference is simulated
+        # and cached in `out`
+        study.check_set(sim, theta, spec.motions, label,
+                        LogSpace.of(spec.free_params(config.pairs)))
+        if reference is None:
+            reference = sweep_reference(config.reference, settings, out)
+        return _analyse(config, theta, out, reference, spec, label, sim)
+    finally:
+        sim.close()
+
+
+def _analyse(config, theta, out: Path, reference, spec: IdentifySpec, label: str, sim) -> dict:
+    from mjx_shm.identify import recovery, study
+
+    settings = config.simulation
     rs = (recovery.RecoverySettings(n=spec.recovery, noise=spec.noise, seed=spec.seed,
                                     iterations=spec.iterations, step=spec.step,
                                     same_excitation=spec.same_excitation,
@@ -62,7 +78,7 @@ def identify_after_search(config, theta, out: str | Path, reference=None,
              "auto" if ids.excitation_draws is None else ids.excitation_draws,
              f", recovery study of {rs.n} hidden sets" if rs else "", out)
     return study.identify_at(settings, reference, np.asarray(theta, dtype=float), ids, out,
-                             base_recovery=config.start_theta(), label=label)
+                             base_recovery=config.start_theta(), label=label, simulation=sim)
 
 
 def register(subparsers) -> None:
