@@ -90,3 +90,41 @@ _BANDS = {"not uncomfortable", "a little uncomfortable", "fairly uncomfortable",
 def test_no_input_is_a_clear_error(tmp_path, capsys):
     assert cli.main(["comfort", "--out", str(tmp_path / "x.csv")]) == 2
     assert "give at least one of" in capsys.readouterr().err
+
+
+def test_diverged_timeseries_is_refused_or_kept_as_nan(tmp_path, capsys):
+    # Issue 32: a diverged ride once read "0 m/s^2, not uncomfortable" in table, CSV and chart.
+    fs, n = 100.0, 1002
+    time = np.arange(n) / fs
+    x = 2e-3 * np.sin(2 * math.pi * 4.0 * time)
+    seg = np.full((n, 3, 6), np.nan)                     # what a diverged run's responses are
+    df = timeseries.to_long_table(time, x, "z", seg, diverged=[True], sim_ids=[0])
+    path = tmp_path / "ts.parquet"
+    timeseries.write_timeseries(df, path, {"synthetic": True, "diverged": True})
+    out = tmp_path / "c.csv"
+    assert cli.main(["comfort", "--timeseries", str(path), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "diverged" in err and not out.exists()
+    assert cli.main(["comfort", "--timeseries", str(path), "--out", str(out),
+                     "--keep-diverged"]) == 0
+    assert "DIVERGED" in capsys.readouterr().out
+    table = pd.read_csv(out)
+    body = table[table.location != "seat"]
+    values = body[body.metric != "duration"]
+    assert body.diverged.all() and values.value.isna().all()
+    assert set(values.text) == {"diverged: no value"}                 # never a comfort band
+    assert not (table.text.str.contains("not uncomfortable", na=False) & table.diverged).any()
+    seat = table[table.location == "seat"]                           # the input is no response
+    assert not seat.diverged.any() and seat.value.notna().all()
+
+
+def test_sweep_figure_marks_diverged_points():
+    from mjx_shm.comfort import plots
+
+    grid = pd.DataFrame({"Sp": [1.0, 1.0, 2.0, 2.0], "Ds": [0.0, 1.0, 0.0, 1.0],
+                         "value": [0.5, np.nan, 0.7, 0.9], "diverged": [False, True, False, False]})
+    fig = plots.sweep_figure(grid, ["Sp", "Ds"], "value", "head z vdv")
+    texts = [t.get_text() for t in fig.axes[0].texts]
+    assert texts.count("diverged") == 1 and "nan" not in texts
+    line = plots.sweep_figure(grid[grid.Ds == 1.0], ["Sp"], "value", "head z vdv")
+    assert "diverged (1): no value" in [t.get_text() for t in line.axes[0].get_legend().texts]

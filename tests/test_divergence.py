@@ -96,6 +96,34 @@ def test_unstable_joint_in_mujoco_c_is_flagged_and_named(caplog, tmp_path, monke
     finally:
         sim.close()
     assert resp.diverged.tolist() == [False, True]
+    # a diverged run is no number downstream: NaN responses, the reason beside them (issue 32)
+    assert np.isnan(resp.segments[1]).all() and np.isfinite(resp.segments[0]).all()
+    assert resp.reasons[0] is None and "BADQACC" in resp.reasons[1]
     (line,) = [r.getMessage() for r in caplog.records if "diverged" in r.getMessage()]
     assert "lateral run 2 of 2" in line and "Swx=1e+09, Dwx=0" in line and "BADQACC" in line
     assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
+
+
+def _with(base, **values):
+    theta = base.copy()
+    for k, v in values.items():
+        theta[names.PARAM_INDEX[k]] = v
+    return theta
+
+
+def test_free_waist_stays_seated_free_trunk_falls():
+    """docs/sweeps.md, "Divergence": at thesis_grid, Swx = Dwx = 0 alone is a seated body
+    (the spine, hips and backrest hold the trunk; 40 s measured: trunk roll 0.0034 rad),
+    while with the waist's, spine's and neck's roll springs all 0 the head topples within
+    1 s of lateral shaking and the run is flagged. Native backend, 5 s of shaking."""
+    base = params.get_set("thesis_grid").to_array()
+    waist = _with(base, Swx=0.0, Dwx=0.0)
+    trunk = _with(waist, Strx=0.0, Dtrx=0.0, Snx=0.0, Dnx=0.0)
+    sim = Simulation(SimSettings(duration=5.0, sample_rate=100.0, backend="native"), workers=1)
+    try:
+        resp = sim.run("lateral", np.stack([waist, trunk]))
+    finally:
+        sim.close()
+    assert resp.diverged.tolist() == [False, True]
+    roll = np.abs(resp.segments[0, :, :2, 3]).max()          # head and trunk roll, rad
+    assert 1e-4 < roll < 0.05 * divergence.LIMITS.max_rotation

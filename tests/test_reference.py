@@ -121,3 +121,36 @@ def test_band_outside_reference_range_is_an_error():
     edge = np.array([0.3 * (1 - 1e-12), 8.0 * (1 + 1e-12)])
     np.testing.assert_allclose(reference.reference_arrays(ref, "fore_aft", edge)[0, 0],
                                [1.15, 5.0], rtol=1e-9)
+
+
+@pytest.mark.parametrize("change, match", [
+    (lambda df: df.assign(gain=0.0), r"every gain is 0 \(rows 0-23\)"),
+    (lambda df: df.assign(gain=np.where((df.segment == "trunk") & (df.dof == "pitch"), 0.0,
+                                        df.gain)),
+     r"gain fore_aft/trunk/pitch is 0 at every frequency \(rows 12-15\); the criterion needs it"),
+    (lambda df: df.assign(coherence=np.where(df.index == 7, 1.25, df.coherence)),
+     r"coherence 1.25 outside \[0, 1\] \(row 7: fore_aft/head/pitch at 8.0 Hz\)"),
+    (lambda df: df.assign(coherence=np.where(df.index == 3, -0.5, df.coherence)),
+     r"coherence -0.5 outside \[0, 1\] \(row 3"),
+    (lambda df: df.assign(gain=np.where(df.index == 5, np.inf, df.gain)),
+     r"column 'gain' has a missing or non-finite value \(row 5: fore_aft/head/pitch at 1.0 Hz\)"),
+    (lambda df: df.assign(freq_hz=np.where(df.index == 4, -1.0, df.freq_hz)),
+     r"negative frequency in freq_hz \(row 4: fore_aft/head/pitch at -1.0 Hz\)"),
+    (lambda df: df.assign(diverged=df.segment == "pelvis"),
+     r"8 rows come from a diverged simulation \(column diverged is true, rows 16-23\); a "
+     r"diverged run is no reference"),
+])
+def test_impossible_references_are_refused_naming_the_row(tmp_path, change, match):
+    # Issue 32: all gains 0 (a diverged run's table) once scored 174004 without a word, and a
+    # coherence above 1 was accepted. _table() rows: head x, head pitch, trunk x, trunk
+    # pitch, pelvis x, pelvis pitch, 4 bins each (0.3, 1, 4, 8 Hz).
+    path = tmp_path / "ref.csv"
+    change(_table()).to_csv(path, index=False)
+    with pytest.raises(ValueError, match=rf"reference file .*ref\.csv: {match}"):
+        reference.load_reference(path)
+
+
+def test_a_false_diverged_column_and_round_off_coherence_pass(tmp_path):
+    df = _table().assign(diverged=False, coherence=1.0 + 1e-12)
+    ref = reference.validate_reference(df)
+    assert "diverged" not in ref.columns and len(ref) == len(df)

@@ -301,3 +301,24 @@ def test_ensemble_rejects_mismatched_records():
         spectra.ensemble_frequency_response(np.zeros((2, 300)), np.zeros((3, 300)), cfg)
     with pytest.raises(ValueError, match="shorter than one segment"):
         spectra.ensemble_frequency_response(np.zeros((2, 50)), np.zeros((1, 2, 50)), cfg)
+
+
+def test_gains_cli_refuses_a_diverged_sim_or_keeps_it_flagged(tmp_path, capsys):
+    # Issue 32: `gains` once wrote an all-zero table of a diverged run with exit 0 and no flag.
+    ts = _timeseries(with_sim=True)
+    ts["diverged"] = ts["sim"] == 1
+    ts.loc[ts.diverged & (ts.segment != "platform"), "value"] = np.nan
+    path, out = tmp_path / "ts.parquet", tmp_path / "gains.parquet"
+    ts.to_parquet(path)
+    assert cli.main(["gains", str(path), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "sim 1: its rows have diverged = true" in err
+    assert "--keep-diverged" in err and not out.exists()
+    assert cli.main(["gains", str(path), "--out", str(out), "--keep-diverged"]) == 0
+    df, meta = table.read_gains(out)
+    assert meta["diverged"] == "true"
+    bad, good = df[df.node == 1], df[df.node == 0]
+    assert bad.diverged.all() and bad[["gain", "phase_deg", "coherence"]].isna().all().all()
+    assert not good.diverged.any()
+    arr = table.table_to_arrays(good, "fore_aft")
+    np.testing.assert_allclose(arr.gain[0, 0, 0], 1.5, rtol=1e-9)   # the valid sim's own gains

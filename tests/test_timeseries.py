@@ -115,3 +115,21 @@ def test_write_rejects_unknown_names(tmp_path):
     df = pd.DataFrame({"time": [0.0], "segment": ["neck"], "dof": ["x"], "value": [1.0]})
     with pytest.raises(ValueError, match="unknown segment"):
         ts.write_timeseries(df, tmp_path / "x.parquet")
+
+
+def test_diverged_sims_from_column_metadata_or_values(arrays):
+    time, plat, segs = arrays
+    df = ts.to_long_table(time, plat, "z", segs, sim_ids=[10, 11, 12],
+                          diverged=[False, True, False])
+    assert df.groupby("sim")["diverged"].all().tolist() == [False, True, False]
+    assert list(ts.diverged_sims(df)) == [11]
+    # a file written before the column: its metadata says so (one simulation, zeros stored)
+    old = ts.to_long_table(time, plat, "z", segs[0])
+    assert ts.diverged_sims(old) == {} and list(ts.diverged_sims(old, {"diverged": "true"})) == [0]
+    # NaN body values are a diverged run's; NaN in the platform's own row is not
+    nan = df.assign(diverged=False)
+    nan.loc[(nan.sim == 12) & (nan.segment == "head"), "value"] = np.nan
+    nan.loc[(nan.sim == 10) & (nan.segment == "platform"), "value"] = np.nan
+    assert "not finite" in ts.diverged_sims(nan)[12] and list(ts.diverged_sims(nan)) == [12]
+    with pytest.raises(ValueError, match="diverged must have 3 entries"):
+        ts.to_long_table(time, plat, "z", segs, diverged=[True])
