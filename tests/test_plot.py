@@ -136,6 +136,12 @@ def test_gains_figure_layout_and_synthetic_label(results):
     assert len(fig.axes) == 36 and "SYNTHETIC" not in fig._suptitle.get_text()
     with pytest.raises(ValueError, match="pass"):
         gains_figure(gains, "vertical", passes=[7])
+    # a pass whose run diverged (its gains NaN, flagged) says so in the legend (issue 32)
+    model = gains.source == "model"
+    marked = gains.assign(diverged=model & (gains.node == 2))
+    marked.loc[marked.diverged, "gain"] = np.nan
+    legend = [t.get_text() for t in gains_figure(marked, "lateral").legends[0].get_texts()]
+    assert legend[1:] == ["model, start set (pass 0)", "model, pass 2: DIVERGED, no gains"]
 
 
 def test_surface_and_history_figures(results):

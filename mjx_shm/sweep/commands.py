@@ -205,7 +205,7 @@ def _refine(args: argparse.Namespace) -> int:
         theta, label = source.params.to_array(), repr(source.label())
     stability.check_timestep(config.simulation.timestep, theta, label, key="simulation.timestep")
     out = Path(args.out) if args.out else config.output / "refine"
-    refine_after_search(config, theta, out)
+    refine_after_search(config, theta, out, start_label=label)
     return 0
 
 

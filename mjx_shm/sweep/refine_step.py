@@ -29,8 +29,8 @@ def write_history(out: Path, history: pd.DataFrame) -> Path:
 
 def refine_after_search(config: SweepConfig, theta0, out: str | Path,
                         reference: reference_lib.Reference | None = None,
-                        objective: objective_lib.Objective | None = None
-                        ) -> refine_lib.RefineResult:
+                        objective: objective_lib.Objective | None = None,
+                        start_label: str | None = None) -> refine_lib.RefineResult:
     """Refines the grid search's result (`config.refine` set).
 
     Writes refine.parquet (history) and params_refined.yaml (best vector) in `out`.
@@ -42,6 +42,8 @@ def refine_after_search(config: SweepConfig, theta0, out: str | Path,
       reference: the evaluator's reference (None: `config.reference`'s, `sweep_reference`).
       objective: an `Objective` to reuse (its compiled stages; tests), built here if None.
         It must have been built for `config`'s reference, settings, criterion and motions.
+      start_label: how params_refined.yaml names `theta0` (e.g. a --start file and the base
+        that completed it); None: not named.
     """
     rs, out, crit = config.refine, Path(out), config.criterion
     if reference is None and objective is None:
@@ -64,7 +66,8 @@ def refine_after_search(config: SweepConfig, theta0, out: str | Path,
     header = (f"Gradient refinement of sweep {config.name!r}: best criterion "
               f"({crit.name}, summed over {', '.join(rs.motions)}) "
               f"{result.criterion:.6g} after {result.n_evaluations} evaluations.",
-              "Criterion with a fixed-length settle (docs/refine.md).")
+              "Criterion with a fixed-length settle (docs/refine.md).") + (
+                  (f"Started from {start_label}.",) if start_label else ())
     atomic_write(out / REFINED_PARAMS,
                  lambda tmp: tmp.write_text(params_yaml(result.theta, header)))
     log.info("refine: criterion %.6g -> %.6g; %s, %s", float(result.history["criterion"].iloc[0]),
