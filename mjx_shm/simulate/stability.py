@@ -54,7 +54,7 @@ import mujoco
 import numpy as np
 import scipy.linalg
 
-from mjx_shm.model import names, params as params_lib
+from mjx_shm.model import builder, names, params as params_lib
 from mjx_shm.simulate import contact
 
 _HINGE_OR_SLIDE = (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE))
@@ -95,8 +95,6 @@ class _Body:
 
 @functools.lru_cache(maxsize=1)
 def _body() -> _Body:
-    from mjx_shm.model import builder
-
     m = builder.load_model()
     d = mujoco.MjData(m)
     mujoco.mj_forward(m, d)

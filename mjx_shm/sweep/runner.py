@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mjx_shm.model import names
 from mjx_shm.search.loop import Evaluator, SearchResult, search
 from mjx_shm.sweep.config import SweepConfig
 from mjx_shm.sweep.inputs import bundled_set
@@ -99,7 +100,6 @@ def check_step(config: SweepConfig) -> None:
     Raises:
       stability.StepError: one line naming the file, the key, the limit and the spring.
     """
-    from mjx_shm.model import names
     from mjx_shm.simulate import stability      # lazy: MuJoCo
 
     where = f"{config.source}: " if config.source is not None else ""
