@@ -3,12 +3,11 @@ masses, checked against the simulation itself (MuJoCo C, the reference backend),
 before anything runs.
 
 Reference: the MuJoCo C engine. Tolerance: the computed limit is within `LIMIT_RTOL` of the
-step where the runs start to diverge (module docstring: measured 1.444-1.452 ms against
-1.460 ms at thesis_grid), so a step `LIMIT_RTOL` below it runs and one `LIMIT_RTOL` above it
-diverges.
+step where the runs start to diverge (module docstring, bench/step_limit.py: measured
+1.446-1.451 ms against 1.460 ms at thesis_grid), so a step `LIMIT_RTOL` below it runs and
+one `LIMIT_RTOL` above it diverges.
 """
 
-import numpy as np
 import pytest
 
 from mjx_shm import cli
@@ -16,6 +15,8 @@ from mjx_shm.model import names, params
 from mjx_shm.simulate import mujoco_c, rollout, signal, stability
 
 LIMIT_RTOL = 0.03
+# test_limit_matches_where_mujoco_diverges takes ~6-8 s on the 2-core machine: two short MuJoCo
+# C runs, each with its own jit-compiled contact step (the step is a compile-time constant).
 
 
 def _diverges(theta, dt: float, steps: int) -> bool:
@@ -25,7 +26,8 @@ def _diverges(theta, dt: float, steps: int) -> bool:
     return bool(sim.simulate(theta, sig).diverged[0])
 
 
-def test_limit_matches_where_mujoco_diverges():
+def test_limit_matches_where_mujoco_diverges(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)              # MuJoCo writes MUJOCO_LOG.TXT where it warns
     theta = params.get_set("thesis_grid").to_array()
     lim = stability.step_limit(theta)
     assert "Swy" in lim.spring                      # the waist's 80000 N m/rad decides

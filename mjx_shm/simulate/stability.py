@@ -28,15 +28,15 @@ The step matrix, the masses and the Jacobians are those of the built posture, wh
 contact counts as engaged; damping is left out (the joint damping only widens the limit; the
 contact damping of the thesis's values narrows it by about 1 %).
 
-Measured against the simulation itself (MuJoCo C, float64, 1 s settle and 2000 steps of
-vertical random vibration, bisection over the step; 2-core AMD EPYC VM, 2026-12-22;
-tests/test_step_limit.py repeats the first row at CI size):
+Measured against the simulation itself (`bench/step_limit.py`: MuJoCo C, float64, 1 s settle
+and 2000 steps of vertical random vibration, bisection over the step; 2-core AMD EPYC VM,
+2026-12-22; tests/test_step_limit.py checks the first row at 3 %):
 
 | set | computed h_max | measured: stable ... diverges |
 |---|---|---|
-| thesis_grid (Swy 80000 on the waist decides) | 1.460 ms | 1.444 ... 1.452 ms |
-| thesis_grid, Sp = 5e6 N/m | 1.400 ms | 1.387 ... 1.395 ms |
-| thesis_grid, Snx = 1e6 N m/rad (Dnx 20: implicit damping) | 0.456 ms | 0.477 ... 0.479 ms |
+| thesis_grid (Swy 80000 on the waist decides) | 1.460 ms | 1.446 ... 1.451 ms |
+| thesis_grid, Sp = 5e6 N/m | 1.400 ms | 1.386 ... 1.391 ms |
+| thesis_grid, Snx = 1e6 N m/rad (Dnx 20: implicit damping) | 0.456 ms | 0.476 ... 0.478 ms |
 
 So the computed limit is within 1 % of where the runs start to diverge (above it by that much
 where explicit contact damping counts, below it where joint damping does): a step above it
