@@ -115,25 +115,55 @@ def sensitivity_table(lay: residuals_lib.ResidualLayout, jac: np.ndarray,
     return pd.DataFrame(rows)
 
 
-def _write(df: pd.DataFrame, path: Path, synthetic: bool) -> Path:
+def _write(df: pd.DataFrame, path: Path, synthetic: bool, meta: dict | None = None) -> Path:
     df = df.copy()
     df["reference"] = "SYNTHETIC" if synthetic else "measured"
-    table_lib.write_table(df, path, {"synthetic": str(synthetic).lower()})
+    table_lib.write_table(df, path, {"synthetic": str(synthetic).lower(), **(meta or {})})
     return path
+
+
+def check_set(sim, theta, motions, label: str = "this parameter set", space=None) -> None:
+    """Refuses a parameter set that itself diverges in any of `motions` (one row per motion
+    on `sim`, the analysis's simulation; the rows are remembered, so the Jacobian's batch
+    reuses them): a diverged set has no Jacobian, whatever the step.
+
+    Args:
+      sim: a `Simulation` (`jacobian.fixed_settle_simulation`).
+      theta: (32,); with `space`, the set as the analysis's log coordinates give it back
+        (`LogSpace.embed` of its own free values: the same bytes as the Jacobian's centre).
+      label: how the message names the set.
+
+    Raises:
+      ValueError: naming the set, the motion and the reason.
+    """
+    theta = np.asarray(theta, dtype=float)
+    centre = (space.embed(space.to_u(space.free_of(theta))[None], theta) if space is not None
+              else theta[None])
+    for m, r in zip(motions, sim.run_many([(m, centre) for m in motions])):
+        if r.diverged[0]:
+            why = (r.reasons or (None,))[0] or "flagged by the simulation"
+            raise ValueError(f"identify: {label} itself diverges ({m} motion: {why}); a "
+                             f"diverged set has no Jacobian: analyse another set (--params)")
 
 
 def identify_at(settings: SimSettings, reference: reference_lib.Reference, theta,
                 ids: IdentifySettings, out: str | Path, band=evaluate.BAND,
-                base_recovery=None) -> dict:
+                base_recovery=None, label: str = "this parameter set",
+                simulation=None) -> dict:
     """The analysis at `theta` (32,) against `reference`, written to `out` (module docstring).
 
     base_recovery: (32,) start and fixed values of the recovery fits (default: theta).
+    label: how messages name `theta` (e.g. "params.yaml").
+    simulation: the analysis's `jacobian.fixed_settle_simulation(settings)`, kept open (None:
+      one of its own, closed at the end).
+    Raises ValueError, before anything is written, where `theta` itself diverges (no
+    Jacobian exists there), and apart from that where a perturbed simulation of the
+    central differences diverged (a smaller `step` may do).
     Returns {"analysis": Identifiability, "summary": DataFrame, "compare": DataFrame or None,
     "recovery": dict or None, "excitation": {"draws", "scale", "why", "relation", "seeds",
     "table"}, "wall_s": {...}}.
     """
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     if settings.ensemble > 1:      # autodiff runs one MJX rollout per motion: long records
         log.info("identify: long records of %g s, not the sweep's ensemble of %d records "
                  "(docs/identify.md)", settings.duration, settings.ensemble)
@@ -146,17 +176,19 @@ def identify_at(settings: SimSettings, reference: reference_lib.Reference, theta
     u0 = space.to_u(space.free_of(theta))
     wall, cmp = {}, None
     t0 = time.perf_counter()
-    sim = jacobian_lib.fixed_settle_simulation(settings)
+    sim = simulation or jacobian_lib.fixed_settle_simulation(settings)
     log.info("identify: simulation backend %s, %d residuals, %d free parameters", sim.backend,
              lay.size, space.size)
     try:
+        check_set(sim, theta, lay.motions, label, space)
         fn = jacobian_lib.simulated_residuals(sim, lay, space, theta)
         j_ad = None
         if ids.jacobian in ("central", "both"):
             r0, jac, div = jacobian_lib.central_difference(fn, u0, ids.step)
             if div:
-                raise ValueError("identify: a perturbed simulation diverged at this parameter "
-                                 "set; try a smaller step")
+                raise ValueError(f"identify: a perturbed simulation (u +- {ids.step:g} in log "
+                                 f"space) diverged although {label} itself does not; try a "
+                                 f"smaller step (--step, identify.step)")
             wall["central_s"] = time.perf_counter() - t0
         if ids.jacobian in ("autodiff", "both"):
             t1 = time.perf_counter()
@@ -190,7 +222,8 @@ def identify_at(settings: SimSettings, reference: reference_lib.Reference, theta
             rec = recovery_lib.recovery_study(settings, space, base, ids.recovery, ids.motions,
                                               ids.criterion, band, ids.g_ref, simulation=sim)
     finally:
-        sim.close()
+        if simulation is None:
+            sim.close()
     sigma = (residuals_lib.coherence_sigma(lay, n_welch_segments(settings))
              if ids.sigma == "coherence" else None)
     if ids.sigma == "coherence" and sigma is None:
@@ -204,7 +237,8 @@ def identify_at(settings: SimSettings, reference: reference_lib.Reference, theta
     summary["sigma_noise"] = an.sigma_noise
     summary["residuals"] = lay.size
     summary["excitation_scale"] = an.excitation_scale
-    _write(summary, out / SUMMARY, synthetic)
+    out.mkdir(parents=True, exist_ok=True)
+    _write(summary, out / SUMMARY, synthetic, {"params": label})
     exc_table = None
     if draws is not None:
         exc_table = excitation_lib.excitation_table(draws, jac)
@@ -232,7 +266,8 @@ def identify_at(settings: SimSettings, reference: reference_lib.Reference, theta
     wall["total_s"] = time.perf_counter() - t0
     exc = {"draws": n_draws, "scale": scale, "why": why, "relation": relation,
            "seeds": () if draws is None else draws.seeds, "table": exc_table}
-    text = "\n".join(report_lines(an, summary, cmp, rec, synthetic, ids, wall, exc)) + "\n"
+    text = "\n".join(report_lines(an, summary, cmp, rec, synthetic, ids, wall, exc,
+                                  label)) + "\n"
     files.atomic_write(out / REPORT, lambda tmp: tmp.write_text(text))
     log.info("identify: %d parameters, %d residuals, sigma %.3g: %s -> %s", space.size, lay.size,
              an.sigma, ", ".join(f"{lab}: {list(summary['label']).count(lab)}"
@@ -276,11 +311,12 @@ def calibration_line(an) -> str:
 
 
 def report_lines(an, summary, cmp, rec, synthetic: bool, ids: IdentifySettings, wall,
-                 exc: dict | None = None) -> list[str]:
-    """The markdown section (also embedded in a sweep's report.md)."""
+                 exc: dict | None = None, label: str | None = None) -> list[str]:
+    """The markdown section (also embedded in a sweep's report.md); `label` names the set."""
     tag = " (SYNTHETIC reference)" if synthetic else ""
+    named = f" ({label})" if label else ""
     md = [f"## Identifiability{tag}", "",
-          f"Gauss-Newton analysis at the parameter set below, {ids.criterion} criterion's "
+          f"Gauss-Newton analysis at the parameter set below{named}, {ids.criterion} criterion's "
           f"weighted residuals ({int(summary['residuals'].iloc[0])} of them over "
           f"{', '.join(ids.motions)}), Jacobian by {ids.jacobian} in u = log(theta + offset) "
           f"(docs/identify.md); noise sigma {an.sigma:.4g} from the {ids.sigma}. The intervals "
