@@ -328,11 +328,7 @@ def load_params(spec: str, base: str | None = None) -> ParamSource:
             raise FileNotFoundError(f"parameter file {path} does not exist")
         raise ValueError(f"unknown parameter set {spec!r} (bundled: {', '.join(SETS)}; or a "
                          f"YAML file of Table 2-4 values)")
-    try:
-        data = yaml.safe_load(path.read_text())
-    except (yaml.YAMLError, UnicodeDecodeError) as err:
-        raise ValueError(f"{path}: not a YAML parameter file "
-                         f"({' '.join(str(err).split())[:200]})") from None
+    data = files.read_yaml(path, "parameter file")    # its errors name the file, bounded
     params, completed = complete(data, str(path), base)
     return ParamSource(params, spec, base if completed else None, completed)
 

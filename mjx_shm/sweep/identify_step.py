@@ -185,7 +185,9 @@ def identify_spec(config, args: argparse.Namespace) -> IdentifySpec:
             d[key] = getattr(args, key)
     if d["excitation_draws"] is None:
         d["excitation_draws"] = "auto"
-    return parse_identify(_Flags("mjx-shm identify", Path.cwd()), d)
+    calibration = d.pop("calibration")      # read once already: its scale travels as a number
+    spec = parse_identify(_Flags("mjx-shm identify", Path.cwd()), d)
+    return dataclasses.replace(spec, calibration=calibration)
 
 
 def _identify(args: argparse.Namespace) -> int:
