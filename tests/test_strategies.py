@@ -203,7 +203,7 @@ def test_an_interrupted_fit_resumes_on_the_same_path(tmp_path, monkeypatch):
     (["--hidden", "0"], "--hidden must be >= 1"),
     (["--conditions", "same,windy"], r"unknown condition\(s\) \['windy'\]"),
     (["--strategies", "grid"], r"unknown strategy\(ies\) \['grid'\]"),
-    (["--noise", "-0.1"], "--noise must be >= 0"),
+    (["--noise", "-0.1"], "--noise: expected a relative noise level >= 0"),
 ])
 def test_recover_refuses_bad_options_in_one_line(tmp_path, capsys, args, match):
     path = tmp_path / "s.yaml"
