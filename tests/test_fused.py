@@ -155,13 +155,16 @@ def test_fused_backend_is_selectable():
 # minutes to compile on a 2-core CPU.
 @pytest.mark.heavy
 def test_kernel_interpreted_matches_mjx():
+    """Four rows, each with a signal of its own out of five (more than the three motions':
+    the kernel's input of any count of signals, read per row)."""
     cfg = rollout.SimConfig(chunk_size=4, settle_time=0.2)      # float64: tests/conftest.py
-    th = np.stack([params.get_set("thesis_initial").to_array()] * 3)
+    th = np.stack([params.get_set("thesis_initial").to_array()] * 4)
     th[1] *= 1.1
     th[2] *= 0.9
+    th[3] *= 1.05
     sigs = [signal.random_vibration(duration=0.3, axis=a, fade_in=0.1, seed=i)
-            for i, a in enumerate("xyz")]
-    which = np.array([2, 0, 1])
+            for i, a in enumerate("xyzxz")]
+    which = np.array([4, 0, 1, 3])
     ref = rollout.Simulator(cfg)
     st, ts = ref.settle(th)
     segs, div = ref.excite_rows(th, st, sigs, which)
@@ -207,10 +210,10 @@ def test_fast_math_step_close_to_mj_step(model):
 def test_kernel_lowers_to_triton(fast_math):
     """Both kernels lower to Triton IR for CUDA on a CPU-only machine: every operation of the
     step has a Pallas-Triton lowering (e.g. `jnp.round` has none; `tree.sincos` uses floor).
-    Each kernel has one packed input load and one packed store: Triton's coalescing pass costs
-    ~(tensor loads + stores) x (kernel size)^2, and one access per state entry made the
-    compilation take minutes (bench/FINDINGS.md, "Why the fused kernels read and write packed
-    rows")."""
+    Each kernel has one packed input load and one packed store, and the excitation one gather
+    of its rows' platform motion per step: Triton's coalescing pass costs ~(tensor loads +
+    stores) x (kernel size)^2, and one access per state entry made the compilation take
+    minutes (bench/FINDINGS.md, "Why the fused kernels read and write packed rows")."""
     import re
 
     import jax.numpy as jnp
@@ -220,10 +223,13 @@ def test_kernel_lowers_to_triton(fast_math):
     th = jnp.asarray(np.stack([params.get_set("thesis_initial").to_array()] * 32), jnp.float32)
     texts = sim._runner.triton_texts(th, excite_steps=200)
     assert sorted(texts) == ["excite", "settle"]
-    for text in texts.values():
+    for name, text in texts.items():
         assert "tt.func" in text
-        # the input, and the read that Pallas's `ref[...] = x` (a swap) emits before a store
-        assert len(re.findall(r"tt\.load .*tensor<", text)) == 2
+        # the input, the read that Pallas's `ref[...] = x` (a swap) emits before a store, and
+        # in the excitation the platform gather: (32 rows, 8) values of the rows' signals
+        gathers = re.findall(r"tt\.load .*tensor<32x8x!tt\.ptr", text)
+        assert len(gathers) == (1 if name == "excite" else 0)
+        assert len(re.findall(r"tt\.load .*tensor<", text)) == 2 + len(gathers)
         assert len(re.findall(r"tt\.store .*tensor<", text)) == 1
 
 
@@ -248,7 +254,7 @@ def test_pack_unpack_columns():
 
 def test_packed_input_columns():
     """`KernelRunner._packed` puts each field at the column the kernels read it from
-    (kernel.TH, Q, Z, POSE, AMP) and refuses more signals than the 128 columns hold."""
+    (kernel.TH, Q, Z, POSE, SIG) and refuses a field that overruns the next one's columns."""
     import jax.numpy as jnp
 
     from mjx_shm.simulate import kernel
@@ -257,15 +263,16 @@ def test_packed_input_columns():
     runner = sim._runner
     th = jnp.asarray(np.stack([params.get_set("thesis_initial").to_array()] * 4))
     rng = np.random.default_rng(1)
-    qpos, z, pose, amp = (jnp.asarray(rng.standard_normal((4, w))) for w in (27, 21, 36, 12))
-    x = np.asarray(runner._packed(th, qpos, z, (pose, amp)))
+    qpos, z, pose = (jnp.asarray(rng.standard_normal((4, w))) for w in (27, 21, 36))
+    sig = jnp.asarray([[0.0], [5.0], [2.0], [130.0]])
+    x = np.asarray(runner._packed(th, qpos, z, (pose, sig)))
     assert x.shape == (4, kernel.IN_WIDTH)
     for start, field in ((kernel.TH, th), (kernel.Q, qpos), (kernel.Z, z),
-                         (kernel.POSE, pose), (kernel.AMP, amp)):
+                         (kernel.POSE, pose), (kernel.SIG, sig)):
         np.testing.assert_array_equal(x[:, start:start + field.shape[1]], field)
-    assert kernel.AMP + 12 == kernel.IN_WIDTH                  # up to 12 signals
-    with pytest.raises(ValueError, match="overruns column 128"):
-        runner._packed(th, qpos, z, (pose, jnp.zeros((4, 13))))     # 13 signals
+    assert kernel.POSE + runner.pose_width == kernel.SIG     # the pose fills its columns
+    with pytest.raises(ValueError, match="overruns column 80"):
+        runner._packed(th, qpos, jnp.zeros((4, 22)), (pose, sig))   # 22 deflections
     # the kernel's scalar contact coefficients equal params.contact_coefficients
     k, c = params.contact_coefficients(th[0])
     ks, cs = sim.contact_coefficients(tuple(th[0]))
@@ -274,10 +281,11 @@ def test_packed_input_columns():
 
 
 def test_kernel_reads_each_rows_signal_along_three_axes():
-    """The kernel's platform input (`fused.kernel_signals` rows, `kernel.platform_value` with
-    one weight per signal) gives each row its own signal's x, y, z: for one-axis signals the
-    same values as `signal.translation` (x e), for a combined (T, 3) signal its columns,
-    whatever the other signals hold. Eager NumPy: the kernel's own arithmetic, no compile."""
+    """The kernel's platform input (`kernel.kernel_signals`, read by `kernel.platform_value`
+    with each row's signal index) gives each row its own signal's displacement and velocity
+    along x, y, z: for one-axis signals the values of `signal.translation` (x e), for a
+    combined (T, 3) signal its columns, whatever the neighbouring rows follow; 70 signals,
+    more than one bucket of slots. Eager NumPy: the kernel's own indexing, no compile."""
     from mjx_shm.simulate import kernel
 
     one = signal.random_vibration(duration=0.2, fade_in=0.05, seed=2)
@@ -286,15 +294,18 @@ def test_kernel_reads_each_rows_signal_along_three_axes():
     combined = signal.PlatformSignal(time=one.time, acceleration=three, velocity=2 * three,
                                      displacement=three, dt=one.dt)
     sigs = [one.with_axis("y"), combined, one.with_axis("z")]
-    disp, vel = rollout.stacked_translation(sigs)                        # (S, T, 3)
-    rows = fused.kernel_signals(disp, 4)
-    assert rows.shape == (12, one.n_samples) and not rows[9:].any()
-    for j, sig in enumerate(sigs):
-        want, _ = signal.translation(sig)
-        amp = [float(s == j) for s in range(4)]
-        for i in (0, 57, one.n_samples - 1):
-            got = kernel.platform_value(amp, rows, i, 4)
-            np.testing.assert_array_equal(np.array(got), want[i])
+    sigs += [signal.random_vibration(duration=0.2, fade_in=0.05, seed=10 + j,
+                                     axis="xyz"[j % 3]) for j in range(67)]
+    plat = kernel.kernel_signals(sigs)
+    assert plat.shape == (one.n_samples, rollout.signal_slots(70), kernel.PLATFORM_WIDTH)
+    assert rollout.signal_slots(70) == 128 and not plat[:, 70:].any()
+    which = rng.permutation(70)                          # row r follows signal which[r]
+    for i in (0, 57, one.n_samples - 1):
+        disp, vel = kernel.platform_value(which, plat, i)
+        for r, j in enumerate(which):
+            want_d, want_v = signal.translation(sigs[j])
+            np.testing.assert_array_equal([float(x[r]) for x in disp], want_d[i])
+            np.testing.assert_array_equal([float(x[r]) for x in vel], want_v[i])
 
 
 def test_auto_picks_fused_on_one_gpu(monkeypatch):
@@ -368,7 +379,10 @@ class _RecordingRunner:
         return (jnp.tile(jnp.asarray(self.sim.mj_model.qpos0), (n, 1)),
                 jnp.zeros((n, self.sim.geom.n_pairs, 3)), jnp.full(n, 0.25))
 
-    def excite(self, thetas, qpos, bristle, pose, amp, disp, vel):
+    def platform(self, signals, dtype):
+        return None
+
+    def excite(self, thetas, qpos, bristle, pose, which, plat):
         self.shapes.append(thetas.shape[0])
         n_rec = 5
         return jnp.zeros((n_rec, thetas.shape[0], 3, 6)), jnp.zeros(thetas.shape[0], bool)
@@ -428,13 +442,13 @@ def test_precompiled_kernels_are_the_ones_the_batches_run():
         return (jnp.tile(qpos0.astype(thetas.dtype), (n, 1)),
                 jnp.zeros((n, kernel.N_Z // 3, 3), thetas.dtype), thetas[:, 0] * 0)
 
-    def excite(thetas, qpos, bristle, pose, amp, disp, vel, n_signals):
-        n_rec = disp.shape[-1] // sim.config.substeps
+    def excite(thetas, qpos, bristle, pose, sig, plat):
+        n_rec = plat.shape[0] // sim.config.substeps
         return jnp.zeros((thetas.shape[0], n_rec, 3, 6), thetas.dtype) + pose.sum(), \
             thetas[:, 0] > 1e12
 
     run._settle = kernel.AheadOfTime(settle)
-    run._excite = kernel.AheadOfTime(excite, static_argnames=("n_signals",))
+    run._excite = kernel.AheadOfTime(excite)
     sigs = [signal.random_vibration(duration=0.3, axis=a, fade_in=0.1) for a in "xyz"]
     sim.precompile(sigs)
     theta = params.get_set("thesis_grid").to_array()
@@ -444,6 +458,12 @@ def test_precompiled_kernels_are_the_ones_the_batches_run():
     assert segs.shape == (5, 30, 3, 6) and not div.any()
     for aot in (run._settle, run._excite, sim._settled_jit):
         assert aot.hits == 1 and aot.jitted._cache_size() == 0
+    # another count of signals in the same bucket of slots runs the same executable
+    more = sigs + [signal.random_vibration(duration=0.3, axis="z", fade_in=0.1, seed=9)] * 40
+    sim.precompile(more)
+    sim.excite_rows(th, settled, more, np.array([0, 42, 7, 2, 20]))
+    sim.excite_rows(th, settled, more[:30], np.array([0, 29, 7, 2, 20]))
+    assert run._excite.hits == 3 and run._excite.jitted._cache_size() == 0
 
 
 def test_fast_math_switch(monkeypatch):
@@ -463,33 +483,35 @@ def test_fast_math_switch(monkeypatch):
 
 
 class _SignalRecordingRunner:
-    """Stands in for the kernel: each row's first response channel is the x motion of the
-    signal its weights select, sample by sample (what the kernel's `platform_value` reads)."""
+    """Stands in for the kernel's loops: each row's first response channel is the x motion of
+    its signal, read as the kernel reads it (`kernel.platform_value` at every step)."""
 
-    def __init__(self, substeps):
-        self.substeps, self.calls = substeps, []
+    def __init__(self, runner, substeps):
+        self.runner, self.substeps, self.calls = runner, substeps, []
 
-    def excite(self, thetas, qpos, bristle, pose, amp, disp, vel):
-        amp, disp = np.asarray(amp), np.asarray(disp)
-        self.calls.append(amp.shape[1])
-        assert amp.shape[1] <= fused.MAX_KERNEL_SIGNALS
-        x = amp @ disp[0::3]                                        # (rows, T) the row's x
-        n = disp.shape[1] // self.substeps
-        segs = np.zeros((amp.shape[0], n, 3, 6))
-        segs[:, :, 0, 0] = x[:, self.substeps - 1::self.substeps][:, :n]
-        return segs, np.zeros(amp.shape[0], bool)
+    def platform(self, signals, dtype):
+        return self.runner.platform(signals, dtype)
+
+    def excite(self, thetas, qpos, bristle, pose, which, plat):
+        from mjx_shm.simulate import kernel
+
+        self.calls.append((len(which), plat.shape))
+        n = plat.shape[0] // self.substeps
+        segs = np.zeros((len(which), n, 3, 6))
+        for t in range(n):
+            disp, _ = kernel.platform_value(np.asarray(which), np.asarray(plat),
+                                            (t + 1) * self.substeps - 1)
+            segs[:, t, 0, 0] = np.asarray(disp[0])
+        return segs, np.zeros(len(which), bool)
 
 
-def test_more_signals_than_one_kernel_call_reads_run_in_groups():
-    """30 rows, each with a signal of its own (an identify analysis's draws): the kernel is
-    called with at most MAX_KERNEL_SIGNALS signals at a time and every row gets its own."""
-    from mjx_shm.simulate import kernel as kernel_lib
-
-    assert fused.MAX_KERNEL_SIGNALS == kernel_lib.IN_WIDTH - kernel_lib.AMP
+def test_any_number_of_signals_run_in_one_kernel_call_per_chunk():
+    """30 rows, each with a signal of its own (an identify analysis's draws): one kernel call
+    per chunk of rows, every signal in its input, and every row gets its own signal."""
     cfg = rollout.SimConfig(chunk_size=8, settle_time=0.1)
     sim = fused.FusedSimulator(cfg, kernel="interpret", block=4)
-    runner = _SignalRecordingRunner(cfg.substeps)
-    sim._runner = runner                        # the kernel itself: the heavy tests above
+    runner = _SignalRecordingRunner(sim._runner, cfg.substeps)
+    sim._runner = runner                        # the kernel's loops: the heavy test below
     n = 30
     sigs = [signal.random_vibration(duration=0.2, axis="xyz"[k % 3], seed=100 + k, fade_in=0.05)
             for k in range(n)]
@@ -499,7 +521,8 @@ def test_more_signals_than_one_kernel_call_reads_run_in_groups():
     settled = {"qpos": np.zeros((n, nq)), "bristle": np.zeros((n, pairs, 3)),
                "xpos": np.zeros((n, 4, 3)), "xmat": np.zeros((n, 4, 9))}
     segs, div = sim.excite_rows(thetas, settled, sigs, which)
-    assert len(runner.calls) > 1 and max(runner.calls) <= fused.MAX_KERNEL_SIGNALS
+    assert [c[0] for c in runner.calls] == [8, 8, 8, 8]          # 4 chunks of 8 rows
+    assert {c[1] for c in runner.calls} == {(sigs[0].n_samples, 64, 8)}
     for r in range(n):
         disp, _ = rollout.stacked_translation([sigs[which[r]]])
         want = disp[0, cfg.substeps - 1::cfg.substeps, 0][:segs.shape[1]]

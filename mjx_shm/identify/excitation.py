@@ -3,7 +3,8 @@
 The model's gains and a reference's come from different random-vibration records (a
 measurement's own, or a synthetic reference's own seed): their Welch estimates differ by a
 smooth, frequency-correlated error that the independent-noise intervals ignore. At the analysed
-point the model is simulated M more times per motion, each time with another excitation seed;
+point the model is simulated M more times per motion, each time with another excitation seed
+(requests with their own signal seed to the analysis's one `Simulation`, one batch);
 d_m = residuals with seed m minus residuals with the model's own seed (the same weighting,
 residuals.py) are draws of that error, and `information.analyse` turns them into the
 covariance's excitation term (docs/identify.md, "The excitation term").
@@ -26,7 +27,6 @@ How many draws and with which scale (`resolve`, the one place that decides "auto
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import logging
 from typing import NamedTuple
@@ -36,13 +36,11 @@ import pandas as pd
 
 from mjx_shm.criterion import reference as reference_lib
 from mjx_shm.criterion import residuals as residuals_lib
-from mjx_shm.identify import information, jacobian
+from mjx_shm.identify import information
 from mjx_shm.search.space import LogSpace
 from mjx_shm.search import evaluate
-from mjx_shm.simulate import rollout
-from mjx_shm.simulate.backend import make_backend, resolve_backend
 from mjx_shm.simulate.settings import SimSettings
-from mjx_shm.simulate.simulation import judged
+from mjx_shm.simulate.simulation import Simulation
 
 log = logging.getLogger(__name__)
 
@@ -106,55 +104,13 @@ def resolve(draws: int | None, relation: str) -> tuple[int, float, str]:
                                 f"{SCALE[relation]:g}: {what}")
 
 
-def seeded_responses(settings: SimSettings, thetas, seeds, motions) -> list[dict]:
-    """Row k of `thetas` (N, 32) shaken by the random vibration of signal seed `seeds[k]` in
-    every one of `motions`: [{motion: `rollout.Responses` of one row}] (divergence judged),
-    all N x motions rows in ONE backend batch (fixed-length settle, the identify
-    simulations'). With the MuJoCo C backend: in this process, one row after another (its
-    worker pool's start-up costs more than a few short rows on a CPU)."""
-    settings = settings.long_record()
-    thetas = np.atleast_2d(np.asarray(thetas, dtype=float))
-    fixed = jacobian.FixedSettleSettings(**dataclasses.asdict(settings))
-    config = fixed.sim_config()
-    signals = [dataclasses.replace(settings, signal_seed=int(s)).signal(m)
-               for s in seeds for m in motions]                          # (N motions,)
-    rows = np.repeat(thetas, len(motions), axis=0)                      # (N motions, 32)
-    if resolve_backend(settings.backend, settings.devices) == "mujoco":
-        from mjx_shm.simulate import mujoco_c
-
-        csim = mujoco_c.CSimulator(config)
-        resp = [csim.simulate(theta, sig) for theta, sig in zip(rows, signals)]
-        segs = [r.segments for r in resp]
-        batch_div = np.concatenate([np.asarray(r.diverged) for r in resp])
-        settle = np.concatenate([np.asarray(r.settle_time) for r in resp])
-        warnings = None
-    else:
-        backend = make_backend(settings.backend, config)
-        try:
-            batch = backend.simulate(rows, signals, np.arange(len(signals)))
-        finally:
-            backend.close()
-        segs = [batch.segments[i:i + 1] for i in range(len(rows))]
-        batch_div, settle, warnings = batch.diverged, batch.settle_time, batch.warnings
-    out = []
-    for k in range(len(thetas)):
-        resp = {}
-        for j, m in enumerate(motions):
-            i = k * len(motions) + j
-            t_rec, plat = rollout.signal_record(signals[i], config.substeps)
-            resp[m] = judged(m, thetas[k][None], rollout.Responses(
-                time=t_rec, platform=plat, segments=segs[i], diverged=batch_div[i:i + 1],
-                settle_time=settle[i:i + 1]), None if warnings is None else warnings[i:i + 1])
-        out.append(resp)
-    return out
-
-
-def draw_differences(settings: SimSettings, layouts: list[residuals_lib.ResidualLayout],
+def draw_differences(sim: Simulation, layouts: list[residuals_lib.ResidualLayout],
                      space: LogSpace, base, u, seeds, scale: float) -> list:
-    """The excitation draws of N points, all in one simulation batch.
+    """The excitation draws of N points, all in one batch of `sim`.
 
     Args:
-      settings: the model's simulation (its `signal_seed` is the model's own excitation).
+      sim: the model's simulation (its settings' `signal_seed` is the model's own
+        excitation; the identify simulations': `jacobian.fixed_settle_simulation`).
       layouts: N residual layouts (point k's reference).
       space, base: the free parameters and the (32,) values of the others.
       u: (N, P) the points (fitted or analysed).
@@ -168,11 +124,15 @@ def draw_differences(settings: SimSettings, layouts: list[residuals_lib.Residual
     u = np.atleast_2d(np.asarray(u, dtype=float))
     seeds = np.atleast_2d(np.asarray(seeds, dtype=int))                 # (N, M)
     n, m = seeds.shape
-    rows = np.repeat(space.embed(u, base), m + 1, axis=0)               # (N (M+1), 32)
-    row_seeds = [s for k in range(n) for s in [settings.signal_seed, *seeds[k]]]
+    thetas = space.embed(u, base)                                       # (N, 32)
     motions = layouts[0].motions
-    resp = seeded_responses(settings, rows, row_seeds, motions)
-    welch = evaluate.welch_for(settings)
+    # point k's rows: its own record (seed None), then its M draws; one request per row
+    row_seeds = [[None, *(int(x) for x in seeds[k])] for k in range(n)]
+    per = len(motions)
+    flat = sim.run_many([(mo, theta[None], s) for theta, row in zip(thetas, row_seeds)
+                         for s in row for mo in motions])              # (N (M+1) motions,)
+    resp = [dict(zip(motions, flat[i:i + per])) for i in range(0, len(flat), per)]
+    welch = evaluate.welch_for(sim.settings)
     gains = {mo: np.concatenate([evaluate.responses_to_gains(r[mo], welch).gain for r in resp])
              for mo in motions}                                         # (N (M+1), S, D, F)
     diverged = np.array([any(bool(r[mo].diverged[0]) for mo in motions) for r in resp])

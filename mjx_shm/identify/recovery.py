@@ -4,9 +4,9 @@ N hidden parameter sets are drawn inside the Table 3-5 bounds (uniform in the lo
 u of the free parameters, 10 % of each range inside both ends; the other parameters keep the
 start set's values). Each becomes a SYNTHETIC reference: the model's gains at the hidden set,
 simulated with its own excitation seed (signal seed + 10 (k + 1)) and its own multiplicative
-noise draw, all N in one batch of a batched backend (`synthetic_references`); a hidden set whose
-simulation diverges is dropped (and logged). Each reference is then fitted from the same
-start by Levenberg-Marquardt in u on the criterion's weighted residuals (residuals.py), every
+noise draw, all N in one batch of the fits' own simulation (`synthetic_references`); a hidden
+set whose simulation diverges is dropped (and logged). Each reference is then fitted from the
+same start by Levenberg-Marquardt in u on the criterion's weighted residuals (residuals.py), every
 iteration's central-difference Jacobians of all N fits in one simulation batch (on a GPU the N
 fits cost about what one does). At each fitted point the Gauss-Newton intervals (information.py)
 are the prediction; the study reports, per fit and parameter, hidden and recovered values, the
@@ -85,16 +85,18 @@ class RecoverySettings:
         return "same" if self.same_excitation else "own"
 
 
-def hidden_references(settings: SimSettings, space: LogSpace, base, rs: RecoverySettings,
+def hidden_references(sim: Simulation, space: LogSpace, base, rs: RecoverySettings,
                       motions, criterion: str, band=evaluate.BAND, g_ref=None):
     """(u_hidden (N', P), layouts, references) of the hidden sets whose simulations did not
-    diverge (N' <= N; a diverged one has no reference and is dropped, and logged)."""
+    diverge (N' <= N; a diverged one has no reference and is dropped, and logged); `sim`:
+    the fits' simulation (its settings' signal seed is the fits' excitation)."""
+    settings = sim.settings
     rng = np.random.default_rng(rs.seed)
     u_hidden = space.draw(rng, rs.n, rs.margin)                         # (N, P)
     thetas = space.embed(u_hidden, base)                                # (N, 32)
     seeds = [settings.signal_seed + (0 if rs.same_excitation else SEED_STRIDE * (k + 1))
              for k in range(rs.n)]
-    refs = synthetic_references(settings, thetas, motions, rs.noise,
+    refs = synthetic_references(sim, thetas, motions, rs.noise,
                                 [rs.seed + k for k in range(rs.n)], seeds)
     keep = [k for k, r in enumerate(refs) if r is not None]
     if len(keep) < rs.n:
@@ -105,15 +107,19 @@ def hidden_references(settings: SimSettings, space: LogSpace, base, rs: Recovery
     return u_hidden[keep], layouts, [refs[k] for k in keep]
 
 
-def synthetic_references(settings: SimSettings, thetas, motions, noise: float, noise_seeds,
+def synthetic_references(sim: Simulation, thetas, motions, noise: float, noise_seeds,
                          signal_seeds) -> list:
-    """SYNTHETIC references of N sets, all simulated in ONE backend batch
-    (`excitation.seeded_responses`; MuJoCo C: in this process, one after another): set k with
-    the random vibration of `signal_seeds[k]` (fixed-length settle), its gains times
+    """SYNTHETIC references of N sets, all simulated in ONE batch of `sim` (the fits'
+    simulation, `jacobian.fixed_settle_simulation`): set k with the random vibration of
+    `signal_seeds[k]` (a request with its own seed, `simulation.Request`), its gains times
     (1 + noise N(0, 1)) drawn with `noise_seeds[k]` (`evaluate.noisy_gains_table`).
     None for a set that diverged."""
-    responses = excitation_lib.seeded_responses(settings, thetas, signal_seeds, motions)
-    welch = evaluate.welch_for(settings)
+    thetas = np.atleast_2d(np.asarray(thetas, dtype=float))
+    flat = sim.run_many([(m, theta[None], int(seed)) for theta, seed in zip(thetas, signal_seeds)
+                         for m in motions])
+    per = len(motions)
+    responses = [dict(zip(motions, flat[i:i + per])) for i in range(0, len(flat), per)]
+    welch = evaluate.welch_for(sim.settings)
     out = []
     for k, resp in enumerate(responses):
         try:
@@ -263,11 +269,11 @@ def recovery_study(settings: SimSettings, space: LogSpace, base, rs: RecoverySet
     "reference_s", "excitation_s", "n_dropped", "n_failed", "excitation" (M, scale, why),
     "draw_seeds" (per fit, those used)}."""
     t0 = time.perf_counter()
-    u_hidden, layouts, _ = hidden_references(settings, space, base, rs, motions, criterion,
-                                             band, g_ref)
-    t_ref = time.perf_counter() - t0
     sim = simulation if simulation is not None else jacobian.fixed_settle_simulation(settings)
     try:
+        u_hidden, layouts, _ = hidden_references(sim, space, base, rs, motions, criterion,
+                                                 band, g_ref)
+        t_ref = time.perf_counter() - t0
         fn = grouped_residuals(sim, layouts, space, base)
         n = len(layouts)
         if n == 0:
@@ -275,21 +281,21 @@ def recovery_study(settings: SimSettings, space: LogSpace, base, rs: RecoverySet
         u_start = np.repeat(space.to_u(space.clip_theta(space.free_of(base)))[None], n, 0)
         u_fit, r, jac, history, failed = fit_many(fn, fn, space, u_start, rs.iterations, rs.step)
         r_hidden, _ = fn(u_hidden)                       # (N, R): did a fit find the minimum?
+        t1 = time.perf_counter()
+        n_draws, scale, why = excitation_lib.resolve(rs.excitation_draws, rs.relation)
+        log.info("recovery: excitation term %s", why)
+        draws = [None] * n
+        ok = np.flatnonzero(~failed)
+        if n_draws and len(ok):
+            seeds = np.array([excitation_lib.draw_seeds(settings.signal_seed, n_draws,
+                                                        first=(k + 1) * n_draws) for k in ok])
+            for k, dr in zip(ok, excitation_lib.draw_differences(
+                    sim, [layouts[k] for k in ok], space, base, u_fit[ok], seeds, scale)):
+                draws[k] = dr
+        t_exc = time.perf_counter() - t1
     finally:
         if simulation is None:
             sim.close()
-    t1 = time.perf_counter()
-    n_draws, scale, why = excitation_lib.resolve(rs.excitation_draws, rs.relation)
-    log.info("recovery: excitation term %s", why)
-    draws = [None] * n
-    ok = np.flatnonzero(~failed)
-    if n_draws and len(ok):
-        seeds = np.array([excitation_lib.draw_seeds(settings.signal_seed, n_draws,
-                                                    first=(k + 1) * n_draws) for k in ok])
-        for k, dr in zip(ok, excitation_lib.draw_differences(
-                settings, [layouts[k] for k in ok], space, base, u_fit[ok], seeds, scale)):
-            draws[k] = dr
-    t_exc = time.perf_counter() - t1
     analyses = [None if failed[k] else information.analyse(
         jac[k], r[k], space, u_fit[k], excitation=None if draws[k] is None
         else draws[k].excitation) for k in range(n)]

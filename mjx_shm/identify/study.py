@@ -172,7 +172,7 @@ def identify_at(settings: SimSettings, reference: reference_lib.Reference, theta
         draws = None
         if n_draws:
             draws = excitation_lib.draw_differences(
-                settings, [lay], space, theta, u0[None],
+                sim, [lay], space, theta, u0[None],
                 [excitation_lib.draw_seeds(settings.signal_seed, n_draws)], scale)[0]
             if draws is None:
                 raise ValueError("identify: the model diverged at this parameter set")

@@ -76,8 +76,8 @@ class Backend(abc.ABC):
     @abc.abstractmethod
     def simulate(self, thetas: np.ndarray, signals: list, which: np.ndarray) -> Batch:
         """Settles each row of `thetas` (N, 32) and shakes it with `signals[which[i]]`
-        (`signal.PlatformSignal`s of one length; keep their number fixed: batched backends
-        compile one program per count)."""
+        (`signal.PlatformSignal`s of one length, any number: batched backends compile one
+        program per `rollout.signal_slots` bucket of the count)."""
 
     def close(self, kill: bool = False) -> None:
         """Releases workers or devices: after their current job, or at once (kill)."""

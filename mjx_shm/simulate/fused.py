@@ -24,9 +24,6 @@ from mjx_shm.simulate import contact, rollout, tree
 
 
 KERNELS = ("auto", "pallas", "interpret", "xla")
-# Signals one kernel call reads: one weight column per signal in the packed input row
-# (kernel.IN_WIDTH - kernel.AMP); a batch with more is run in groups (`excite_rows`).
-MAX_KERNEL_SIGNALS = 12
 
 
 FAST_MATH_ENV = "MJX_SHM_FAST_MATH"
@@ -47,13 +44,6 @@ def default_fast_math() -> bool:
     if value in ("0", "off", "false", "no"):
         return False
     raise ValueError(f"{FAST_MATH_ENV}={value!r}: use 1/on/true or 0/off/false")
-
-
-def kernel_signals(x: np.ndarray, n_signals: int) -> np.ndarray:
-    """Stacked signals (S, T, 3) as the kernel reads them: (3 n_signals, T), row 3 s + d the
-    axis d of signal s, zero rows after the S real signals."""
-    rows = np.moveaxis(np.asarray(x), 2, 1).reshape(-1, x.shape[1])
-    return np.pad(rows, ((0, 3 * n_signals - rows.shape[0]), (0, 0)))
 
 
 class FusedSimulator(rollout.Simulator):
@@ -125,7 +115,7 @@ class FusedSimulator(rollout.Simulator):
         if self._runner is None:
             return
         n_steps, dtype = signals[0].n_samples, jnp.result_type(float)
-        self._runner.precompile(self.config.chunk_size, n_steps, max(3, len(signals)), dtype)
+        self._runner.precompile(self.config.chunk_size, n_steps, len(signals), dtype)
         self._settled_jit.start(
             jax.ShapeDtypeStruct((self.config.chunk_size, self.tree.nq), dtype),
             jax.ShapeDtypeStruct((self.config.chunk_size, self.geom.n_pairs, 3), dtype))
@@ -134,52 +124,21 @@ class FusedSimulator(rollout.Simulator):
         if self._runner is None:
             return super().excite_rows(thetas, settled, signals, which)
         which = rollout.check_rows(signals, which)
-        if len(signals) > MAX_KERNEL_SIGNALS:
-            return self._excite_signal_groups(thetas, settled, signals, which)
-        dtype = jnp.result_type(float)
-        # at least 3 signals (zeros after the real ones; no row follows them), so runs with
-        # one, two or three motions share one compiled kernel; the kernel reads signal s's
-        # x, y, z from rows 3 s, 3 s + 1, 3 s + 2 of (3 S, T) arrays
-        n_sig = max(3, len(signals))
-        disp, vel = (jnp.asarray(kernel_signals(x, n_sig), dtype)
-                     for x in rollout.stacked_translation(signals))
+        # every signal of the batch in one input (`kernel.kernel_signals`, any count), each
+        # row reading its own by index: one kernel call per chunk, whatever the signals
+        plat = self._runner.platform(signals, jnp.result_type(float))
         segs, div = [], []
         for start, block, keep in self._chunks(thetas):
             rows = block.shape[0]
             part = jax.tree_util.tree_map(
                 lambda x: rollout.pad_rows(np.asarray(x)[start:start + keep], rows), settled)
             idx = np.pad(which[start:start + keep], (0, rows - keep), mode="edge")
-            amp = np.zeros((rows, n_sig))
-            amp[np.arange(rows), idx] = 1.0     # row r follows signal idx[r]
             pose = np.concatenate([part["xpos"], part["xmat"].reshape(rows, -1, 9)], axis=-1)
             s, dv = self._runner.excite(block, part["qpos"], part["bristle"].reshape(rows, -1),
-                                        pose.reshape(rows, -1),
-                                        jnp.asarray(amp.reshape(rows, -1), dtype), disp, vel)
+                                        pose.reshape(rows, -1), idx, plat)
             segs.append(np.asarray(s)[:keep])
             div.append(np.asarray(dv)[:keep])
         return np.concatenate(segs), np.concatenate(div)
-
-    def _excite_signal_groups(self, thetas, settled, signals, which):
-        """`excite_rows` with more signals than one kernel call reads (`MAX_KERNEL_SIGNALS`:
-        one weight column per signal in the packed input row): the rows in groups that follow
-        at most that many distinct signals, one kernel call per group (the groups' chains
-        run one after another), each row's results put back in its place. An identify
-        analysis's excitation draws or a recovery study's references give every row a
-        signal of its own."""
-        thetas = np.asarray(thetas)
-        used = np.unique(which)
-        segs = div = None
-        for lo in range(0, len(used), MAX_KERNEL_SIGNALS):
-            group = used[lo:lo + MAX_KERNEL_SIGNALS]
-            rows = np.flatnonzero(np.isin(which, group))
-            local = np.searchsorted(group, which[rows])
-            part = jax.tree_util.tree_map(lambda x: np.asarray(x)[rows], settled)
-            s, d = self.excite_rows(thetas[rows], part, [signals[k] for k in group], local)
-            if segs is None:
-                segs = np.zeros((len(which),) + np.shape(s)[1:], np.asarray(s).dtype)
-                div = np.zeros(len(which), bool)
-            segs[rows], div[rows] = s, d
-        return segs, div
 
     # ---- parameters -------------------------------------------------------------------
     def joint_params(self, theta, extra_damping=None):

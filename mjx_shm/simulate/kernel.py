@@ -12,10 +12,12 @@ kernel for every tensor load and store, so its time grows with (loads + stores) 
 size)^2; one load per state entry did not compile in minutes, the packed kernels compile in
 seconds (bench/FINDINGS.md, "Why the fused kernels read and write packed rows").
 Input columns: theta 0-31, settled qpos 32-58, settled friction deflections 59-79 (7 pairs x
-3), and for the excitation the settled pose 80-115 and the row's signal weights 116-127 (one
-per signal, 1 for the signal the row follows: up to 12 signals). The signals are (3 S, T)
-arrays, rows 3 s, 3 s + 1, 3 s + 2 the x, y, z motion of signal s (`fused.kernel_signals`).
-The contact stiffness and damping are read from theta inside the kernel.
+3), and for the excitation the settled pose 80-115 and the index of the row's signal (116).
+The signals are a separate input of any count S, (T, S, 8) (`kernel_signals`): at step t,
+signal s's displacement x, y, z, velocity x, y, z and two zeros, so that each physics step
+reads its row's platform motion with ONE gather load (`platform_value`); rows of a block may
+follow different signals. The contact stiffness and damping are read from theta inside the
+kernel.
 Settle output (width 64): qpos, the friction deflections, then the settling time.
 Excitation outputs per recorded sample (width 32): for each response body its position
 relative to the settled one (3) and the five entries of R_settled^T R that the Cardan angles
@@ -50,9 +52,12 @@ def _compiler_params(num_warps: int):
 
 
 IN_WIDTH, OUT_WIDTH, SETTLE_WIDTH = 128, 32, 64
-TH, Q, Z, POSE, AMP = 0, 32, 59, 80, 116             # first input column of each field
+TH, Q, Z, POSE, SIG = 0, 32, 59, 80, 116             # first input column of each field
 N_Z = 21                                              # friction deflections: 7 pairs x 3
 DIV = 24                                              # output column of the divergence flag
+# Per step and signal: displacement x, y, z, velocity x, y, z, two zeros (a power of two:
+# Pallas-Triton splits a loaded block only in halves).
+PLATFORM_WIDTH = 8
 
 
 def _unpack(ref):
@@ -149,16 +154,25 @@ def _settle_kernel(in_ref, out_ref, *, sim, n_chunks):
     out_ref[...] = _pack(out[:nq] + out[nq + nv:nq + nv + N_Z] + (out[-1],), SETTLE_WIDTH)
 
 
-def platform_value(amp, x_ref, i, n_signals: int):
-    """The platform's (x, y, z) at step i: sum over signals s of amp[s] x_ref[3 s + d, i]
-    (amp: one weight per signal, 1 for the row's own and 0 for the others, so a one-axis
-    signal gives the products x e of `signal.translation`, up to the sign of zeros)."""
-    return tuple(functools.reduce(jnp.add, [amp[s] * x_ref[3 * s + d, i]
-                                            for s in range(n_signals)])
-                 for d in range(3))
+def kernel_signals(signals) -> np.ndarray:
+    """The signals as the excitation kernel reads them: (T, S, PLATFORM_WIDTH) with S =
+    `rollout.signal_slots(len(signals))`; [t, s] holds signal s's displacement x, y, z and
+    velocity x, y, z at step t (`signal.translation`), then zeros (and zeros for the slots
+    after the real signals)."""
+    disp, vel = rollout.stacked_translation(signals, rollout.signal_slots(len(signals)))
+    x = np.concatenate([disp, vel, np.zeros(disp.shape[:2] + (PLATFORM_WIDTH - 6,))], axis=-1)
+    return np.ascontiguousarray(np.swapaxes(x, 0, 1))                  # (T, S, 8)
 
 
-def _excite_kernel(in_ref, disp_ref, vel_ref, out_ref, *, sim, n_samples, n_signals):
+def platform_value(sig, plat_ref, i):
+    """The platform's displacement (x, y, z) and velocity (x, y, z) at step i for each row:
+    one gather of the rows' signals `sig` (block,) int from `plat_ref` (`kernel_signals`)."""
+    x = plat_ref[i, sig, :]                                             # (block, 8)
+    cols = tuple(c.reshape(x.shape[0]) for c in jnp.split(x, PLATFORM_WIDTH, axis=1))
+    return cols[:3], cols[3:6]
+
+
+def _excite_kernel(in_ref, plat_ref, out_ref, *, sim, n_samples):
     cfg, tm = sim.config, sim.tree
     nq, nv = tm.nq, tm.nv
     cols = _unpack(in_ref)
@@ -169,18 +183,14 @@ def _excite_kernel(in_ref, disp_ref, vel_ref, out_ref, *, sim, n_samples, n_sign
     z_set = cols[Z:Z + N_Z]
     v_set = tuple(jnp.zeros_like(q_set[0]) for _ in range(nv))
     ref = cols[POSE:POSE + 36]
-    amp = cols[AMP:AMP + n_signals]
+    sig = cols[SIG].astype(jnp.int32)                 # the row's signal
     sub = cfg.substeps
     n_state = nq + nv + N_Z
 
-    def platform(x_ref, i):
-        return platform_value(amp, x_ref, i, n_signals)
-
     def inner(j, carry, base):
         q, v, z = carry[:nq], carry[nq:nq + nv], carry[nq + nv:n_state]
-        i = base + j
-        qn, vn, zn, kin = _step(sim, q, v, z, stiff, damp, k, c, platform(disp_ref, i),
-                                platform(vel_ref, i))
+        px, pv = platform_value(sig, plat_ref, base + j)
+        qn, vn, zn, kin = _step(sim, q, v, z, stiff, damp, k, c, px, pv)
         resp, pelvis = _response(sim, kin, ref)
         return tuple(qn) + tuple(vn) + tuple(zn) + resp + pelvis
 
@@ -291,11 +301,11 @@ class KernelRunner:
             raise ValueError(f"kernel block {block} must be a power of two")
         self.sim, self.block, self.num_warps, self.interpret = sim, block, num_warps, interpret
         self._settle = AheadOfTime(self._settle_impl)
-        self._excite = AheadOfTime(self._excite_impl, static_argnames=("n_signals",))
+        self._excite = AheadOfTime(self._excite_impl)
 
     def _call(self, kernel, packed, signals, out_shape):
-        """packed: (n, 128), split into blocks of rows; signals: read whole by every block;
-        out_shape: the output's shape with the row axis second to last."""
+        """packed: (n, 128), split into blocks of rows; signals: arrays read whole by every
+        block; out_shape: the output's shape with the row axis second to last."""
         n = packed.shape[0]
         lead, width = out_shape[:-2], out_shape[-1]
         return pl.pallas_call(
@@ -310,13 +320,13 @@ class KernelRunner:
 
     def _packed(self, thetas, qpos, bristle, extra=()):
         """One (n, 128) input: theta, qpos, the friction deflections, then the excitation's
-        pose and amplitudes, each field at the column the kernels read it from."""
+        pose and signal index, each field at the column the kernels read it from."""
         fields = [thetas, qpos, bristle, *extra]
-        starts = (TH, Q, Z, POSE, AMP)[:len(fields)]
+        starts = (TH, Q, Z, POSE, SIG)[:len(fields)]
         ends = starts[1:] + (IN_WIDTH,)
         x = jnp.zeros((thetas.shape[0], IN_WIDTH), thetas.dtype)
         for f, start, end in zip(fields, starts, ends):
-            if start + f.shape[1] > end:    # e.g. more than 12 signals in one batch
+            if start + f.shape[1] > end:    # a model with more state than these columns
                 raise ValueError(f"kernel input field of {f.shape[1]} columns at column "
                                  f"{start} overruns column {end} (of {IN_WIDTH})")
             x = x.at[:, start:start + f.shape[1]].set(f.astype(thetas.dtype))
@@ -333,14 +343,14 @@ class KernelRunner:
         z = out[:, tm.nq:tm.nq + N_Z].reshape(n, N_Z // 3, 3)
         return out[:, :tm.nq], z, out[:, tm.nq + N_Z]
 
-    def _excite_impl(self, thetas, qpos, bristle, pose, amp, disp, vel, n_signals):
+    def _excite_impl(self, thetas, qpos, bristle, pose, sig, plat):
+        """sig: (n, 1) each row's signal index (as a float); plat: `kernel_signals`."""
         sim, cfg = self.sim, self.sim.config
         n = thetas.shape[0]
-        n_samples = disp.shape[-1] // cfg.substeps
+        n_samples = plat.shape[0] // cfg.substeps
         n_resp = N_CHANNELS * len(sim.response_bodies)
-        kern = functools.partial(_excite_kernel, sim=sim, n_samples=n_samples,
-                                 n_signals=n_signals)
-        out = self._call(kern, self._packed(thetas, qpos, bristle, (pose, amp)), (disp, vel),
+        kern = functools.partial(_excite_kernel, sim=sim, n_samples=n_samples)
+        out = self._call(kern, self._packed(thetas, qpos, bristle, (pose, sig)), (plat,),
                          (n_samples, n, OUT_WIDTH))
         diverged = out[-1, :, DIV] > 0.5
         out = jnp.moveaxis(out[..., :n_resp], 1, 0).reshape(n, n_samples, -1, N_CHANNELS)
@@ -362,8 +372,8 @@ class KernelRunner:
         if "excite" in kernels:
             [texts["excite"]] = triton_modules(
                 self._excite.jitted, thetas, zeros(n, self.sim.tree.nq), zeros(n, N_Z),
-                zeros(n, self.pose_width), zeros(n, 3), zeros(3 * 3, excite_steps),
-                zeros(3 * 3, excite_steps), n_signals=3)
+                zeros(n, self.pose_width), zeros(n, 1),
+                zeros(excite_steps, rollout.signal_slots(3), PLATFORM_WIDTH))
         return texts
 
     # ---- host API ------------------------------------------------------------------------
@@ -382,19 +392,23 @@ class KernelRunner:
         spec = lambda *shape: jax.ShapeDtypeStruct(shape, dtype)             # noqa: E731
         self._settle.start(spec(n, len(names.PARAM_NAMES)))
         self._excite.start(spec(n, len(names.PARAM_NAMES)), spec(n, nq), spec(n, N_Z),
-                           spec(n, self.pose_width), spec(n, n_signals),
-                           spec(3 * n_signals, n_steps), spec(3 * n_signals, n_steps),
-                           n_signals=n_signals)
+                           spec(n, self.pose_width), spec(n, 1),
+                           spec(n_steps, rollout.signal_slots(n_signals), PLATFORM_WIDTH))
+
+    def platform(self, signals, dtype) -> jax.Array:
+        """`kernel_signals(signals)` on the device, once per batch (every chunk reads it)."""
+        return jnp.asarray(kernel_signals(signals), dtype)
 
     def settle(self, thetas: np.ndarray):
         n = thetas.shape[0]
         q, z, t = self._settle(rollout.pad_rows(jnp.asarray(thetas), self.padded(n)))
         return q[:n], z[:n], t[:n]
 
-    def excite(self, thetas, qpos, bristle, pose, amp, disp, vel):
+    def excite(self, thetas, qpos, bristle, pose, which, plat):
+        """Shakes settled rows, row r with signal `which[r]` of `plat` (`platform`)."""
         n = thetas.shape[0]
         rows = lambda x: rollout.pad_rows(jnp.asarray(x), self.padded(n))    # noqa: E731
-        segs, div = self._excite(rows(thetas), rows(qpos), rows(bristle), rows(pose), rows(amp),
-                                 jnp.asarray(disp), jnp.asarray(vel),
-                                 n_signals=disp.shape[0] // 3)
+        sig = np.asarray(which, dtype=float).reshape(n, 1)      # exact in float32 below 2^24
+        segs, div = self._excite(rows(thetas), rows(qpos), rows(bristle), rows(pose), rows(sig),
+                                 plat)
         return segs[:n], div[:n]

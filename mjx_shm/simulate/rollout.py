@@ -373,8 +373,7 @@ class Simulator(ModelSetup):
         Args:
           thetas: (B, 32); settled: their settled states (`settle`).
           signals: signals of one length (e.g. the three motions', or rides): anything
-            `signal.translation` reads. Their number is a static shape: keep it fixed (one
-            compiled program per count).
+            `signal.translation` reads, any number (compiled per `signal_slots` bucket).
           which: (B,) int, the signal of each row.
 
         Returns:
@@ -383,7 +382,7 @@ class Simulator(ModelSetup):
         """
         which = check_rows(signals, which)
         disp, vel = (distributed.replicate(x, self._sharding)
-                     for x in stacked_translation(signals))
+                     for x in stacked_translation(signals, signal_slots(len(signals))))
         segs, div = [], []
         for start, block, keep in self._chunks(thetas):
             sub = jax.tree_util.tree_map(
@@ -403,7 +402,7 @@ class Simulator(ModelSetup):
         benchmark reads to count the kernels launched per physics step."""
         which = check_rows(signals, which)
         disp, vel = (distributed.replicate(x, self._sharding)
-                     for x in stacked_translation(signals))
+                     for x in stacked_translation(signals, signal_slots(len(signals))))
         _, block, keep = next(self._chunks(thetas))
         sub = jax.tree_util.tree_map(lambda x: pad_rows(x[:keep], block.shape[0]), settled)
         idx = np.pad(which[:keep], (0, block.shape[0] - keep), mode="edge")
@@ -442,12 +441,29 @@ def check_rows(signals, which) -> np.ndarray:
     return which
 
 
-def stacked_translation(signals) -> tuple[np.ndarray, np.ndarray]:
-    """The signals' displacements and velocities as (S, T, 3) arrays (`signal.translation`)."""
+MIN_SEEDED_SLOTS = 64    # signal slots of a batch with more than three signals (`signal_slots`)
+
+
+def signal_slots(n: int) -> int:
+    """Signals a batched program is compiled for when a batch has `n`: 3 for up to three (the
+    three motions' own), else the next power of two, at least MIN_SEEDED_SLOTS. Why: the count
+    is a static shape, and requests with their own signal seeds (`simulation.Request`) bring
+    any count; in buckets an identify analysis, its recovery study and a strategy's noise
+    draws share a few compiled programs (the fused kernel takes ~20 s to compile on an H100)
+    instead of one per count. The slots after the n real signals hold zeros, and no row
+    reads them."""
+    return 3 if n <= 3 else max(MIN_SEEDED_SLOTS, 1 << (n - 1).bit_length())
+
+
+def stacked_translation(signals, slots: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The signals' displacements and velocities as (S, T, 3) arrays (`signal.translation`);
+    with `slots`, zeros after the real signals up to S = slots."""
     from mjx_shm.simulate import signal as signal_lib
 
     pairs = [signal_lib.translation(s) for s in signals]
-    return np.stack([d for d, _ in pairs]), np.stack([v for _, v in pairs])
+    pad = ((0, 0 if slots is None else slots - len(pairs)), (0, 0), (0, 0))
+    return (np.pad(np.stack([d for d, _ in pairs]), pad),
+            np.pad(np.stack([v for _, v in pairs]), pad))
 
 
 def platform_reader(which=None):

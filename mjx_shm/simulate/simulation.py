@@ -1,15 +1,19 @@
 """Running parameter vectors through a backend: `Simulation` batches (motion, thetas)
 requests for the backend `simulate.backend.make_backend` chose, serves rows it simulated
 ahead (`prefetch`) or recently (small requests) from memory, and judges divergence
-(`simulate.divergence`) the same way for every backend. With `SimSettings.ensemble` K > 1
-each parameter set is shaken K times side by side in the same batch, one record each
-(docs/signal.md, "Ensembles")."""
+(`simulate.divergence`) the same way for every backend. A request may name its own signal
+seed (`Request.seed`): its rows are shaken by that seed's random vibration in the same batch as
+the others, on any backend (an identify analysis's excitation draws, a recovery study's
+references). With `SimSettings.ensemble` K > 1 each parameter set is shaken K times side by
+side in the same batch, one record each (docs/signal.md, "Ensembles")."""
 
 from __future__ import annotations
 
 import collections
 import dataclasses
 import logging
+import numbers
+from typing import NamedTuple
 
 import numpy as np
 
@@ -23,10 +27,25 @@ _log = logging.getLogger(__name__)
 
 SMALL_REQUEST = 3      # rows of a request small enough to remember (`Simulation._remember`)
 RECENT_ROWS = 24       # rows remembered: ~7 MB of 40 s responses at 100 Hz in float32
+SEEDED_SIGNALS = 24    # (motion, seed) signals kept: ~30 MB of 40 s records at 1 ms
 
 
-def _key(motion: str, row: np.ndarray) -> tuple[str, bytes]:
-    return motion, row.tobytes()
+class Request(NamedTuple):
+    """One request of `Simulation.run_many`: the rows of `thetas` (N, 32) shaken in `motion`.
+
+    seed: None for the simulation's own signal (its settings' `signal_seed`, or the signal
+    it was given for `motion`); an int for the random vibration of that signal seed, i.e.
+    `SimSettings.record_signals(motion)` with `signal_seed` = seed (for an ensemble its K
+    records). A plain (motion, thetas) pair is a request with seed None.
+    """
+
+    motion: str
+    thetas: np.ndarray
+    seed: int | None = None
+
+
+def _key(motion: str, row: np.ndarray, seed: int | None) -> tuple[str, bytes, int | None]:
+    return motion, row.tobytes(), seed
 
 
 def _row(resp: rollout.Responses, i: int) -> rollout.Responses:
@@ -92,7 +111,8 @@ class Simulation:
 
     signals: motion -> `signal.PlatformSignal` replacing that motion's random vibration
     (e.g. a measured platform record; long records only: an ensemble needs the K generated
-    records of `SimSettings.record_signals`); workers: processes of a process-pool backend."""
+    records of `SimSettings.record_signals`); a request with a seed still gets that seed's
+    random vibration; workers: processes of a process-pool backend."""
 
     def __init__(self, settings: SimSettings, workers: int | None = None,
                  signals: dict | None = None):
@@ -107,6 +127,8 @@ class Simulation:
                          | {m: [sig] for m, sig in (signals or {}).items()})
         self._pending, self._kept = [], {}       # `prefetch`: rows to add, rows simulated
         self._recent = collections.OrderedDict()  # `_remember`: rows of small requests
+        self._seeded = collections.OrderedDict()  # (motion, seed) -> its records' signals
+        self._given = set(signals or {})          # motions whose signal was given
 
     def signal(self, motion: str) -> signal_lib.PlatformSignal:
         """`motion`'s platform signal (record 0 of an ensemble; `signals` has them all)."""
@@ -116,11 +138,12 @@ class Simulation:
         """`motion`'s K records' signals, transients included (one for a long record)."""
         return list(self._signals[motion])
 
-    def record(self, motion: str) -> tuple[np.ndarray, np.ndarray]:
-        """(time, platform displacement) of `motion`'s recorded samples: `time (T,)` and
-        `platform` (T,) for a long record; an ensemble's K records after their transients:
-        `time (T_k,)` s from each record's start and `platform (K, T_k)`."""
-        sigs = self._signals[motion]
+    def record(self, motion: str, seed: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(time, platform displacement) of `motion`'s recorded samples (with `seed`: of that
+        seed's random vibration, `Request`): `time (T,)` and `platform` (T,) for a long
+        record; an ensemble's K records after their transients: `time (T_k,)` s from each
+        record's start and `platform (K, T_k)`."""
+        sigs = self._signals_of(motion, seed)
         if len(sigs) == 1:
             return rollout.signal_record(sigs[0], self.config.substeps)
         drop = self.settings.transient_samples
@@ -150,86 +173,126 @@ class Simulation:
     def run(self, motion: str, thetas: np.ndarray) -> rollout.Responses:
         return self.run_many([(motion, thetas)])[0]
 
-    def _checked(self, requests):
-        requests = [(m, np.atleast_2d(np.asarray(t, dtype=float))) for m, t in requests]
-        for m, _ in requests:
+    def _signals_of(self, motion: str, seed: int | None) -> list[signal_lib.PlatformSignal]:
+        """The K records' signals of `motion` with `seed` (None: the simulation's own); the
+        last SEEDED_SIGNALS seeds' are kept (a strategy's noise draws ask the same seeds
+        every iteration, and a 40 s record takes ~0.1 s to generate)."""
+        if seed is None:
+            return self._signals[motion]
+        key = (motion, seed)
+        if key not in self._seeded:
+            settings = dataclasses.replace(self.settings, signal_seed=seed)
+            self._seeded[key] = settings.record_signals(motion)
+            while len(self._seeded) > SEEDED_SIGNALS:
+                self._seeded.popitem(last=False)
+        self._seeded.move_to_end(key)
+        return self._seeded[key]
+
+    def _checked(self, requests) -> list[Request]:
+        """`requests` as `Request`s with (N, 32) float thetas; a seed equal to the settings'
+        own (where no signal was given for the motion) is the simulation's own signal."""
+        out = []
+        for req in requests:
+            m, t, seed = Request(*req)
             if m not in self._signals:
                 raise ValueError(f"unknown motion {m!r} (known: {', '.join(names.MOTIONS)})")
-        return requests
+            if seed is not None:
+                if isinstance(seed, bool) or not isinstance(seed, numbers.Integral):
+                    raise ValueError(f"signal seed of a {m} request: expected an integer, "
+                                     f"got {seed!r}")
+                seed = int(seed)
+                if seed == self.settings.signal_seed and m not in self._given:
+                    seed = None
+            out.append(Request(m, np.atleast_2d(np.asarray(t, dtype=float)), seed))
+        return out
 
     def prefetch(self, requests) -> None:
-        """(motion, thetas) rows to simulate along with the next batch, whatever it is, and
-        keep: a later `run_many` takes them from memory. Why: a sweep's synthetic reference
-        (3 rows) and its start point (3 rows) then share one batch, saving a whole
+        """(motion, thetas[, seed]) rows to simulate along with the next batch, whatever it
+        is, and keep: a later `run_many` takes them from memory. Why: a sweep's synthetic
+        reference (3 rows) and its start point (3 rows) then share one batch, saving a whole
         simulation round from a sweep's start; on a GPU a batch of 6 rows costs what one of
         3 does (bench/FINDINGS.md, "A sweep's start from empty caches")."""
-        for m, t in self._checked(requests):
-            self._pending += [(m, row) for row in t]
+        for m, t, seed in self._checked(requests):
+            self._pending += [(m, row, seed) for row in t]
 
     def run_many(self, requests) -> list[rollout.Responses]:
-        """Responses of several (motion, thetas (N, 32)) requests, simulated together in
-        one backend batch (each row with its motion's signal); rows
+        """Responses of several requests (`Request`s or (motion, thetas (N, 32)) pairs),
+        simulated together in one backend batch, each row with its request's signal; rows
         kept by `prefetch` or remembered from a recent small request come from memory,
         pending ones join the batch."""
         requests = self._checked(requests)
         known = lambda k: k in self._kept or k in self._recent               # noqa: E731
-        if not self._pending and not any(known(_key(m, r)) for m, t in requests for r in t):
+        if not self._pending and not any(known(_key(m, r, s)) for m, t, s in requests
+                                         for r in t):
             out = self._simulate(requests)
             self._remember(requests, out)
             return out
-        todo = [(m, t[[not known(_key(m, r)) for r in t]]) for m, t in requests]
-        asked = {_key(m, r) for m, t in todo for r in t}
-        pending = {_key(m, r): (m, r) for m, r in self._pending if not known(_key(m, r))}
+        todo = [Request(m, t[[not known(_key(m, r, s)) for r in t]], s) for m, t, s in requests]
+        asked = {_key(m, r, s) for m, t, s in todo for r in t}
+        pending = {_key(m, r, s): (m, r, s) for m, r, s in self._pending
+                   if not known(_key(m, r, s))}
         self._pending = []
-        batch = ([(m, t) for m, t in todo if len(t)]
-                 + [(m, r[None]) for k, (m, r) in pending.items() if k not in asked])
+        batch = ([q for q in todo if len(q.thetas)]
+                 + [Request(m, r[None], s) for k, (m, r, s) in pending.items()
+                    if k not in asked])
         fresh = {}
-        for (m, t), resp in zip(batch, self._simulate(batch) if batch else []):
+        for (m, t, s), resp in zip(batch, self._simulate(batch) if batch else []):
             for i, r in enumerate(t):
-                fresh[_key(m, r)] = _row(resp, i)
+                fresh[_key(m, r, s)] = _row(resp, i)
         self._kept.update({k: _own_row(fresh[k], 0) for k in pending})
         get = lambda k: self._kept.get(k) or self._recent.get(k) or fresh[k]  # noqa: E731
-        out = [_stack([get(_key(m, r)) for r in t]) for m, t in requests]
+        out = [_stack([get(_key(m, r, s)) for r in t]) for m, t, s in requests]
         self._remember(requests, out)
         return out
 
     def _remember(self, requests, responses) -> None:
-        """Keeps the rows of small requests (at most SMALL_REQUEST rows), the last
-        RECENT_ROWS of them. Why: a sweep's last pass-end check (one row per motion) is
-        asked again at once by the gains table; from memory that saves a whole simulation
-        round (bench/FINDINGS.md, "A sweep's start from empty caches")."""
-        for (m, t), resp in zip(requests, responses):
-            if len(t) <= SMALL_REQUEST:
+        """Keeps the rows of small requests with the simulation's own signal (at most
+        SMALL_REQUEST rows), the last RECENT_ROWS of them. Why: a sweep's last pass-end
+        check (one row per motion) is asked again at once by the gains table; from memory
+        that saves a whole simulation round (bench/FINDINGS.md, "A sweep's start from empty
+        caches"). Seeded rows (excitation draws) are not asked twice, and would push those
+        out."""
+        for (m, t, s), resp in zip(requests, responses):
+            if len(t) <= SMALL_REQUEST and s is None:
                 for i, r in enumerate(t):
-                    self._recent[_key(m, r)] = _own_row(resp, i)
-                    self._recent.move_to_end(_key(m, r))
+                    self._recent[_key(m, r, s)] = _own_row(resp, i)
+                    self._recent.move_to_end(_key(m, r, s))
         while len(self._recent) > RECENT_ROWS:
             self._recent.popitem(last=False)
 
-    def _simulate(self, requests) -> list[rollout.Responses]:
-        """One backend batch of every request's rows, each row with its motion's signal
-        (always all three signals: one compiled program for any mix of motions). With an
-        ensemble of K records, row i of the batch is K rows, i's records side by side
-        (row-major: record k of row i is batch row K i + k, with signal K motion + k of
-        3 K), and each record's first `transient_samples` are dropped."""
+    def _simulate(self, requests: list[Request]) -> list[rollout.Responses]:
+        """One backend batch of every request's rows, each row with its request's signal.
+        The signals are the three motions' own (always all three: one compiled program for
+        any mix of motions), then those of each (motion, seed) of a seeded request, in the
+        order they first appear. With an ensemble of K records, row i of the batch is K
+        rows, i's records side by side (row-major: record k of row i is batch row K i + k,
+        with record k of its signal's K; the own signals: signal K motion + k), and each
+        record's first `transient_samples` are dropped."""
         if not requests:
             return []
         k = self.settings.ensemble
-        sizes = [t.shape[0] for _, t in requests]
+        sizes = [q.thetas.shape[0] for q in requests]
         bounds = k * np.cumsum([0] + sizes)                    # batch rows of each request
-        thetas = np.concatenate([t for _, t in requests])
+        thetas = np.concatenate([q.thetas for q in requests])
         motions = list(names.MOTIONS)
-        which = np.concatenate([np.full(n, motions.index(m)) for (m, _), n
-                                in zip(requests, sizes)])
         signals = [sig for m in motions for sig in self._signals[m]]
+        first = {}                               # (motion, seed) -> index of its record 0
+        for m, _, seed in requests:
+            if seed is None:
+                first.setdefault((m, None), k * motions.index(m))
+            elif (m, seed) not in first:
+                first[(m, seed)] = len(signals)
+                signals = signals + self._signals_of(m, seed)
+        which = np.concatenate([np.full(n, first[(m, seed)]) for (m, _, seed), n
+                                in zip(requests, sizes)])
         if k > 1:
             thetas = np.repeat(thetas, k, axis=0)                             # (N K, 32)
-            which = (k * np.repeat(which, k) + np.tile(np.arange(k), len(which)))
+            which = np.repeat(which, k) + np.tile(np.arange(k), len(which))
         batch = self._backend.simulate(thetas, signals, which)
         drop = self.settings.transient_samples
         out = []
-        for (m, t), lo, hi in zip(requests, bounds[:-1], bounds[1:]):
-            t_rec, plat = self.record(m)
+        for (m, t, seed), lo, hi in zip(requests, bounds[:-1], bounds[1:]):
+            t_rec, plat = self.record(m, seed)
             segs, settle = batch.segments[lo:hi], batch.settle_time[lo:hi]
             if k > 1:            # (N K, T, 3, 6) -> (N, K, T_k, 3, 6); same settle per record
                 segs = np.asarray(segs)[:, drop:]

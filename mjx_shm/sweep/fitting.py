@@ -3,9 +3,10 @@
 `search.least_squares` is the strategy (pure, no simulation, no files); this module gives it
 its problem, built from the sweep's evaluator (`GainsProblem`: the criterion's weighted
 residuals and the sweep's own total criterion of the same simulations; the criterion's noise
-from excitation draws, `identify.excitation`), and records its iterations as the sweep's passes
-(pass i: the best point after iteration i, every motion's criterion, the end-of-pass rows of
-nodes.parquet), so the store, the report and a resume work as for the pair-wise search.
+from excitation draws, `identify.excitation`, requests with their own signal seeds to the
+evaluator's simulation), and records its iterations as the sweep's passes (pass i: the best
+point after iteration i, every motion's criterion, the end-of-pass rows of nodes.parquet), so
+the store, the report and a resume work as for the pair-wise search.
 
 Resume: the strategy's state after every iteration is saved in fit_state.json (atomically);
 a resumed run continues from it (the iterations are deterministic, so the path is the same as
@@ -119,22 +120,28 @@ class GainsProblem:
 
     def noise(self, u) -> np.ndarray:
         """(N,) standard deviation of each fit's total criterion over `noise_draws` other
-        excitation records (signal seeds of `excitation.draw_seeds`), at its point."""
+        excitation records (signal seeds of `excitation.draw_seeds`), at its point: requests
+        with those seeds to the evaluator's own simulation, all in one batch."""
         u = np.atleast_2d(u)
         if self.noise_draws < 2:
             return np.zeros(len(u))
-        settings = self.evaluator.settings
-        seeds = excitation_lib.draw_seeds(settings.signal_seed, self.noise_draws)
-        thetas = np.repeat(self.thetas(u), self.noise_draws, axis=0)          # (N M, 32)
-        resp = excitation_lib.seeded_responses(settings, thetas, seeds * len(u), self.motions)
-        self.n_simulated += len(thetas) * len(self.motions)
-        welch = evaluate.welch_for(settings)
-        gains = {m: np.stack([np.asarray(evaluate.responses_to_gains(r[m], welch).gain)[0]
-                              for r in resp]) for m in self.motions}
-        diverged = np.array([any(bool(r[m].diverged[0]) for m in self.motions) for r in resp])
+        seeds = excitation_lib.draw_seeds(self.evaluator.settings.signal_seed, self.noise_draws)
+        thetas = self.thetas(u)                                                # (N, 32)
+        many = self.evaluator.gains_many([(m, thetas, s) for s in seeds for m in self.motions])
+        self.n_simulated += len(thetas) * len(seeds) * len(self.motions)
+        per = len(self.motions)             # request j per + i: draw j, motion i, N rows
+
+        def fit_major(xs):                  # M arrays (N, ...) -> (N M, ...), row n M + j
+            return np.stack([np.asarray(x) for x in xs], axis=1).reshape(
+                (-1,) + np.shape(xs[0])[1:])
+
+        gains = {m: fit_major([g.gain for g, _ in many[i::per]])
+                 for i, m in enumerate(self.motions)}                          # (N M, S, D, F)
+        diverged = np.any([fit_major([d for _, d in many[i::per]]) for i in range(per)],
+                          axis=0)                                              # (N M,)
         group = np.repeat(self.fit_reference[:len(u)], self.noise_draws)
-        _, per = self._score(gains, diverged, group)
-        total = np.sum([per[m] for m in self.motions], axis=0).reshape(len(u), -1)
+        _, per_motion = self._score(gains, diverged, group)
+        total = np.sum([per_motion[m] for m in self.motions], axis=0).reshape(len(u), -1)
         ok = np.isfinite(total)
         return np.array([float(np.std(t[k], ddof=1)) if k.sum() > 1 else 0.0
                          for t, k in zip(total, ok)])

@@ -116,13 +116,9 @@ def _reference(config: SweepConfig, sim: Simulation, theta, k: int, condition: s
     """Set k's SYNTHETIC reference in `condition`, written to `folder` (returns its path)."""
     settings = config.simulation.long_record()
     level = noise if condition == "noisy" else 0.0
-    if condition == "same":
-        df, meta = evaluate.synthesize_table(theta, settings, seed + k, level, f"hidden set {k}",
-                                             simulation=sim)
-    else:
-        other = dataclasses.replace(settings, signal_seed=settings.signal_seed
-                                    + SEED_STRIDE * (k + 1))
-        df, meta = evaluate.synthesize_table(theta, other, seed + k, level, f"hidden set {k}")
+    signal_seed = None if condition == "same" else settings.signal_seed + SEED_STRIDE * (k + 1)
+    df, meta = evaluate.synthesize_table(theta, settings, seed + k, level, f"hidden set {k}",
+                                         simulation=sim, signal_seed=signal_seed)
     meta["note"] = f"SYNTHETIC: recovery study, hidden set {k}, condition {condition}"
     path = folder / f"reference_{condition}.parquet"
     folder.mkdir(parents=True, exist_ok=True)
