@@ -97,7 +97,7 @@ def test_reference_and_search_share_one_simulation(tmp_path, monkeypatch):
         # the start point was simulated with the reference: kept, and equal to a fresh run
         start = load_config(path).start_theta()
         kept = ev.sim.run("lateral", start[None])
-        fresh = ev.sim._simulate([("lateral", start[None])])[0]
+        fresh = ev.sim._simulate([simulation.Request("lateral", start[None])])[0]
         np.testing.assert_array_equal(kept.segments, fresh.segments)
         assert len(ev.sim._kept) == len(names.MOTIONS)
     finally:
@@ -107,9 +107,9 @@ def test_reference_and_search_share_one_simulation(tmp_path, monkeypatch):
 def _fake_simulate(calls):
     """Stands in for the backends: a row's responses are its theta's sum (and its motion)."""
     def simulate(requests):
-        calls.append([(m, t.shape[0]) for m, t in requests])
+        calls.append([(m, t.shape[0]) for m, t, _ in requests])
         out = []
-        for m, t in requests:
+        for m, t, _ in requests:
             val = t.sum(axis=1) + names.MOTIONS.index(m)
             out.append(evaluate.rollout.Responses(
                 time=np.arange(3.0), platform=np.zeros(3),

@@ -14,7 +14,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from mjx_shm.model import builder, params
+from mjx_shm.model import builder, names, params
 from mjx_shm.simulate import contact, fused, mujoco_c, rollout, signal, tree
 
 
@@ -177,6 +177,56 @@ def test_kernel_interpreted_matches_mjx():
     np.testing.assert_allclose(np.asarray(st2["qpos"]), np.asarray(st.data.qpos), atol=1e-10)
     np.testing.assert_allclose(np.asarray(st2["bristle"]), np.asarray(st.bristle), atol=1e-12)
     np.testing.assert_allclose(segs2, segs, atol=1e-10)
+
+
+def _platform_step(sim, q, v, z, stiff, damp, k, c, px, pv):
+    """Stands in for `kernel._step`: the state stays, the "kinematics" are the platform's
+    displacement and velocity handed to the step."""
+    return q, v, z, (px, pv)
+
+
+def _platform_response(sim, kin, ref):
+    """Stands in for `kernel._response`: body 0's offset is the platform displacement, body
+    1's its velocity, body 2's zero; every rotation the identity; the pelvis at rest."""
+    px, pv = kin
+    rot = (1.0, 0.0, 0.0, 0.0, 1.0)                  # r00, r10, r20, r21, r22 of the identity
+    zero = tuple(0.0 * x for x in px)
+    one = tuple(r + 0.0 * px[0] for r in rot)
+    return tuple(px) + one + tuple(pv) + one + zero + one, zero
+
+
+def test_excite_kernel_gives_each_row_its_own_signal(monkeypatch):
+    """The excitation kernel itself (`kernel._excite_kernel`: the packed input with the
+    signal index column, the per-step gather, chunks and padded rows), run by Pallas's
+    interpreter with the physics step replaced by a stand-in that records the platform
+    motion it is handed: 10 rows following 7 signals (64 slots) read, at every recorded
+    step, exactly the displacement and velocity that MJX's rollout reads for them
+    (`rollout.platform_reader` of `stacked_translation`). The physics with per-row signals
+    is the heavy test's above (minutes of compilation on a CPU)."""
+    from mjx_shm.simulate import kernel
+
+    monkeypatch.setattr(kernel, "_step", _platform_step)
+    monkeypatch.setattr(kernel, "_response", _platform_response)
+    cfg = rollout.SimConfig(chunk_size=8, settle_time=0.05, sample_rate=250.0)
+    sim = fused.FusedSimulator(cfg, kernel="interpret", block=4)
+    sigs = [signal.random_vibration(duration=0.1, axis="xyz"[k % 3], seed=k, fade_in=0.02)
+            for k in range(7)]
+    which = np.array([6, 0, 3, 3, 1, 5, 2, 4, 6, 0])
+    n, bodies = len(which), len(sim.response_bodies)
+    thetas = np.repeat(params.get_set("thesis_grid").to_array()[None], n, 0)
+    settled = {"qpos": np.zeros((n, sim.tree.nq)), "bristle": np.zeros((n, sim.geom.n_pairs, 3)),
+               "xpos": np.zeros((n, bodies, 3)), "xmat": np.tile(np.eye(3), (n, bodies, 1, 1))}
+    segs, div = sim.excite_rows(thetas, settled, sigs, which)
+    disp, vel = (jnp.asarray(x) for x in rollout.stacked_translation(
+        sigs, rollout.signal_slots(len(sigs))))
+    read = rollout.platform_reader(jnp.asarray(which))              # MJX's reading, per row
+    steps = np.arange(segs.shape[1]) * cfg.substeps + cfg.substeps - 1
+    want_d = np.stack([np.asarray(read(disp, i)) for i in steps], axis=1)   # (rows, T, 3)
+    want_v = np.stack([np.asarray(read(vel, i)) for i in steps], axis=1)
+    assert segs.shape == (n, 25, bodies, 6) and not div.any()
+    np.testing.assert_array_equal(segs[:, :, 0, :3], want_d)
+    np.testing.assert_array_equal(segs[:, :, 1, :3], want_v)
+    assert np.abs(want_d).max() > 0 and np.abs(want_v).max() > 0
 
 
 def test_fast_math_forms():
@@ -484,7 +534,7 @@ def test_fast_math_switch(monkeypatch):
 
 class _SignalRecordingRunner:
     """Stands in for the kernel's loops: each row's first response channel is the x motion of
-    its signal, read as the kernel reads it (`kernel.platform_value` at every step)."""
+    its signal in the kernel's platform input (row `which[r]` of `kernel.kernel_signals`)."""
 
     def __init__(self, runner, substeps):
         self.runner, self.substeps, self.calls = runner, substeps, []
@@ -492,16 +542,18 @@ class _SignalRecordingRunner:
     def platform(self, signals, dtype):
         return self.runner.platform(signals, dtype)
 
-    def excite(self, thetas, qpos, bristle, pose, which, plat):
-        from mjx_shm.simulate import kernel
+    def precompile(self, *args):
+        pass
 
+    def settle(self, thetas):
+        return _RecordingRunner(self.runner.sim).settle(thetas)
+
+    def excite(self, thetas, qpos, bristle, pose, which, plat):
         self.calls.append((len(which), plat.shape))
         n = plat.shape[0] // self.substeps
+        steps = np.arange(n) * self.substeps + self.substeps - 1     # each sample's last step
         segs = np.zeros((len(which), n, 3, 6))
-        for t in range(n):
-            disp, _ = kernel.platform_value(np.asarray(which), np.asarray(plat),
-                                            (t + 1) * self.substeps - 1)
-            segs[:, t, 0, 0] = np.asarray(disp[0])
+        segs[:, :, 0, 0] = np.asarray(plat)[steps][:, np.asarray(which), 0].T
         return segs, np.zeros(len(which), bool)
 
 
@@ -528,3 +580,40 @@ def test_any_number_of_signals_run_in_one_kernel_call_per_chunk():
         want = disp[0, cfg.substeps - 1::cfg.substeps, 0][:segs.shape[1]]
         np.testing.assert_array_equal(segs[r, :, 0, 0], want)
     assert not div.any()
+
+
+class _NoMJX:
+    def __init__(self, config):
+        raise AssertionError("the fused backend fell back to MJX")
+
+
+def test_seeded_requests_run_on_the_fused_backend_without_falling_back(monkeypatch, caplog):
+    """`backend: auto` on one GPU: a batch of 30 signals (the three motions' and 27 of
+    requests with their own seeds, an identify analysis's draws) runs on the fused backend,
+    each row with its own signal; MJX is never made (the issue's failure fell back to it)."""
+    from mjx_shm.simulate import settings, simulation
+
+    class StandIn(fused.FusedSimulator):
+        def __init__(self, config):
+            super().__init__(config, kernel="interpret", block=4)
+            self._runner = _SignalRecordingRunner(self._runner, config.substeps)
+
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    monkeypatch.setattr(jax, "local_device_count", lambda: 1)
+    monkeypatch.setattr(fused, "FusedSimulator", StandIn)
+    monkeypatch.setattr(rollout, "Simulator", _NoMJX)
+    sim = simulation.Simulation(settings.SimSettings(backend="auto", duration=1.2,
+                                                     sample_rate=50.0, settle_time=0.01,
+                                                     chunk_size=8))
+    theta = params.get_set("thesis_grid").to_array()[None]
+    asked = [(m, theta, s) for s in (None, *range(100, 190, 10)) for m in names.MOTIONS]
+    with caplog.at_level("WARNING"):
+        got = sim.run_many(asked)
+    assert sim.backend == "fused" and "falls back" not in caplog.text
+    assert {c[1][1] for c in sim._backend.current.simulator._runner.calls} == {64}
+    for (m, _, seed), resp in zip(asked, got):
+        _, plat = sim.record(m, seed)                         # the row's own platform record
+        axis = names.MOTION_AXIS[m]
+        np.testing.assert_array_equal(resp.segments[0, :, 0, 0],
+                                      plat if axis == 0 else np.zeros_like(plat))
+    assert len({float(np.abs(r.platform).sum()) for r in got}) == len(got)   # all distinct

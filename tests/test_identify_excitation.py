@@ -29,6 +29,7 @@ from mjx_shm.search.space import LogSpace
 from mjx_shm.model import params as params_lib
 from mjx_shm.simulate import settings as settings_lib
 from mjx_shm.simulate.settings import SimSettings
+from mjx_shm.simulate.simulation import Simulation
 from mjx_shm.sweep.config import ConfigError, parse_config
 
 _TOLERANCE = 1e-10          # linear algebra against numpy's lstsq
@@ -253,7 +254,11 @@ def test_study_simulates_distinct_draws_and_widens_intervals(tmp_path):
     theta = params_lib.get_set("thesis_grid").to_array()
     motions = ("vertical",)
     other = settings.signal_seed + recovery.SEED_STRIDE            # a recovery reference's seed
-    ref = recovery.synthetic_references(settings, theta[None], motions, 0.05, [0], [other])[0]
+    sim = Simulation(settings)
+    try:
+        ref = recovery.synthetic_references(sim, theta[None], motions, 0.05, [0], [other])[0]
+    finally:
+        sim.close()
     ref = dataclasses.replace(ref, meta={"settings": json.dumps(dataclasses.replace(
         settings, signal_seed=other).as_dict())})
     ids = study.IdentifySettings(params=("Sp", "Ds"), motions=motions, excitation_draws=4)
