@@ -39,6 +39,7 @@ from jax.experimental import pallas as pl
 
 from mjx_shm.model import names
 from mjx_shm.simulate import rollout, tree
+from mjx_shm.simulate import signal as signal_lib
 
 _log = logging.getLogger(__name__)
 N_CHANNELS = 8          # per response body: dx, dy, dz, r00, r10, r20, r21, r22
@@ -154,14 +155,17 @@ def _settle_kernel(in_ref, out_ref, *, sim, n_chunks):
     out_ref[...] = _pack(out[:nq] + out[nq + nv:nq + nv + N_Z] + (out[-1],), SETTLE_WIDTH)
 
 
-def kernel_signals(signals) -> np.ndarray:
+def kernel_signals(signals, dtype=np.float64) -> np.ndarray:
     """The signals as the excitation kernel reads them: (T, S, PLATFORM_WIDTH) with S =
     `rollout.signal_slots(len(signals))`; [t, s] holds signal s's displacement x, y, z and
     velocity x, y, z at step t (`signal.translation`), then zeros (and zeros for the slots
-    after the real signals)."""
-    disp, vel = rollout.stacked_translation(signals, rollout.signal_slots(len(signals)))
-    x = np.concatenate([disp, vel, np.zeros(disp.shape[:2] + (PLATFORM_WIDTH - 6,))], axis=-1)
-    return np.ascontiguousarray(np.swapaxes(x, 0, 1))                  # (T, S, 8)
+    after the real signals). Filled signal by signal in `dtype`: 1,024 slots of 40 s at 1 ms
+    are 1.3 GB in float32."""
+    out = np.zeros((signals[0].n_samples, rollout.signal_slots(len(signals)), PLATFORM_WIDTH),
+                   dtype)
+    for s, sig in enumerate(signals):
+        out[:, s, :3], out[:, s, 3:6] = signal_lib.translation(sig)
+    return out
 
 
 def platform_value(sig, plat_ref, i):
@@ -397,7 +401,7 @@ class KernelRunner:
 
     def platform(self, signals, dtype) -> jax.Array:
         """`kernel_signals(signals)` on the device, once per batch (every chunk reads it)."""
-        return jnp.asarray(kernel_signals(signals), dtype)
+        return jnp.asarray(kernel_signals(signals, np.dtype(dtype)))
 
     def settle(self, thetas: np.ndarray):
         n = thetas.shape[0]
