@@ -393,7 +393,8 @@ class _FakeMJX:
 
     def excite_rows(self, thetas, settled, signals, which):
         n_rec = signals[0].n_samples // self.config.substeps
-        return np.full((len(thetas), n_rec, 3, 6), 7.0), np.zeros(len(thetas), bool)
+        # small known excursions: a plausible run (`divergence.judge` blanks a 7 m one)
+        return np.full((len(thetas), n_rec, 3, 6), 7e-3), np.zeros(len(thetas), bool)
 
 
 @pytest.mark.parametrize("backend", ["auto", "fused"])
@@ -413,7 +414,7 @@ def test_failing_kernel_falls_back_to_mjx_only_under_auto(monkeypatch, backend):
         return
     r = sim.run("vertical", thetas)
     assert sim.backend == "mjx"
-    np.testing.assert_array_equal(r.segments, 7.0)
+    np.testing.assert_array_equal(r.segments, 7e-3)
     np.testing.assert_array_equal(r.settle_time, 0.5)
 
 
