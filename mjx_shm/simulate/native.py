@@ -201,17 +201,36 @@ class NativeSimulator(ModelSetup):
         out = out.reshape(-1, 12)
         return out[:, :3], out[:, 3:].reshape(-1, 3, 3), pelvis
 
+    def joint_arrays(self, theta) -> tuple[np.ndarray, np.ndarray]:
+        """This row's joint stiffness (njnt,) and dof damping (nv,), as the step reads them."""
+        m = self.row_model(theta)
+        return (np.ascontiguousarray(m.jnt_stiffness, dtype=np.float64),
+                np.ascontiguousarray(m.dof_damping, dtype=np.float64))
+
+    def settle_rows(self, thetas) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Each row settled as `simulate_rows` settles it, rows over the threads: (qpos
+        (N, nq), friction deflections (N, P, 3), settle time (N,)); what a linearisation
+        about the settled state starts from (`response.linear`)."""
+        thetas = np.atleast_2d(np.asarray(thetas, dtype=np.float64))
+        k, c = self._coefficients(thetas)
+
+        def one(i):
+            return self._settle_row(*self.joint_arrays(thetas[i]), np.ascontiguousarray(k[i]),
+                                    np.ascontiguousarray(c[i]))
+
+        rows = self._map(one, range(len(thetas)))
+        return (np.stack([r[0] for r in rows]), np.stack([r[1] for r in rows]),
+                np.array([r[2] for r in rows]))
+
     def _row(self, theta, k, c, disp, vel):
         """Segments (T, 3, 6), diverged, settle time of one row; disp, vel (T_steps, 3)."""
         cfg = self.config
-        m = self.row_model(theta)
-        stiff = np.ascontiguousarray(m.jnt_stiffness, dtype=np.float64)
-        damp = np.ascontiguousarray(m.dof_damping, dtype=np.float64)
+        stiff, damp = self.joint_arrays(theta)
         q, z, t_settle = self._settle_row(stiff, damp, k, c)
         pos0, rot0, pelvis0 = self.pose(q)
         n_samples = len(disp) // cfg.substeps
         pose = np.zeros((n_samples, 12 * len(self._resp_bodies)))
-        status = self._lib.shm_excite(q, np.zeros(m.nv), z, stiff, damp, k, c, n_samples,
+        status = self._lib.shm_excite(q, np.zeros(self.base.nv), z, stiff, damp, k, c, n_samples,
                                       cfg.substeps, disp, vel, pelvis0, cfg.max_excursion, pose)
         if status < 0:
             return np.zeros((n_samples, 3, 6)), True, t_settle
@@ -234,15 +253,18 @@ class NativeSimulator(ModelSetup):
         k, c = self._coefficients(thetas)
         jobs = [(thetas[i], np.ascontiguousarray(k[i]), np.ascontiguousarray(c[i]),
                  *motion[which[i]]) for i in range(len(thetas))]
-        if self.threads == 1 or len(jobs) == 1:
-            rows = [self._row(*job) for job in jobs]
-        else:
-            if self._pool is None:
-                self._pool = cf.ThreadPoolExecutor(self.threads,
-                                                   thread_name_prefix="mjx_shm-native")
-            rows = list(self._pool.map(lambda job: self._row(*job), jobs))
+        rows = self._map(lambda job: self._row(*job), jobs)
         return (np.stack([r[0] for r in rows]), np.array([r[1] for r in rows]),
                 np.array([r[2] for r in rows]))
+
+    def _map(self, fn, jobs) -> list:
+        """fn over jobs on the pool of `threads` threads (in this thread for one job)."""
+        jobs = list(jobs)
+        if self.threads == 1 or len(jobs) == 1:
+            return [fn(job) for job in jobs]
+        if self._pool is None:
+            self._pool = cf.ThreadPoolExecutor(self.threads, thread_name_prefix="mjx_shm-native")
+        return list(self._pool.map(fn, jobs))
 
     def simulate(self, theta, signal) -> Responses:
         """Settles and shakes one parameter set (as `mujoco_c.CSimulator.simulate`)."""
