@@ -294,7 +294,8 @@ def check_reference(file: Path, settings: SimSettings, motions) -> None:
 
 
 def build_evaluator(settings: SimSettings, reference, criterion, start: np.ndarray,
-                    grid_rows, folder: Path, warm: bool | None = None) -> SimEvaluator:
+                    grid_rows, folder: Path, warm: bool | None = None,
+                    evaluator: type | None = None) -> SimEvaluator:
     """The evaluator of a sweep. One `Simulation` serves the synthetic reference and the
     search, so its programs compile once (an ensemble's reference, a long record, runs in a
     `Simulation` of its own, `synthesize_table`).
@@ -309,6 +310,8 @@ def build_evaluator(settings: SimSettings, reference, criterion, start: np.ndarr
       warm: compile the gains and criterion programs of `grid_rows` in the background
         (`warm_up`); default: where the backend is accelerated, where compilation, not
         simulation, decides a short sweep's start (CPU cores are busy simulating).
+      evaluator: `SimEvaluator` (default) or a subclass with its constructor
+        (`search.linear.EVALUATORS` for `settings.method`).
     """
     sim = Simulation(settings)
     _log.info("simulation: backend %s on %s", sim.backend, sim.device_summary())
@@ -321,8 +324,8 @@ def build_evaluator(settings: SimSettings, reference, criterion, start: np.ndarr
     # Each process of a jax.distributed run caches a synthetic one in its own folder.
     ref = sweep_reference(reference, settings, distributed.output_folder(Path(folder)),
                           simulation=sim)
-    return SimEvaluator(settings, ref, criterion=criterion.name, g_ref=criterion.g_ref,
-                        simulation=sim)
+    return (evaluator or SimEvaluator)(settings, ref, criterion=criterion.name,
+                                       g_ref=criterion.g_ref, simulation=sim)
 
 
 def sweep_reference(reference, settings: SimSettings, folder: Path,

@@ -48,10 +48,13 @@ class EvalResult:
     Attributes:
       criterion: shape (N,) float; +inf where diverged.
       diverged: shape (N,) bool.
+      screened: shape (N,) bool or None: rows a screen chose not to simulate
+        (`search.linear.ScreenEvaluator`): criterion +inf without having diverged.
     """
 
     criterion: np.ndarray
     diverged: np.ndarray
+    screened: np.ndarray | None = None
 
 
 class Evaluator(Protocol):
@@ -308,7 +311,10 @@ def _evaluate_many(evaluator: Evaluator, fingerprint: str, requests, cache: Node
             if crit.shape != (th.shape[0],) or div.shape != (th.shape[0],):
                 raise ValueError(f"evaluator returned shapes {crit.shape}, {div.shape} "
                                  f"for {th.shape[0]} parameter vectors")
-            div = div | ~np.isfinite(crit)     # NaN or inf also counts as diverged
+            # NaN or inf also counts as diverged, unless a screen left the row out
+            skip = (np.zeros_like(div) if res.screened is None
+                    else np.asarray(res.screened, dtype=bool).reshape(-1))
+            div = div | (~np.isfinite(crit) & ~skip)
             crit = np.where(div, np.inf, crit)
             for k, c, d in zip(seen, crit, div):
                 cache.put(k, c, d)

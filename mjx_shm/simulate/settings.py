@@ -24,6 +24,16 @@ ENSEMBLE_SEED_STRIDE = 1000
 # that settings can check an ensemble's records; `response.spectra.DEFAULT_SEGMENT_S` is it.
 WELCH_SEGMENT_S = 10.0
 ENSEMBLE_FIELDS = ("ensemble", "ensemble_transient")
+# How a parameter set's gains are obtained (`method`): "time" simulates records (the thesis's
+# way); "linear" takes them from the linearised model (`response.linear`) in
+# `linear_motions`; "screen" ranks a grid by the linear criterion and simulates the
+# `screen_top_k` best (`search.linear`). docs/linear.md says where the linear model holds.
+METHODS = ("time", "linear", "screen")
+METHOD_FIELDS = ("method", "linear_motions", "screen_top_k")
+# Motions where the linearised model equals the simulated gains within their noise at the
+# sweep's 0.3 m/s^2 rms; lateral is not one (backrest friction slips, docs/linear.md).
+LINEAR_MOTIONS = ("fore_aft", "vertical")
+SCREEN_TOP_K = 8
 _TOL = 1e-9             # relative: a length within this of a whole number of samples is one
 
 
@@ -60,6 +70,11 @@ class SimSettings:
         body's response to its still start to die away, so each analysed record is
         stationary like the bulk of a long record. Ignored when K = 1: the long record
         analyses its fade-in, as the thesis's did.
+      method: `METHODS`: "time" (records), "linear" (the linearised model's gains in
+        `linear_motions`, records elsewhere) or "screen" (grids ranked by the linear
+        criterion, the `screen_top_k` best of each simulated).
+      linear_motions: motions the linearised model serves under method linear or screen.
+      screen_top_k: rows of a grid simulated under method screen.
     """
 
     timestep: float = 1e-3
@@ -72,11 +87,15 @@ class SimSettings:
     devices: int | None = None
     ensemble: int = 1
     ensemble_transient: float = 2.0
+    method: str = "time"
+    linear_motions: tuple[str, ...] = LINEAR_MOTIONS
+    screen_top_k: int = SCREEN_TOP_K
 
     def __post_init__(self):
-        problem = self._ensemble_problem()
+        problem = self._ensemble_problem() or self._method_problem()
         if problem is not None:
             raise SettingsError(*problem)
+        object.__setattr__(self, "linear_motions", tuple(self.linear_motions))
         # plain int and float (a NumPy integer would not go into a JSON cache key)
         object.__setattr__(self, "ensemble", int(self.ensemble))
         object.__setattr__(self, "ensemble_transient", float(self.ensemble_transient))
@@ -109,6 +128,19 @@ class SimSettings:
                                 f"than the {FADE_IN_S:g} s fade-in")
         return None
 
+    def _method_problem(self) -> tuple[str, str] | None:
+        """(key, why) of bad `METHOD_FIELDS`, or None."""
+        if self.method not in METHODS:
+            return "method", f"expected one of {', '.join(METHODS)}, got {self.method!r}"
+        motions = self.linear_motions
+        if isinstance(motions, str) or not all(m in names.MOTIONS for m in motions):
+            return "linear_motions", (f"expected a list of motions ({', '.join(names.MOTIONS)}),"
+                                      f" got {motions!r}")
+        k = self.screen_top_k
+        if isinstance(k, bool) or not isinstance(k, numbers.Integral) or k < 1:
+            return "screen_top_k", f"expected an integer >= 1 (rows simulated), got {k!r}"
+        return None
+
     @property
     def welch_segment_s(self) -> float:
         """Welch segment length (s) of the gains: 10 s (0.1 Hz bins), or half the record
@@ -126,9 +158,13 @@ class SimSettings:
         return 0 if self.ensemble == 1 else int(round(self.ensemble_transient * self.sample_rate))
 
     def long_record(self) -> SimSettings:
-        """These settings with one long record (ensemble 1): what a synthetic reference, the
-        gradient refinement and the identifiability analysis simulate."""
-        return self if self.ensemble == 1 else dataclasses.replace(self, ensemble=1)
+        """These settings with one long record (ensemble 1) simulated in the time domain
+        (method "time"): what a synthetic reference, the gradient refinement and the
+        identifiability analysis simulate."""
+        if self.ensemble == 1 and self.method == "time":
+            return self
+        return dataclasses.replace(self, ensemble=1, method="time",
+                                   linear_motions=LINEAR_MOTIONS, screen_top_k=SCREEN_TOP_K)
 
     def sim_config(self):
         """The simulator's static settings (`rollout.SimConfig`, which imports JAX). Its chunk
@@ -167,12 +203,18 @@ class SimSettings:
             fade_in=FADE_IN_S, axis=names.motion_axis_letter(motion))
 
     def as_dict(self) -> dict:
-        """Every field, without the ensemble's for a long record (K = 1): the cache keys and
-        definition hashes of sweeps written before ensembles existed stay what they were."""
+        """Every field, without the ensemble's for a long record (K = 1) and the method's for
+        method "time": the cache keys and definition hashes of sweeps written before
+        ensembles and methods existed stay what they were."""
         d = dataclasses.asdict(self)
         if self.ensemble == 1:
             for k in ENSEMBLE_FIELDS:
                 d.pop(k)
+        if self.method == "time":
+            for k in METHOD_FIELDS:
+                d.pop(k)
+        else:
+            d["linear_motions"] = list(self.linear_motions)
         return d
 
     def physics(self) -> dict:

@@ -19,7 +19,7 @@ from mjx_shm.search.grid import Axis, GridError, PairGrid
 from mjx_shm.search.least_squares import LeastSquaresSettings
 from mjx_shm.search.loop import SCHEDULES, SearchSettings
 from mjx_shm.search.settings import BAND, MODES as REFINE_MODES, RefineSettings
-from mjx_shm.simulate.settings import FADE_IN_S, SettingsError, SimSettings
+from mjx_shm.simulate.settings import FADE_IN_S, METHODS, SettingsError, SimSettings
 from mjx_shm.sweep.inputs import (
     MAX_TABLE_FACTOR, ConfigError, Ctx, bundled_set, join_path, load_param_file,
     params_to_vector, table_axis,
@@ -179,7 +179,8 @@ def parse_start(ctx: Ctx, value) -> StartSpec:
 
 
 SIMULATION_KEYS = ("timestep", "duration", "sample_rate", "settle_time", "signal_seed",
-                   "backend", "ensemble", "ensemble_transient")  # the `simulation:` block
+                   "backend", "ensemble", "ensemble_transient",
+                   "method", "linear_motions", "screen_top_k")  # the `simulation:` block
 BATCH_KEYS = ("chunk_size", "devices")        # the YAML's `batch:` block
 
 
@@ -206,7 +207,11 @@ def parse_simulation(ctx: Ctx, value, batch) -> SimSettings:
         ensemble=ctx.number(d.get("ensemble", base.ensemble), p("ensemble"), low=1,
                             integer=True),
         ensemble_transient=ctx.number(d.get("ensemble_transient", base.ensemble_transient),
-                                      p("ensemble_transient")))
+                                      p("ensemble_transient")),
+        method=ctx.string(d.get("method", base.method), p("method"), METHODS),
+        linear_motions=_linear_motions(ctx, d.get("linear_motions", base.linear_motions)),
+        screen_top_k=ctx.number(d.get("screen_top_k", base.screen_top_k), p("screen_top_k"),
+                                low=1, integer=True))
     try:                    # SimSettings checks that the ensemble's records can be analysed
         spec = SimSettings(**values)
     except SettingsError as err:
@@ -228,6 +233,14 @@ def parse_simulation(ctx: Ctx, value, batch) -> SimSettings:
                                           f"criterion band up to {band_hz:g} Hz (need > "
                                           f"{2 * band_hz:g} Hz)")
     return spec
+
+
+def _linear_motions(ctx: Ctx, value) -> tuple[str, ...]:
+    """`simulation.linear_motions`: a list of motions (may be empty)."""
+    if not isinstance(value, (list, tuple)):
+        raise ctx.error("simulation.linear_motions", "expected a list of motions")
+    return tuple(ctx.string(v, f"simulation.linear_motions[{i}]", names.MOTIONS)
+                 for i, v in enumerate(value))
 
 
 def parse_criterion(ctx: Ctx, value) -> CriterionSpec:

@@ -163,12 +163,24 @@ def parse_config(data: Any, source: str | Path = "<sweep>",
             check_concurrent(config.pairs)
         except ValueError as err:
             raise ctx.error("loop.schedule", str(err)) from None
+    problem = method_problem(config)
+    if problem:
+        raise ctx.error("simulation.method", problem)
     if config.refine is not None:     # refinement needs bounds (Table 3-5) for its transform
         unbounded = [n for n in config.refine.params if n not in params_lib.GRID_TABLE]
         if unbounded:
             raise ctx.error("refine.params", f"no Table 3-5 bounds for {unbounded}; list "
                             "bounded parameters explicitly")
     return config
+
+
+def method_problem(config: SweepConfig) -> str | None:
+    """Why `simulation.method` cannot serve this sweep, or None: a screen ranks the grids of
+    the pair-wise search, and least squares asks for points, not grids."""
+    if config.simulation.method == "screen" and config.strategy != "pairwise":
+        return (f"screen ranks the grids of loop.strategy pairwise, not {config.strategy}'s "
+                f"points (use method linear or time)")
+    return None
 
 
 def load_config(path: str | Path, force: bool = False) -> SweepConfig:
@@ -190,6 +202,9 @@ def with_overrides(config: SweepConfig, *, output: str | Path | None = None,
         if strategy != config.strategy:
             config = replace(config, strategy=strategy, least_squares=(
                 LeastSquaresSettings() if strategy == "least_squares" else None))
+        problem = method_problem(config)
+        if problem:
+            raise ValueError(f"strategy {strategy}: simulation.method {problem}")
     if output is not None:
         config = replace(config, output=Path(output))
     if max_passes is not None:

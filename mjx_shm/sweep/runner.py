@@ -29,14 +29,16 @@ def build_default_evaluator(config: SweepConfig) -> Evaluator:
     """The simulator-backed evaluator (`mjx_shm.search.evaluate.build_evaluator`)."""
     try:
         from mjx_shm.search.evaluate import build_evaluator   # lazy: heavy (JAX, MuJoCo)
+        from mjx_shm.search.linear import EVALUATORS
     except ModuleNotFoundError as err:
-        if err.name != "mjx_shm.search.evaluate":
+        if err.name not in ("mjx_shm.search.evaluate", "mjx_shm.search.linear"):
             raise
         raise ValueError("the simulator-backed evaluator (mjx_shm.search.evaluate) is not "
                          "available in this installation") from err
     return build_evaluator(config.simulation, config.reference, config.criterion,
                            config.start_theta(), [g.size + 1 for g in config.pairs],
-                           Path(config.output))
+                           Path(config.output),
+                           evaluator=EVALUATORS[config.simulation.method])
 
 
 class Terminated(KeyboardInterrupt):
@@ -67,7 +69,13 @@ def preflight(config: SweepConfig, out: Path, restart: bool = False) -> None:
     # Welch segments are min(10 s, duration / 2) long (search.evaluate.welch_for): short runs have
     # coarse bins that the criterion band (0.25, 8] Hz barely samples. Allowed (tests use
     # them), never silently.
-    bin_hz = 1.0 / min(10.0, config.simulation.duration / 2)
+    sim = config.simulation
+    if sim.method != "time" and "lateral" in sim.linear_motions:
+        log.warning("simulation.linear_motions includes lateral: at 0.3 m/s^2 rms the "
+                    "linearised model is not the model's lateral response (the backrest "
+                    "friction slips; docs/linear.md), so method %s there evaluates another "
+                    "model", sim.method)
+    bin_hz = 1.0 / min(10.0, sim.duration / 2)
     if bin_hz > MAX_BIN_HZ:
         log.warning("simulation.duration %g s gives %.2g Hz frequency bins (coarser than "
                     "%g Hz): the criterion sees few bins; the thesis analyses 40 s (0.1 Hz)",

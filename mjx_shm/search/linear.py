@@ -1,0 +1,180 @@
+"""Evaluators on the linearised model (`simulation.method: linear` and `screen`, issue 33).
+
+`LinearEvaluator` is `evaluate.SimEvaluator` with the gains of `settings.linear_motions`
+taken from the linearised model (`response.linear`: settle, exact Jacobians of the step,
+frequency response on the gains' bins) instead of simulated records; other motions are
+simulated as before. Its gains are the small-amplitude limit of the model: equal to the
+simulated ones within their seed-to-seed noise in vertical and fore-aft motion at
+0.3 m/s^2 rms, not in lateral motion, where the backrest friction slips (docs/linear.md).
+
+`ScreenEvaluator` keeps the simulated answer and uses the linear model to choose what to
+simulate: each request of a screened motion is ranked by its linear criterion, the
+`settings.screen_top_k` best rows are simulated and scored as `SimEvaluator` scores them,
+and the other rows score +inf, marked `screened` (not simulated, not diverged:
+nodes.parquet holds them with criterion inf and diverged false), so a grid search chooses
+among simulated rows only. docs/linear.md has the ranks the time-domain best nodes took in measured grids.
+
+A parameter set whose linear model is not finite, or has a mode growing by more than e over
+the record (`settings.duration`), counts as diverged.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from mjx_shm.model import names
+from mjx_shm.response import linear, spectra
+from mjx_shm.search.evaluate import SimEvaluator, bucket_rows
+from mjx_shm.search.loop import EvalResult
+from mjx_shm.search.settings import BAND
+
+_log = logging.getLogger(__name__)
+
+MAX_GROWTH = 1.0     # e-folds over the record: a faster-growing linear mode counts as diverged
+LINEAR_SOURCE = "model_linear"   # gains.parquet `source` of rows from the linearised model
+
+
+class LinearEvaluator(SimEvaluator):
+    """`SimEvaluator` whose `settings.linear_motions` come from the linearised model.
+
+    linearizer: a `linear.Linearizer` to use (default: one for `settings`, a thread per core).
+    """
+
+    def __init__(self, settings, reference, criterion: str = "new", g_ref: float | None = None,
+                 band=BAND, simulation=None, linearizer: linear.Linearizer | None = None):
+        super().__init__(settings, reference, criterion=criterion, g_ref=g_ref, band=band,
+                         simulation=simulation)
+        self.linear_motions = tuple(settings.linear_motions)
+        self.linearizer = linearizer or linear.Linearizer(settings.sim_config())
+        self._band_mask = np.asarray(spectra.band_mask(self.freqs, *self.band))
+
+    def _is_linear(self, motion: str) -> bool:
+        return motion in self.linear_motions
+
+    def linear_gains(self, requests, mask=None) -> list[tuple[spectra.GainsArrays, np.ndarray]]:
+        """(gains, diverged) of (motion, thetas) requests from the linearised model; each
+        distinct parameter set is linearised once for all its motions; bins outside `mask`
+        (default: all) are nan; a diverged set's gains are nan."""
+        requests = [(m, np.atleast_2d(np.asarray(t, dtype=float))) for m, t in requests]
+        if not requests:
+            return []
+        rows = np.concatenate([t for _, t in requests])
+        unique, inverse = np.unique(rows, axis=0, return_inverse=True)
+        inverse = np.reshape(inverse, -1)
+        ss = self.linearizer.state_space(unique)
+        growth = ss.growth_rate() * self.settings.duration
+        bad = ~ss.finite() | ~(growth <= MAX_GROWTH)
+        if bad.any():
+            _log.warning("linear model: %d of %d parameter sets not finite or unstable (a mode "
+                         "grows by more than e over %g s); scored +inf", int(bad.sum()),
+                         len(unique), self.settings.duration)
+        motions = [m for m in names.MOTIONS if any(m == r for r, _ in requests)]
+        by_motion = linear.gains(ss, self.freqs, motions, mask)
+        out, start = [], 0
+        for motion, thetas in requests:
+            idx = inverse[start:start + len(thetas)]
+            start += len(thetas)
+            g = by_motion[motion]
+            nan = np.where(bad[idx], np.nan, 1.0)[:, None, None, None]
+            out.append((spectra.GainsArrays(g.freqs, g.gain[idx] * nan, g.phase_deg[idx] * nan,
+                                            g.coherence[idx] * nan), bad[idx]))
+        return out
+
+    def _split(self, requests):
+        lin = [i for i, (m, _) in enumerate(requests) if self._is_linear(m)]
+        sim = [i for i, (m, _) in enumerate(requests) if not self._is_linear(m)]
+        return lin, sim
+
+    def gains_many(self, requests):
+        """(gains, diverged) of several (motion, thetas) requests: linear motions from the
+        linearised model (every bin), the others simulated together."""
+        lin, sim = self._split(requests)
+        out = [None] * len(requests)
+        for i, r in zip(lin, self.linear_gains([requests[i] for i in lin])):
+            out[i] = r
+        for i, r in zip(sim, super().gains_many([requests[i] for i in sim]) if sim else []):
+            out[i] = r
+        return out
+
+    def linear_criteria(self, requests) -> list[EvalResult]:
+        """Criteria of (motion, thetas) requests from the linearised model (band bins only)."""
+        out = []
+        for (motion, _), (g, bad) in zip(requests, self.linear_gains(requests, self._band_mask)):
+            n = len(bad)
+            crit = np.asarray(self._criterion(bucket_rows(g.gain), self.reference_gains(motion),
+                                              motion), dtype=float)[:n]
+            crit = np.where(bad | ~np.isfinite(crit), np.inf, crit)
+            out.append(EvalResult(criterion=crit, diverged=bad | ~np.isfinite(crit)))
+        return out
+
+    def evaluate_many(self, requests) -> list[EvalResult]:
+        lin, sim = self._split(requests)
+        out = [None] * len(requests)
+        for i, r in zip(lin, self.linear_criteria([requests[i] for i in lin])):
+            out[i] = r
+        for i, r in zip(sim, super().evaluate_many([requests[i] for i in sim]) if sim else []):
+            out[i] = r
+        return out
+
+    def gains_table(self, thetas, node_ids):
+        """`SimEvaluator.gains_table`, the linear motions' rows labelled `LINEAR_SOURCE`."""
+        df = super().gains_table(thetas, node_ids)
+        linear_rows = (df["source"] == "model") & df["motion"].isin(self.linear_motions)
+        df.loc[linear_rows, "source"] = LINEAR_SOURCE
+        return df
+
+    def close(self, kill: bool = False) -> None:
+        self.linearizer.close()
+        super().close(kill=kill)
+
+
+class ScreenEvaluator(SimEvaluator):
+    """`SimEvaluator` that simulates, of each request in `settings.linear_motions`, only the
+    `settings.screen_top_k` rows with the lowest linear criterion (module docstring).
+
+    linearizer: as `LinearEvaluator`'s.
+    """
+
+    def __init__(self, settings, reference, criterion: str = "new", g_ref: float | None = None,
+                 band=BAND, simulation=None, linearizer: linear.Linearizer | None = None):
+        super().__init__(settings, reference, criterion=criterion, g_ref=g_ref, band=band,
+                         simulation=simulation)
+        self.linear = LinearEvaluator(settings, reference, criterion=criterion, g_ref=g_ref,
+                                      band=band, simulation=self.sim, linearizer=linearizer)
+        self.top_k = int(settings.screen_top_k)
+
+    def evaluate_many(self, requests) -> list[EvalResult]:
+        requests = [(m, np.atleast_2d(np.asarray(t, dtype=float))) for m, t in requests]
+        screened = [i for i, (m, t) in enumerate(requests)
+                    if self.linear._is_linear(m) and len(t) > self.top_k]
+        ranked = dict(zip(screened, self.linear.linear_criteria(
+            [requests[i] for i in screened])))
+        picks = {i: np.sort(np.argsort(ranked[i].criterion, kind="stable")[:self.top_k])
+                 for i in screened}
+        asked = [(m, t[picks[i]] if i in picks else t) for i, (m, t) in enumerate(requests)]
+        results = super().evaluate_many(asked)
+        out = []
+        for i, ((motion, thetas), res) in enumerate(zip(requests, results)):
+            if i not in picks:
+                out.append(res)
+                continue
+            crit, div = np.full(len(thetas), np.inf), np.zeros(len(thetas), bool)
+            crit[picks[i]], div[picks[i]] = res.criterion, res.diverged
+            screened = np.ones(len(thetas), bool)
+            screened[picks[i]] = False                       # not simulated, not diverged
+            best = picks[i][int(np.argmin(res.criterion))]
+            _log.info("screen: %s, %d rows, the %d best by the linear criterion simulated; the "
+                      "simulated best is linear rank %d", motion, len(thetas), len(picks[i]),
+                      int(np.flatnonzero(np.argsort(ranked[i].criterion, kind="stable")
+                                         == best)[0]) + 1)
+            out.append(EvalResult(criterion=crit, diverged=div, screened=screened))
+        return out
+
+    def close(self, kill: bool = False) -> None:
+        self.linear.linearizer.close()
+        super().close(kill=kill)
+
+
+EVALUATORS = {"time": SimEvaluator, "linear": LinearEvaluator, "screen": ScreenEvaluator}
