@@ -1,0 +1,174 @@
+"""`simulation.method: linear` and `screen` (search/linear.py): the YAML keys, the evaluators'
+routing against the time-domain evaluator and the linearised gains computed directly, and a
+screen's rows through the search's cache.
+
+Native backend at tiny settings (4 s records at 50 Hz: 2 s Welch segments); the reference is
+synthesised once from thesis_grid (noise 0).
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import logging
+
+import numpy as np
+import pytest
+
+from mjx_shm.criterion import criteria, reference as reference_lib
+from mjx_shm.model import names, params
+from mjx_shm.response import linear, spectra
+from mjx_shm.search import evaluate, loop
+from mjx_shm.search import linear as linear_search
+from mjx_shm.search.settings import BAND
+from mjx_shm.simulate import native
+from mjx_shm.simulate.settings import SimSettings
+from mjx_shm.sweep import runner
+from mjx_shm.sweep.config import ConfigError, parse_config, with_overrides
+
+THETA = params.get_set("thesis_grid").to_array()
+SETTINGS = SimSettings(duration=4.0, sample_rate=50.0, settle_time=1.0, backend="native")
+SWEEP = {
+    "name": "lin",
+    "reference": {"synthetic": {"params": "thesis_grid", "seed": 1, "noise": 0.05}},
+    "start": "thesis_initial",
+    "simulation": {"duration": 12.0, "sample_rate": 50.0, "settle_time": 1.5},
+    "pairs": [{"motion": "vertical", "params": ["Sp", "Ds"],
+               "grid": {"Sp": {"values": [80000, 95000]}, "Ds": {"values": [0, 750]}}},
+              {"motion": "lateral", "params": ["Swx", "Dwx"],
+               "grid": {"Swx": {"values": [500, 2000]}, "Dwx": {"values": [0, 10]}}}],
+    "loop": {"strategy": "pairwise", "max_passes": 1},
+}
+
+
+def _sweep(**simulation):
+    d = copy.deepcopy(SWEEP)
+    d["simulation"].update(simulation)
+    return d
+
+
+def test_method_keys_parse_and_leave_old_hashes_alone():
+    base = parse_config(_sweep())
+    assert base.simulation.method == "time"
+    assert parse_config(_sweep(method="time")).definition_hash() == base.definition_hash()
+    lin = parse_config(_sweep(method="linear", linear_motions=["vertical"]))
+    assert lin.simulation.linear_motions == ("vertical",)
+    assert lin.definition_hash() != base.definition_hash()
+    screen = parse_config(_sweep(method="screen", screen_top_k=3))
+    assert screen.simulation.screen_top_k == 3
+    assert screen.definition_hash() != lin.definition_hash()
+    # what synthetic references and the identify step simulate: records
+    assert lin.simulation.long_record().method == "time"
+    assert lin.simulation.long_record().physics() == base.simulation.physics()
+
+
+@pytest.mark.parametrize("simulation, where, text", [
+    ({"method": "lineer"}, "simulation.method", "did you mean 'linear'"),
+    ({"method": "linear", "linear_motions": "vertical"}, "simulation.linear_motions",
+     "a list of motions"),
+    ({"method": "linear", "linear_motions": ["vertikal"]}, "simulation.linear_motions[0]",
+     "did you mean 'vertical'"),
+    ({"method": "screen", "screen_top_k": 0}, "simulation.screen_top_k", ">= 1"),
+])
+def test_method_errors_name_the_key(simulation, where, text):
+    with pytest.raises(ConfigError) as err:
+        parse_config(_sweep(**simulation), source="s.yaml")
+    assert str(err.value).startswith(f"s.yaml: {where}: ") and text in str(err.value)
+
+
+def test_screen_needs_the_pairwise_search():
+    d = _sweep(method="screen")
+    d["loop"] = {"strategy": "least_squares"}
+    with pytest.raises(ConfigError, match="simulation.method: screen ranks the grids"):
+        parse_config(d, source="s.yaml")
+    config = parse_config(_sweep(method="screen"))
+    with pytest.raises(ValueError, match="screen ranks the grids"):
+        with_overrides(config, strategy="least_squares")
+
+
+def test_linear_lateral_is_warned_about(tmp_path, caplog):
+    config = parse_config(_sweep(method="linear", linear_motions=["vertical", "lateral"]))
+    with caplog.at_level(logging.WARNING):
+        runner.preflight(config, tmp_path / "out")
+    assert "linear_motions includes lateral" in caplog.text
+    caplog.clear()
+    with caplog.at_level(logging.WARNING):
+        runner.preflight(parse_config(_sweep(method="linear")), tmp_path / "out2")
+    assert "lateral" not in caplog.text
+
+
+needs_cc = pytest.mark.skipif(native.compiler() is None, reason="no C compiler")
+
+
+@pytest.fixture(scope="module")
+def time_eval(tmp_path_factory):
+    df, _ = evaluate.synthesize_table(THETA, SETTINGS, 0, 0.0, "thesis_grid")
+    path = tmp_path_factory.mktemp("ref") / "ref.parquet"
+    reference_lib.write_reference(df, path, synthetic=True, meta={})
+    ev = evaluate.SimEvaluator(SETTINGS, reference_lib.load_reference(path))
+    yield ev
+    ev.close()
+
+
+@pytest.fixture(scope="module")
+def linearizer():
+    out = linear.Linearizer(SETTINGS.sim_config(), threads=2)
+    yield out
+    out.close()
+
+
+def _thetas():
+    t = np.repeat(THETA[None], 5, axis=0)
+    t[:, names.PARAM_INDEX["Sp"]] = [60000, 80000, 95000, 110000, 130000]
+    return t
+
+
+@needs_cc
+def test_linear_evaluator_routes_motions(time_eval, linearizer):
+    """Linear motions score the linear gains (computed here directly), others exactly what
+    the time-domain evaluator scores; the gains table labels the linear rows; a set beyond
+    the explicit step's stability limit counts as diverged."""
+    settings = dataclasses.replace(SETTINGS, method="linear")
+    ev = linear_search.LinearEvaluator(settings, time_eval.reference, simulation=time_eval.sim,
+                                       linearizer=linearizer)
+    thetas = _thetas()
+    unstable = THETA.copy()
+    unstable[names.PARAM_INDEX["Sp"]] = 1e9
+    got = ev.evaluate_many([("vertical", np.vstack([thetas, unstable])), ("lateral", thetas)])
+    freqs = time_eval.freqs
+    mask = np.asarray(spectra.band_mask(freqs, *BAND))
+    g = linear.gains(linearizer.state_space(thetas), freqs, ("vertical",), mask)["vertical"]
+    want = criteria.new_criterion(g.gain, time_eval.reference_gains("vertical"), freqs,
+                                  "vertical", band=BAND)
+    np.testing.assert_allclose(got[0].criterion[:5], np.asarray(want), rtol=1e-12)
+    assert got[0].diverged.tolist() == [False] * 5 + [True] and got[0].criterion[5] == np.inf
+    assert np.argmin(got[0].criterion) == 2                  # the reference's own Sp
+    lateral = time_eval.evaluate("lateral", thetas)
+    np.testing.assert_array_equal(got[1].criterion, lateral.criterion)
+    df = ev.gains_table(THETA[None], [0])
+    sources = df.groupby("motion")["source"].agg(lambda s: sorted(set(s)))
+    assert sources["vertical"] == ["model_linear", "reference_synthetic"]
+    assert sources["lateral"] == ["model", "reference_synthetic"]
+    lin_rows = df[df["source"] == "model_linear"]
+    assert np.all(lin_rows["coherence"] == 1.0)
+
+
+@needs_cc
+def test_screen_simulates_the_best_rows_by_the_linear_criterion(time_eval, linearizer):
+    """Of 5 vertical rows, the 2 with the lowest linear criterion are simulated and score as
+    the time-domain evaluator scores them; the others score +inf, screened and not diverged,
+    also through the search's cache; requests of at most top_k rows are all simulated."""
+    settings = dataclasses.replace(SETTINGS, method="screen", screen_top_k=2)
+    ev = linear_search.ScreenEvaluator(settings, time_eval.reference, simulation=time_eval.sim,
+                                       linearizer=linearizer)
+    thetas = _thetas()
+    lin = ev.linear.linear_criteria([("vertical", thetas)])[0].criterion
+    best = np.sort(np.argsort(lin)[:2])
+    crit, div, _, _ = loop._evaluate_many(ev, "fp", [("vertical", thetas)], loop.NodeCache())[0]
+    want = time_eval.evaluate("vertical", thetas[best]).criterion
+    np.testing.assert_array_equal(crit[best], want)
+    others = np.setdiff1d(np.arange(5), best)
+    assert np.all(np.isinf(crit[others])) and not div.any()
+    small = ev.evaluate("vertical", thetas[:2])
+    np.testing.assert_array_equal(small.criterion, time_eval.evaluate("vertical",
+                                                                     thetas[:2]).criterion)
