@@ -10,6 +10,12 @@ import importlib
 import os
 import sys
 
+# One BLAS thread unless the user says otherwise: the CPU work runs on threads of its own
+# (native backend, the linearised model's passes), and OpenBLAS's threads on top of them
+# oversubscribe the cores (the linear evaluator's frequency responses ran 2-4x slower with
+# them on the 2-core machine, bench/LINEAR.md). Read by OpenBLAS when NumPy loads.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 _COMMAND_MODULES = (
     "mjx_shm.model.commands",      # params, view, render
     "mjx_shm.simulate.commands",   # simulate

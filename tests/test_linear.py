@@ -78,7 +78,7 @@ def test_dual_numbers_equal_jax_jacfwd_on_the_contact_law(lin, ss, theta, pair, 
     a sideways slip velocity (slipping at the Coulomb cap)."""
     p = lin.geom.names.index(pair)
     consts = lin.geom.pair(p)
-    k, c = (float(a[0, p]) for a in lin.native._coefficients(theta[None]))
+    k, c = (float(a[0, p]) for a in lin.native.coefficients(theta[None]))
     x = _pair_inputs(lin, ss, p)
     x = np.concatenate([x, [1e-3, -2e-3, 5e-4, 0.02, 0.01, -0.03]])     # platform d, v
     if slip:
@@ -114,7 +114,7 @@ def _c_step(lin, theta):
     fn = lin.native._lib.shm_step
     fn.restype = None
     stiff, damp = lin.native.joint_arrays(theta)
-    k, c = (np.ascontiguousarray(a[0]) for a in lin.native._coefficients(theta[None]))
+    k, c = (np.ascontiguousarray(a[0]) for a in lin.native.coefficients(theta[None]))
     ptr = ctypes.POINTER(ctypes.c_double)
 
     def step(x, u):

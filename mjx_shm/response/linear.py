@@ -82,6 +82,11 @@ class StateSpace:
     def n_sets(self) -> int:
         return self.a.shape[0]
 
+    def rows(self, index) -> StateSpace:
+        """The sets `index` (a slice or index array) of this batch."""
+        return dataclasses.replace(self, **{f: getattr(self, f)[index] for f in (
+            "a", "b_disp", "b_vel", "c", "settled", "residual", "settle_time")})
+
     def finite(self) -> np.ndarray:
         """(S,) bool: every matrix entry finite."""
         return np.all([np.isfinite(m).all(axis=(1, 2)) for m in
@@ -158,29 +163,42 @@ class Linearizer:
         """Settles each row of `thetas` (N, 32) and linearises its step (module docstring)."""
         thetas = np.atleast_2d(np.asarray(thetas, dtype=np.float64))
         q, z, t_settle = self.native.settle_rows(thetas)
-        tm, n_pairs = self.tree, self.geom.n_pairs
-        x = np.concatenate([q, np.zeros((len(thetas), tm.nv)), z.reshape(len(thetas), -1)],
-                           axis=1)
+        n_rows = len(thetas)
+        x = np.concatenate([q, np.zeros((n_rows, self.tree.nv)), z.reshape(n_rows, -1)], axis=1)
         joints = [self.native.joint_arrays(t) for t in thetas]
         stiff = np.stack([j[0] for j in joints])
         damp = np.stack([j[1] for j in joints])
-        k, c = self.native._coefficients(thetas)
-        chunks = [slice(i, i + self.rows_per_pass)
-                  for i in range(0, len(thetas), self.rows_per_pass)]
-        jobs = [(x[s], stiff[s], damp[s], k[s], c[s]) for s in chunks]
-        if self.native.threads == 1 or len(jobs) == 1:
-            parts = [self._linearise(*job) for job in jobs]
-        else:
-            if self._pool is None:
-                self._pool = cf.ThreadPoolExecutor(self.native.threads,
-                                                   thread_name_prefix="mjx_shm-linear")
-            parts = list(self._pool.map(lambda job: self._linearise(*job), jobs))
+        k, c = self.native.coefficients(thetas)
+        size = max(1, min(self.rows_per_pass, -(-n_rows // self.native.threads)))
+        chunks = [slice(i, i + size) for i in range(0, n_rows, size)]
+        parts = self.map(lambda s: self._linearise(x[s], stiff[s], damp[s], k[s], c[s]), chunks)
         cat = lambda i: np.concatenate([p[i] for p in parts])             # noqa: E731
         n = self.n_state
         jac = cat(1)
         return StateSpace(a=jac[:, :n, :n], b_disp=jac[:, :n, n:n + 3],
                           b_vel=jac[:, :n, n + 3:], c=jac[:, n:, :n], dt=self.config.timestep,
                           settled=x, residual=cat(0)[:, :n] - x, settle_time=t_settle)
+
+    def map(self, fn, items) -> list:
+        """fn over items on the linearizer's threads (in this thread for one item)."""
+        items = list(items)
+        if self.native.threads == 1 or len(items) == 1:
+            return [fn(item) for item in items]
+        if self._pool is None:
+            self._pool = cf.ThreadPoolExecutor(self.native.threads,
+                                               thread_name_prefix="mjx_shm-linear")
+        return list(self._pool.map(fn, items))
+
+    def gains(self, ss: StateSpace, freqs, motions=names.MOTIONS, mask=None
+              ) -> dict[str, spectra.GainsArrays]:
+        """`gains` of `ss`, its sets in chunks over the threads (LAPACK releases the GIL)."""
+        n = ss.n_sets
+        size = max(1, -(-n // self.native.threads))
+        parts = self.map(lambda s: gains(ss.rows(s), freqs, motions, mask),
+                         [slice(i, i + size) for i in range(0, n, size)])
+        return {m: spectra.GainsArrays(parts[0][m].freqs, *(
+            np.concatenate([getattr(p[m], f) for p in parts])
+            for f in ("gain", "phase_deg", "coherence"))) for m in motions}
 
     def _linearise(self, x, stiff, damp, k, c):
         """One dual-number pass over the step of B rows: (values (B, n + 18), Jacobian

@@ -71,7 +71,7 @@ class LinearEvaluator(SimEvaluator):
                          "grows by more than e over %g s); scored +inf", int(bad.sum()),
                          len(unique), self.settings.duration)
         motions = [m for m in names.MOTIONS if any(m == r for r, _ in requests)]
-        by_motion = linear.gains(ss, self.freqs, motions, mask)
+        by_motion = self.linearizer.gains(ss, self.freqs, motions, mask)
         out, start = [], 0
         for motion, thetas in requests:
             idx = inverse[start:start + len(thetas)]

@@ -32,7 +32,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from mjx_shm.model import params as params_lib
+from mjx_shm.model import names, params as params_lib
 from mjx_shm.simulate import codegen, fused, signal as signal_lib, tree
 from mjx_shm.simulate.backend import Batch, CpuBackend
 from mjx_shm.simulate.rollout import ModelSetup, Responses, SimConfig, cardan_xyz, signal_record
@@ -178,9 +178,18 @@ class NativeSimulator(ModelSetup):
         params_lib.apply_params_mj(m, np.asarray(theta, dtype=float), self.param_map)
         return m
 
-    def _coefficients(self, thetas):
-        k, c = params_lib.contact_coefficients(np.atleast_2d(thetas), self.fixed)
-        return np.asarray(k, dtype=np.float64), np.asarray(c, dtype=np.float64)
+    def coefficients(self, thetas) -> tuple[np.ndarray, np.ndarray]:
+        """Contact stiffness and damping (N, P) of each row (`params.contact_coefficients`)
+        in NumPy float64: a parameter's value or the fixed feet value per pair (no JAX
+        program compiled per batch size)."""
+        thetas = np.atleast_2d(np.asarray(thetas, dtype=np.float64))
+
+        def col(name, value):
+            return (thetas[:, names.PARAM_INDEX[name]] if name else
+                    np.full(len(thetas), float(value)))
+        k = [col(p[3], self.fixed.feet_stiffness) for p in names.CONTACT_PAIRS]
+        c = [col(p[4], self.fixed.feet_damping) for p in names.CONTACT_PAIRS]
+        return np.stack(k, axis=1), np.stack(c, axis=1)
 
     def _settle_row(self, stiff, damp, k, c):
         """Settled (qpos, friction deflections, settle time) from the model's qpos0."""
@@ -202,17 +211,21 @@ class NativeSimulator(ModelSetup):
         return out[:, :3], out[:, 3:].reshape(-1, 3, 3), pelvis
 
     def joint_arrays(self, theta) -> tuple[np.ndarray, np.ndarray]:
-        """This row's joint stiffness (njnt,) and dof damping (nv,), as the step reads them."""
-        m = self.row_model(theta)
-        return (np.ascontiguousarray(m.jnt_stiffness, dtype=np.float64),
-                np.ascontiguousarray(m.dof_damping, dtype=np.float64))
+        """This row's joint stiffness (njnt,) and dof damping (nv,), as the step reads them:
+        `row_model`'s values without copying the model (2 ms per copy)."""
+        theta, pm = np.asarray(theta, dtype=np.float64), self.param_map
+        stiff = np.array(self.base.jnt_stiffness, dtype=np.float64)
+        damp = np.array(self.base.dof_damping, dtype=np.float64)
+        stiff[list(pm.stiff_jnt)] = theta[list(pm.stiff_param)]
+        damp[list(pm.damp_dof)] = theta[list(pm.damp_param)]
+        return stiff, damp
 
     def settle_rows(self, thetas) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Each row settled as `simulate_rows` settles it, rows over the threads: (qpos
         (N, nq), friction deflections (N, P, 3), settle time (N,)); what a linearisation
         about the settled state starts from (`response.linear`)."""
         thetas = np.atleast_2d(np.asarray(thetas, dtype=np.float64))
-        k, c = self._coefficients(thetas)
+        k, c = self.coefficients(thetas)
 
         def one(i):
             return self._settle_row(*self.joint_arrays(thetas[i]), np.ascontiguousarray(k[i]),
@@ -250,7 +263,7 @@ class NativeSimulator(ModelSetup):
                              "signal indices")
         motion = [tuple(np.ascontiguousarray(x, dtype=np.float64)
                         for x in signal_lib.translation(s)) for s in signals]
-        k, c = self._coefficients(thetas)
+        k, c = self.coefficients(thetas)
         jobs = [(thetas[i], np.ascontiguousarray(k[i]), np.ascontiguousarray(c[i]),
                  *motion[which[i]]) for i in range(len(thetas))]
         rows = self._map(lambda job: self._row(*job), jobs)
