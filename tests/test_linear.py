@@ -227,3 +227,40 @@ def test_gains_layout_and_band_mask(ss):
                             3)
     h = linear.frequency_response(ss, freqs[mask])
     np.testing.assert_allclose(h, direct, rtol=1e-8, atol=1e-10 * np.abs(direct).max())
+
+
+def test_a_backrest_settled_at_its_coulomb_limit_is_linearised_sticking(lin):
+    """thesis_grid with Sto = Swt = 20000 settles with both backrest contacts exactly at
+    their Coulomb limit, where the step is not differentiable. Linearised sticking (elastic
+    shakedown), the linear gains equal the nonlinear run's at 0.03 m/s^2 rms (40 s) within
+    1 % median in vertical and fore-aft motion; the slipping branch missed by 1-55 % on such
+    sets (docs/linear.md)."""
+    theta = params.get_set("thesis_grid").to_array()
+    theta[names.PARAM_INDEX["Sto"]] = theta[names.PARAM_INDEX["Swt"]] = 20000.0
+    ss = lin.state_space(theta[None])
+    geom = lin.geom
+    k, c = lin.native.coefficients(theta[None])
+    for pair in ("C2_lower", "C2_upper"):                 # at the cap: |F_t| = mu F_n
+        p = geom.names.index(pair)
+        x = _pair_inputs(lin, ss, p)
+        out = contact.pair_contact(geom.pair(p), tuple(x[:3]), tuple(
+            tuple(x[3 + 3 * r:6 + 3 * r]) for r in range(3)), (0.0,) * 3, (0.0,) * 3,
+            (0.0,) * 3, (0.0,) * 3, (0.0,) * 3, float(k[0, p]), float(c[0, p]), tuple(x[18:21]),
+            lin.config.contact_law, lin.config.timestep)
+        force, normal = np.array(out["force"]), np.array(out["normal"])
+        tangential = np.linalg.norm(force - force.dot(normal) * normal)
+        np.testing.assert_allclose(tangential, geom.friction[p] * out["normal_force"],
+                                   rtol=1e-6)
+    welch = spectra.WelchConfig.default(100.0)
+    freqs = welch.freqs()
+    band = np.asarray(spectra.band_mask(freqs, 0.25, 8.0))
+    lin_gains = linear.gains(ss, freqs, ("fore_aft", "vertical"))
+    for motion in ("fore_aft", "vertical"):
+        sig = signal.random_vibration(duration=40.0, rms=0.03, seed=names.MOTION_AXIS[motion],
+                                      axis=names.motion_axis_letter(motion))
+        resp = lin.native.simulate(theta, sig)
+        g = np.asarray(spectra.gains_for_responses(resp.platform, resp.segments, welch).gain)
+        d = names.DOFS.index(names.REQUIRED_DOFS[motion][0])
+        for s in range(3):
+            rel = g[0, s, d, band] / lin_gains[motion].gain[0, s, d, band] - 1.0
+            assert np.median(np.abs(rel)) < GAINS_MEDIAN_RTOL, (motion, s)

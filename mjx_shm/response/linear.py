@@ -28,6 +28,16 @@ leakage, transients or nonlinearity, and with coherence 1. H is evaluated by the
 form of A (`numpy.linalg.eig`, batched over parameter sets); a set whose modal form is not
 accurate at two check frequencies (nearly defective A) is solved directly at every bin.
 
+Contacts are linearised sticking. A settled contact below its Coulomb limit sticks, and its
+derivative is the shear spring's; one exactly at the limit (the backrest of some parameter
+sets settles there: it slid while settling and stopped at the cap) is not differentiable,
+and the slipping branch is not its small-amplitude motion either: after the first loading
+increment slips, the oscillating shear force stays within the cap (elastic shakedown), so it
+sticks. Measured: for the 4 of 16 random grid sets whose backrest settled at the cap, the
+slipping branch missed the simulated gains at 0.03 m/s^2 rms by 1-55 % (median over the
+band), the sticking one by <= 1 % (docs/linear.md). So the step is differentiated with the
+friction coefficients at `STICKING_FRICTION` (values of the settled state are unchanged).
+
 It is the small-amplitude limit of the model. Where the seat motion makes contacts slip
 (lateral motion at 0.3 m/s^2 rms: the backrest friction near its Coulomb limit) it is not
 the model's response; docs/linear.md has the measured agreement.
@@ -46,6 +56,9 @@ from mjx_shm.simulate import fused, native, tree
 from mjx_shm.simulate.rollout import SimConfig
 
 N_OUTPUTS = len(names.RESPONSE_SEGMENTS) * len(names.DOFS)   # 18: segment-major, DOFS order
+# Friction coefficient of every pair in the linearised step: the Coulomb cap out of reach, so
+# each touching contact is linearised sticking (its shear spring; module docstring).
+STICKING_FRICTION = 1e12
 ROWS_PER_PASS = 64        # parameter sets per dual-number pass (amortises its Python cost)
 MODAL_RTOL = 1e-8         # modal H against a direct solve at the check bins
 
@@ -65,7 +78,8 @@ class StateSpace:
       c: (S, 18, n) d y_s / d x_s.
       dt: physics step (s).
       settled: (S, n) the state linearised about (qvel = 0).
-      residual: (S, n) step(settled) - settled: how far from rest settling stopped.
+      residual: (S, n) step(settled) - settled, contacts sticking: how far from rest
+        settling stopped.
       settle_time: (S,) s the settling took.
     """
 
@@ -122,7 +136,8 @@ class Linearizer:
         self.native = native.NativeSimulator(config, model, fixed, threads=threads)
         self.tree = self.native.tree
         self.geom = self.native.geom
-        self._pairs = [self.geom.pair(p) for p in range(self.geom.n_pairs)]
+        self._pairs = [dict(self.geom.pair(p), friction=STICKING_FRICTION)
+                       for p in range(self.geom.n_pairs)]
         self._bodies = [int(b) for b in self.native.response_bodies]
         self.rows_per_pass = int(rows_per_pass)
         self.n_state = self.tree.nq + self.tree.nv + 3 * self.geom.n_pairs
@@ -136,8 +151,9 @@ class Linearizer:
 
     # ---- the step on any scalar type ----------------------------------------------------
     def step(self, q, v, z, stiff, damp, k, c, px, pv):
-        """One physics step (the native step's program, `native.step_source`): tuples of
-        scalars in, (next q, v, z as flat tuples, kinematics of the state it started from)."""
+        """One physics step (the native step's program, `native.step_source`, with every
+        contact sticking: `STICKING_FRICTION`): tuples of scalars in, (next q, v, z as flat
+        tuples, kinematics of the state it started from)."""
         tm = self.tree
         kin = tree.kinematics(tm, q)
         vel, acc = tree.velocities(tm, kin, v)
