@@ -9,7 +9,12 @@ Subcommands (each writes DIR/linear_<name>.json and prints markdown tables):
 - `agreement`: thesis_grid and random grid sets (Table 3-5 nodes, every parameter drawn),
   each shaken for 40 s at 0.3 m/s^2 rms with `--seeds` excitation seeds and once at
   0.03 m/s^2: per motion and required channel, the median over the criterion band of
-  |G_time / G_linear - 1| against the seed-to-seed median |G_seed_a / G_seed_b - 1|;
+  |G_time / G_linear - 1| against the seed-to-seed median |G_seed_a / G_seed_b - 1|, and the
+  difference split in two: the Welch estimate of the state-space model's own simulated
+  response against its exact H (the estimator: leakage, transients), and the model's against
+  that estimate (the nonlinearity);
+- `slip`: friction use |F_t| / (mu F_n) of each contact at rest and the share of recorded
+  samples at the Coulomb cap, thesis_grid, each motion at 0.3 and 0.03 m/s^2 (MuJoCo C);
 - `screen`: one pass of sweeps/thesis.yaml's pair-wise search (its SYNTHETIC reference, the
   time-domain criterion choosing), each grid also ranked by the linear criterion: the linear
   rank of the time-domain best node and of the time-domain top 3, per grid and motion.
@@ -17,7 +22,7 @@ Subcommands (each writes DIR/linear_<name>.json and prints markdown tables):
 The CLI runs with one OpenBLAS thread unless OPENBLAS_NUM_THREADS says otherwise (mjx_shm/cli.py);
 this script does not set it: run it with OPENBLAS_NUM_THREADS=1 to measure what a sweep gets.
 
-Usage: python bench/linear_bench.py speed|agreement|screen --out DIR [--sets 128]
+Usage: python bench/linear_bench.py speed|agreement|screen|slip --out DIR [--sets 128]
        [--random 16] [--seeds 4] [--threads 2] [--motions vertical,fore_aft,lateral]
 """
 
@@ -34,6 +39,7 @@ from pathlib import Path
 
 import jax
 import numpy as np
+import scipy.signal
 
 from mjx_shm.model import names, params
 from mjx_shm.response import linear, spectra
@@ -140,6 +146,24 @@ def _time_gains(sim, settings_list, thetas, welch, rms=None):
     return out
 
 
+def _linear_model_gains(ss, settings, welch, substeps):
+    """{(set, motion): (3, 6, F)} Welch gains of the state-space model itself driven by
+    `settings`' signals (`scipy.signal.dlsim` from rest): what the estimator makes of an
+    exactly linear model, transients and leakage included."""
+    out = {}
+    for m in names.MOTIONS:
+        sig = settings.signal(m)
+        axis = names.MOTION_AXIS[m]
+        u = np.stack([np.asarray(sig.displacement), np.asarray(sig.velocity)], axis=1)
+        _, plat = signal_record(sig, substeps)
+        for r in range(ss.n_sets):
+            b = np.stack([ss.b_disp[r][:, axis], ss.b_vel[r][:, axis]], axis=1)
+            _, y, _ = scipy.signal.dlsim((ss.a[r], b, ss.c[r], np.zeros((18, 2)), ss.dt), u)
+            y = y[substeps - 1::substeps][:len(plat)].reshape(1, -1, 3, 6)
+            out[(r, m)] = np.asarray(spectra.gains_for_responses(plat, y, welch).gain)[0]
+    return out
+
+
 def agreement(args) -> dict:
     settings = SimSettings()
     welch = evaluate.welch_for(settings)
@@ -156,6 +180,7 @@ def agreement(args) -> dict:
     t = _time_gains(lin.native, seeds, thetas, welch)
     small = _time_gains(lin.native, seeds[:1], thetas, welch, rms=0.03)
     lin.close()
+    lin_sim = _linear_model_gains(ss, settings, welch, settings.sim_config().substeps)
     rows = []
     for r, label in enumerate(labels):
         for m in names.MOTIONS:
@@ -177,8 +202,12 @@ def agreement(args) -> dict:
                     s = small[(r, m, 0)]
                     small_diff = (None if s is None else
                                   float(np.median(np.abs(s[s_i, d, band] / g_lin - 1))))
+                    g_ls = lin_sim[(r, m)][s_i, d, band]
+                    estimator = float(np.median(np.abs(g_ls / g_lin - 1)))
+                    nonlinearity = float(np.median(np.abs(g_t[0] / g_ls - 1)))
                     rows.append({"set": label, "motion": m, "segment": seg, "dof": dof,
                                  "diverged": False, "linear_diff": lin_diff,
+                                 "estimator": estimator, "nonlinearity": nonlinearity,
                                  "seed_noise": noise, "bias_of_mean": bias,
                                  "diff_003": small_diff, "growth_e_folds": float(growth[r])})
     _print_agreement(rows)
@@ -189,8 +218,10 @@ def _print_agreement(rows):
     ok = [r for r in rows if not r["diverged"]]
     print("| motion | segment | dof | thesis_grid: linear vs time | seed-to-seed | "
           "random sets: linear vs time (median, max) | seed-to-seed (median) | "
-          "sets within noise | 0.03 m/s^2: linear vs time (max over sets) |")
-    print("|---|---|---|---|---|---|---|---|---|")
+          "sets within noise | 0.03 m/s^2: linear vs time (max over sets) | "
+          "estimator on the linear model (median) | time vs linear model, same estimator "
+          "(median) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for m in names.MOTIONS:
         for seg in names.RESPONSE_SEGMENTS:
             for dof in names.REQUIRED_DOFS[m]:
@@ -207,7 +238,9 @@ def _print_agreement(rows):
                 print(f"| {m} | {seg} | {dof} | {tg_txt} | "
                       f"{100 * np.median(lin_r):.2f} %, {100 * np.max(lin_r):.2f} % | "
                       f"{100 * np.median([r['seed_noise'] for r in rnd]):.2f} % | "
-                      f"{within} of {len(sel)} | {100 * max(small):.2f} % |")
+                      f"{within} of {len(sel)} | {100 * max(small):.2f} % | "
+                      f"{100 * np.median([r['estimator'] for r in sel]):.2f} % | "
+                      f"{100 * np.median([r['nonlinearity'] for r in sel]):.2f} % |")
     print(f"\nsets with a diverged record or unstable linear model: "
           f"{sorted({r['set'] for r in rows if r['diverged']})}")
 
@@ -277,9 +310,58 @@ def screen(args) -> dict:
     return {"records": ev.records, "wall_s": wall, "sweep": str(args.sweep)}
 
 
+# ---- slip -------------------------------------------------------------------------------
+
+def slip(args) -> dict:
+    """Friction use |F_t| / (mu F_n) of the backrest (and every other) contact at the settled
+    state and at every recorded sample of 40 s of each motion at 0.3 and 0.03 m/s^2 rms
+    (MuJoCo C backend, thesis_grid): the share of samples at the Coulomb cap (slipping)."""
+    import mujoco
+
+    from mjx_shm.simulate import mujoco_c, signal as signal_lib
+
+    settings = SimSettings()
+    csim = mujoco_c.CSimulator(settings.sim_config())
+    theta = params.get_set("thesis_grid").to_array()
+    k, c = (np.asarray(x, dtype=float) for x in params.contact_coefficients(theta))
+    mu = csim.geom.friction
+
+    def use(out):
+        f, n = out["force"], out["normal"]
+        ft = f - np.sum(f * n, axis=1, keepdims=True) * n
+        return np.linalg.norm(ft, axis=1) / np.maximum(mu * out["normal_force"], 1e-30)
+
+    rows = []
+    for rms in (0.3, 0.03):
+        for motion in names.MOTIONS:
+            sig = settings.signal(motion)
+            disp, vel = signal_lib.translation(sig)
+            disp, vel = disp * rms / 0.3, vel * rms / 0.3
+            m, d, z, _ = csim.settle(theta)
+            rest = use(csim.contact_state(m, d, z, k, c))
+            sub, uses = settings.sim_config().substeps, []
+            for i in range(disp.shape[0] // sub):
+                for j in range(sub):
+                    z = csim.step(m, d, z, k, c, disp[i * sub + j], vel[i * sub + j])
+                mujoco.mj_fwdPosition(m, d)
+                mujoco.mj_fwdVelocity(m, d)
+                s_last = i * sub + sub - 1
+                uses.append(use(csim.contact_state(m, d, z, k, c, disp[s_last], vel[s_last])))
+            uses = np.array(uses)
+            row = {"rms": rms, "motion": motion}
+            for p, pair in enumerate(csim.geom.names):
+                row[pair] = {"at_rest": float(rest[p]),
+                             "slipping_share": float(np.mean(uses[:, p] > 1 - 1e-6))}
+            rows.append(row)
+            print(f"{rms} {motion}: " + ", ".join(
+                f"{pair} rest {row[pair]['at_rest']:.2f} slip {100 * row[pair]['slipping_share']:.1f} %"
+                for pair in ("C2_lower", "C2_upper", "C1", "C5_r")), flush=True)
+    return {"rows": rows}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("what", choices=("speed", "agreement", "screen"))
+    ap.add_argument("what", choices=("speed", "agreement", "screen", "slip"))
     ap.add_argument("--out", type=Path, default=Path("bench/out"))
     ap.add_argument("--sets", type=int, default=128)
     ap.add_argument("--random", type=int, default=16)
@@ -291,7 +373,8 @@ def main() -> None:
     if jax.default_backend() == "cpu":           # as the CLI: float64 gains on a CPU
         jax.config.update("jax_enable_x64", True)
     args.out.mkdir(parents=True, exist_ok=True)
-    result = {"speed": speed, "agreement": agreement, "screen": screen}[args.what](args)
+    result = {"speed": speed, "agreement": agreement, "screen": screen,
+              "slip": slip}[args.what](args)
     result["machine"] = machine()
     (args.out / f"linear_{args.what}.json").write_text(json.dumps(result, indent=1))
 
