@@ -30,10 +30,8 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import datetime
 import json
 import os
-import platform
 import time
 from pathlib import Path
 
@@ -42,6 +40,7 @@ import numpy as np
 import scipy.signal
 
 from mjx_shm.model import names, params
+from mjx_shm.plot import reproduce
 from mjx_shm.response import linear, spectra
 from mjx_shm.search import evaluate, loop
 from mjx_shm.search import linear as linear_search
@@ -53,17 +52,11 @@ from mjx_shm.sweep.config import load_config
 
 
 def machine() -> dict:
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {"cpu": cpu, "cores": os.cpu_count(), "load_avg_1min": os.getloadavg()[0],
-            "date": datetime.date.today().isoformat(),
-            "openblas_threads": os.environ.get("OPENBLAS_NUM_THREADS", "default")}
+    """`reproduce.machine_info` (CPU, versions, commit of the physics) with the load average
+    and the OpenBLAS thread setting: the machine is shared."""
+    return reproduce.machine_info() | {
+        "load_avg_1min": os.getloadavg()[0],
+        "openblas_threads": os.environ.get("OPENBLAS_NUM_THREADS", "default")}
 
 
 def random_grid_sets(n: int, seed: int = 0) -> np.ndarray:

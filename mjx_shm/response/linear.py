@@ -81,6 +81,8 @@ class StateSpace:
       residual: (S, n) step(settled) - settled, contacts sticking: how far from rest
         settling stopped.
       settle_time: (S,) s the settling took.
+      at_rest: (S,) bool, settling stopped at rest (every |qvel| below `settle_tol`), not at
+        `settle_time`'s cap: only then is `settled` a state to linearise about.
     """
 
     a: np.ndarray
@@ -91,6 +93,7 @@ class StateSpace:
     settled: np.ndarray
     residual: np.ndarray
     settle_time: np.ndarray
+    at_rest: np.ndarray
 
     @property
     def n_sets(self) -> int:
@@ -99,7 +102,7 @@ class StateSpace:
     def rows(self, index) -> StateSpace:
         """The sets `index` (a slice or index array) of this batch."""
         return dataclasses.replace(self, **{f: getattr(self, f)[index] for f in (
-            "a", "b_disp", "b_vel", "c", "settled", "residual", "settle_time")})
+            "a", "b_disp", "b_vel", "c", "settled", "residual", "settle_time", "at_rest")})
 
     def finite(self) -> np.ndarray:
         """(S,) bool: every matrix entry finite."""
@@ -178,7 +181,7 @@ class Linearizer:
     def state_space(self, thetas) -> StateSpace:
         """Settles each row of `thetas` (N, 32) and linearises its step (module docstring)."""
         thetas = np.atleast_2d(np.asarray(thetas, dtype=np.float64))
-        q, z, t_settle = self.native.settle_rows(thetas)
+        q, z, t_settle, at_rest = self.native.settle_rows(thetas)
         n_rows = len(thetas)
         x = np.concatenate([q, np.zeros((n_rows, self.tree.nv)), z.reshape(n_rows, -1)], axis=1)
         joints = [self.native.joint_arrays(t) for t in thetas]
@@ -193,7 +196,8 @@ class Linearizer:
         jac = cat(1)
         return StateSpace(a=jac[:, :n, :n], b_disp=jac[:, :n, n:n + 3],
                           b_vel=jac[:, :n, n + 3:], c=jac[:, n:, :n], dt=self.config.timestep,
-                          settled=x, residual=cat(0)[:, :n] - x, settle_time=t_settle)
+                          settled=x, residual=cat(0)[:, :n] - x, settle_time=t_settle,
+                          at_rest=at_rest)
 
     def map(self, fn, items) -> list:
         """fn over items on the linearizer's threads (in this thread for one item)."""

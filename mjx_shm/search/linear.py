@@ -14,8 +14,10 @@ and the other rows score +inf, marked `screened` (not simulated, not diverged:
 nodes.parquet holds them with criterion inf and diverged false), so a grid search chooses
 among simulated rows only. docs/linear.md has the ranks the time-domain best nodes took in measured grids.
 
-A parameter set whose linear model is not finite, or has a mode growing by more than e over
-the record (`settings.duration`), counts as diverged.
+A parameter set that is not at rest when settling stops (`settle_time`), or whose linear
+model is not finite or has a mode growing by more than e over the record
+(`settings.duration`), counts as diverged: there is no rest state, or no steady state, for
+the linear gains to describe.
 """
 
 from __future__ import annotations
@@ -65,11 +67,11 @@ class LinearEvaluator(SimEvaluator):
         inverse = np.reshape(inverse, -1)
         ss = self.linearizer.state_space(unique)
         growth = ss.growth_rate() * self.settings.duration
-        bad = ~ss.finite() | ~(growth <= MAX_GROWTH)
+        bad = ~ss.finite() | ~(growth <= MAX_GROWTH) | ~ss.at_rest
         if bad.any():
-            _log.warning("linear model: %d of %d parameter sets not finite or unstable (a mode "
-                         "grows by more than e over %g s); scored +inf", int(bad.sum()),
-                         len(unique), self.settings.duration)
+            _log.warning("linear model: %d of %d parameter sets not at rest after settling, "
+                         "not finite, or unstable (a mode grows by more than e over %g s); "
+                         "scored +inf", int(bad.sum()), len(unique), self.settings.duration)
         motions = [m for m in names.MOTIONS if any(m == r for r, _ in requests)]
         by_motion = self.linearizer.gains(ss, self.freqs, motions, mask)
         out, start = [], 0
@@ -82,21 +84,22 @@ class LinearEvaluator(SimEvaluator):
                                             g.coherence[idx] * nan), bad[idx]))
         return out
 
-    def _split(self, requests):
-        lin = [i for i, (m, _) in enumerate(requests) if self._is_linear(m)]
-        sim = [i for i, (m, _) in enumerate(requests) if not self._is_linear(m)]
-        return lin, sim
+    def _routed(self, requests, linear_fn, time_fn) -> list:
+        """`linear_fn` on the requests of linear motions, `time_fn` on the others (each
+        group in one call), the results in request order."""
+        linear_rows = [i for i, (m, _) in enumerate(requests) if self._is_linear(m)]
+        time_rows = [i for i, (m, _) in enumerate(requests) if not self._is_linear(m)]
+        out = [None] * len(requests)
+        for rows, fn in ((linear_rows, linear_fn), (time_rows, time_fn)):
+            if rows:
+                for i, result in zip(rows, fn([requests[i] for i in rows])):
+                    out[i] = result
+        return out
 
     def gains_many(self, requests):
         """(gains, diverged) of several (motion, thetas) requests: linear motions from the
         linearised model (every bin), the others simulated together."""
-        lin, sim = self._split(requests)
-        out = [None] * len(requests)
-        for i, r in zip(lin, self.linear_gains([requests[i] for i in lin])):
-            out[i] = r
-        for i, r in zip(sim, super().gains_many([requests[i] for i in sim]) if sim else []):
-            out[i] = r
-        return out
+        return self._routed(requests, self.linear_gains, super().gains_many)
 
     def linear_criteria(self, requests) -> list[EvalResult]:
         """Criteria of (motion, thetas) requests from the linearised model (band bins only)."""
@@ -110,13 +113,7 @@ class LinearEvaluator(SimEvaluator):
         return out
 
     def evaluate_many(self, requests) -> list[EvalResult]:
-        lin, sim = self._split(requests)
-        out = [None] * len(requests)
-        for i, r in zip(lin, self.linear_criteria([requests[i] for i in lin])):
-            out[i] = r
-        for i, r in zip(sim, super().evaluate_many([requests[i] for i in sim]) if sim else []):
-            out[i] = r
-        return out
+        return self._routed(requests, self.linear_criteria, super().evaluate_many)
 
     def gains_table(self, thetas, node_ids):
         """`SimEvaluator.gains_table`, the linear motions' rows labelled `LINEAR_SOURCE`."""

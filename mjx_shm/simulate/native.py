@@ -192,7 +192,8 @@ class NativeSimulator(ModelSetup):
         return np.stack(k, axis=1), np.stack(c, axis=1)
 
     def _settle_row(self, stiff, damp, k, c):
-        """Settled (qpos, friction deflections, settle time) from the model's qpos0."""
+        """Settled (qpos, friction deflections, settle time, at rest) from the model's qpos0;
+        at rest: every |qvel| below `settle_tol` when settling stopped."""
         cfg = self.config
         q = np.array(self.base.qpos0, dtype=np.float64)
         v = np.zeros(self.base.nv)
@@ -200,7 +201,7 @@ class NativeSimulator(ModelSetup):
         n_chunks = max(1, int(round(cfg.settle_time / (cfg.settle_chunk * cfg.timestep))))
         t = self._lib.shm_settle(q, v, z, stiff, damp + self._settle_damping, k, c, n_chunks,
                                  cfg.settle_chunk, cfg.settle_tol)
-        return q, z, float(t)
+        return q, z, float(t), bool(np.all(np.abs(v) < cfg.settle_tol))
 
     def pose(self, q) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(xpos (B, 3), xmat (B, 3, 3)) of the response bodies and the pelvis position (3,)
@@ -220,10 +221,11 @@ class NativeSimulator(ModelSetup):
         damp[list(pm.damp_dof)] = theta[list(pm.damp_param)]
         return stiff, damp
 
-    def settle_rows(self, thetas) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def settle_rows(self, thetas) -> tuple[np.ndarray, ...]:
         """Each row settled as `simulate_rows` settles it, rows over the threads: (qpos
-        (N, nq), friction deflections (N, P, 3), settle time (N,)); what a linearisation
-        about the settled state starts from (`response.linear`)."""
+        (N, nq), friction deflections (N, P, 3), settle time (N,), at rest (N,) bool: every
+        |qvel| below `settle_tol` when settling stopped); what a linearisation about the
+        settled state starts from (`response.linear`)."""
         thetas = np.atleast_2d(np.asarray(thetas, dtype=np.float64))
         k, c = self.coefficients(thetas)
 
@@ -233,13 +235,13 @@ class NativeSimulator(ModelSetup):
 
         rows = self._map(one, range(len(thetas)))
         return (np.stack([r[0] for r in rows]), np.stack([r[1] for r in rows]),
-                np.array([r[2] for r in rows]))
+                np.array([r[2] for r in rows]), np.array([r[3] for r in rows]))
 
     def _row(self, theta, k, c, disp, vel):
         """Segments (T, 3, 6), diverged, settle time of one row; disp, vel (T_steps, 3)."""
         cfg = self.config
         stiff, damp = self.joint_arrays(theta)
-        q, z, t_settle = self._settle_row(stiff, damp, k, c)
+        q, z, t_settle, _ = self._settle_row(stiff, damp, k, c)
         pos0, rot0, pelvis0 = self.pose(q)
         n_samples = len(disp) // cfg.substeps
         pose = np.zeros((n_samples, 12 * len(self._resp_bodies)))
