@@ -233,8 +233,8 @@ def test_a_backrest_settled_at_its_coulomb_limit_is_linearised_sticking(lin):
     """thesis_grid with Sto = Swt = 20000 settles with both backrest contacts exactly at
     their Coulomb limit, where the step is not differentiable. Linearised sticking (elastic
     shakedown), the linear gains equal the nonlinear run's at 0.03 m/s^2 rms (40 s) within
-    1 % median in vertical and fore-aft motion; the slipping branch missed by 1-55 % on such
-    sets (docs/linear.md)."""
+    1 % median in vertical and fore-aft motion; the slipping branch missed by up to 55 % on
+    such sets (docs/linear.md)."""
     theta = params.get_set("thesis_grid").to_array()
     theta[names.PARAM_INDEX["Sto"]] = theta[names.PARAM_INDEX["Swt"]] = 20000.0
     ss = lin.state_space(theta[None])

@@ -33,10 +33,11 @@ derivative is the shear spring's; one exactly at the limit (the backrest of some
 sets settles there: it slid while settling and stopped at the cap) is not differentiable,
 and the slipping branch is not its small-amplitude motion either: after the first loading
 increment slips, the oscillating shear force stays within the cap (elastic shakedown), so it
-sticks. Measured: for the 4 of 16 random grid sets whose backrest settled at the cap, the
-slipping branch missed the simulated gains at 0.03 m/s^2 rms by 1-55 % (median over the
-band), the sticking one by <= 1 % (docs/linear.md). So the step is differentiated with the
-friction coefficients at `STICKING_FRICTION` (values of the settled state are unchanged).
+sticks. Measured: 10 of 16 random grid sets settle with a backrest contact within 1 % of
+its cap; differentiated on the slipping branch, 4 of them missed the simulated vertical and
+fore-aft gains at 0.03 m/s^2 rms by 0.6-55 % (median over the band), on the sticking one by
+<= 1.0 % (docs/linear.md). So the step is differentiated with the friction coefficients at
+`STICKING_FRICTION` (the settled state is the real one).
 
 It is the small-amplitude limit of the model. Where the seat motion makes contacts slip
 (lateral motion at 0.3 m/s^2 rms: the backrest friction near its Coulomb limit) it is not
