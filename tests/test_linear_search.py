@@ -13,6 +13,7 @@ import dataclasses
 import logging
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from mjx_shm.criterion import criteria, reference as reference_lib
@@ -151,6 +152,7 @@ def test_linear_evaluator_routes_motions(time_eval, linearizer):
     assert sources["lateral"] == ["model", "reference_synthetic"]
     lin_rows = df[df["source"] == "model_linear"]
     assert np.all(lin_rows["coherence"] == 1.0)
+    assert ev.fingerprint() != time_eval.fingerprint()
 
 
 @needs_cc
@@ -172,3 +174,21 @@ def test_screen_simulates_the_best_rows_by_the_linear_criterion(time_eval, linea
     small = ev.evaluate("vertical", thetas[:2])
     np.testing.assert_array_equal(small.criterion, time_eval.evaluate("vertical",
                                                                      thetas[:2]).criterion)
+
+
+@needs_cc
+def test_a_linear_sweep_runs_end_to_end(tmp_path):
+    """`run_sweep` builds the linear evaluator for `simulation.method: linear`: a 2 x 2
+    vertical grid scored from the linear model, the gains table's vertical rows labelled
+    linear, lateral simulated."""
+    d = _sweep(method="linear", duration=4.0, settle_time=1.0, backend="native")
+    d["pairs"] = d["pairs"][:1]
+    d["identify"] = False
+    d["output"] = str(tmp_path / "out")
+    result = runner.run_sweep(parse_config(d), progress=False)
+    nodes = pd.read_parquet(tmp_path / "out" / "nodes.parquet")
+    assert len(nodes[nodes["step"] == 0]) == 5 and np.isfinite(nodes["criterion"]).all()
+    gains = pd.read_parquet(tmp_path / "out" / "gains.parquet")
+    assert set(gains[gains["motion"] == "vertical"]["source"]) == {"model_linear",
+                                                                   "reference_synthetic"}
+    assert result.passes[-1].criteria.keys() == {"vertical"}

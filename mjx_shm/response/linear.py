@@ -57,6 +57,9 @@ from mjx_shm.simulate import fused, native, tree
 from mjx_shm.simulate.rollout import SimConfig
 
 N_OUTPUTS = len(names.RESPONSE_SEGMENTS) * len(names.DOFS)   # 18: segment-major, DOFS order
+# Names this version of the linearisation in evaluator fingerprints, so results of an
+# earlier one are never resumed as if they were this one's.
+LINEAR_VERSION = "2026-12-22: exact step Jacobians (dual numbers), contacts sticking, modal H"
 # Friction coefficient of every pair in the linearised step: the Coulomb cap out of reach, so
 # each touching contact is linearised sticking (its shear spring; module docstring).
 STICKING_FRICTION = 1e12

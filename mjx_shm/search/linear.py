@@ -22,6 +22,7 @@ the linear gains to describe.
 
 from __future__ import annotations
 
+import hashlib
 import logging
 
 import numpy as np
@@ -115,6 +116,9 @@ class LinearEvaluator(SimEvaluator):
     def evaluate_many(self, requests) -> list[EvalResult]:
         return self._routed(requests, self.linear_criteria, super().evaluate_many)
 
+    def fingerprint(self) -> str:
+        return _versioned(super().fingerprint())
+
     def gains_table(self, thetas, node_ids):
         """`SimEvaluator.gains_table`, the linear motions' rows labelled `LINEAR_SOURCE`."""
         df = super().gains_table(thetas, node_ids)
@@ -169,9 +173,17 @@ class ScreenEvaluator(SimEvaluator):
             out.append(EvalResult(criterion=crit, diverged=div, screened=screened))
         return out
 
+    def fingerprint(self) -> str:
+        return _versioned(super().fingerprint())
+
     def close(self, kill: bool = False) -> None:
         self.linear.linearizer.close()
         super().close(kill=kill)
+
+
+def _versioned(fingerprint: str) -> str:
+    """`fingerprint` with `linear.LINEAR_VERSION` in it."""
+    return hashlib.sha256(f"{fingerprint}|{linear.LINEAR_VERSION}".encode()).hexdigest()[:16]
 
 
 EVALUATORS = {"time": SimEvaluator, "linear": LinearEvaluator, "screen": ScreenEvaluator}
