@@ -346,9 +346,10 @@ def slip(args) -> dict:
                 row[pair] = {"at_rest": float(rest[p]),
                              "slipping_share": float(np.mean(uses[:, p] > 1 - 1e-6))}
             rows.append(row)
+            shown = ("C2_lower", "C2_upper", "C1", "C5_r")
             print(f"{rms} {motion}: " + ", ".join(
-                f"{pair} rest {row[pair]['at_rest']:.2f} slip {100 * row[pair]['slipping_share']:.1f} %"
-                for pair in ("C2_lower", "C2_upper", "C1", "C5_r")), flush=True)
+                f"{p} rest {row[p]['at_rest']:.2f} slip {100 * row[p]['slipping_share']:.1f} %"
+                for p in shown), flush=True)
     return {"rows": rows}
 
 

@@ -3,16 +3,18 @@
 `LinearEvaluator` is `evaluate.SimEvaluator` with the gains of `settings.linear_motions`
 taken from the linearised model (`response.linear`: settle, exact Jacobians of the step,
 frequency response on the gains' bins) instead of simulated records; other motions are
-simulated as before. Its gains are the small-amplitude limit of the model: equal to the
-simulated ones within their seed-to-seed noise in vertical and fore-aft motion at
-0.3 m/s^2 rms, not in lateral motion, where the backrest friction slips (docs/linear.md).
+simulated as before. Its gains are the small-amplitude limit of the model; at the sweep's
+0.3 m/s^2 rms they equal the simulated vertical gains within their seed-to-seed noise, the
+fore-aft x gains about at that noise, the fore-aft pitch gains within a few per cent, and
+not the lateral ones, where the backrest friction slips (docs/linear.md).
 
 `ScreenEvaluator` keeps the simulated answer and uses the linear model to choose what to
 simulate: each request of a screened motion is ranked by its linear criterion, the
 `settings.screen_top_k` best rows are simulated and scored as `SimEvaluator` scores them,
 and the other rows score +inf, marked `screened` (not simulated, not diverged:
 nodes.parquet holds them with criterion inf and diverged false), so a grid search chooses
-among simulated rows only. docs/linear.md has the ranks the time-domain best nodes took in measured grids.
+among simulated rows only. docs/linear.md has the linear ranks the simulated best nodes
+took in the thesis sweep's grids.
 
 A parameter set that is not at rest when settling stops (`settle_time`), or whose linear
 model is not finite or has a mode growing by more than e over the record

@@ -30,8 +30,9 @@ ENSEMBLE_FIELDS = ("ensemble", "ensemble_transient")
 # `screen_top_k` best (`search.linear`). docs/linear.md says where the linear model holds.
 METHODS = ("time", "linear", "screen")
 METHOD_FIELDS = ("method", "linear_motions", "screen_top_k")
-# Motions where the linearised model equals the simulated gains within their noise at the
-# sweep's 0.3 m/s^2 rms; lateral is not one (backrest friction slips, docs/linear.md).
+# Motions the linearised model serves by default: at the sweep's 0.3 m/s^2 rms it equals the
+# simulated vertical gains within their noise and the fore-aft ones within a few per cent;
+# not lateral motion, where the backrest friction slips (docs/linear.md).
 LINEAR_MOTIONS = ("fore_aft", "vertical")
 SCREEN_TOP_K = 8
 _TOL = 1e-9             # relative: a length within this of a whole number of samples is one
