@@ -157,19 +157,22 @@ def test_linear_evaluator_routes_motions(time_eval, linearizer):
 
 @needs_cc
 def test_screen_simulates_the_best_rows_by_the_linear_criterion(time_eval, linearizer):
-    """Of 5 vertical rows, the 2 with the lowest linear criterion are simulated and score as
-    the time-domain evaluator scores them; the others score +inf, screened and not diverged,
-    also through the search's cache; requests of at most top_k rows are all simulated."""
+    """Of 5 vertical rows, the 2 with the lowest linear criterion and the last (a step's
+    incumbent) are simulated and score as the time-domain evaluator scores them; the others
+    score +inf, screened and not diverged, also through the search's cache; requests of at
+    most top_k rows are all simulated."""
     settings = dataclasses.replace(SETTINGS, method="screen", screen_top_k=2)
     ev = linear_search.ScreenEvaluator(settings, time_eval.reference, simulation=time_eval.sim,
                                        linearizer=linearizer)
     thetas = _thetas()
     lin = ev.linear.linear_criteria([("vertical", thetas)])[0].criterion
-    best = np.sort(np.argsort(lin)[:2])
+    best = np.union1d(np.argsort(lin)[:2], [4])
+    assert len(best) == 3                        # the last row is not among the linear best
     crit, div, _, _ = loop._evaluate_many(ev, "fp", [("vertical", thetas)], loop.NodeCache())[0]
     want = time_eval.evaluate("vertical", thetas[best]).criterion
     np.testing.assert_array_equal(crit[best], want)
     others = np.setdiff1d(np.arange(5), best)
+    assert len(others) == 2
     assert np.all(np.isinf(crit[others])) and not div.any()
     small = ev.evaluate("vertical", thetas[:2])
     np.testing.assert_array_equal(small.criterion, time_eval.evaluate("vertical",

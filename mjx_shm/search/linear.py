@@ -10,8 +10,9 @@ not the lateral ones, where the backrest friction slips (docs/linear.md).
 
 `ScreenEvaluator` keeps the simulated answer and uses the linear model to choose what to
 simulate: each request of a screened motion is ranked by its linear criterion, the
-`settings.screen_top_k` best rows are simulated and scored as `SimEvaluator` scores them,
-and the other rows score +inf, marked `screened` (not simulated, not diverged:
+`settings.screen_top_k` best rows and the last row (a grid step's incumbent, when it was not
+evaluated before) are simulated and scored as `SimEvaluator` scores them, and the other
+rows score +inf, marked `screened` (not simulated, not diverged:
 nodes.parquet holds them with criterion inf and diverged false), so a grid search chooses
 among simulated rows only. docs/linear.md has the linear ranks the simulated best nodes
 took in the thesis sweep's grids.
@@ -154,8 +155,10 @@ class ScreenEvaluator(SimEvaluator):
                     if self.linear._is_linear(m) and len(t) > self.top_k]
         ranked = dict(zip(screened, self.linear.linear_criteria(
             [requests[i] for i in screened])))
-        picks = {i: np.sort(np.argsort(ranked[i].criterion, kind="stable")[:self.top_k])
-                 for i in screened}
+        # the top k, and the last row: a grid step's incumbent (`loop.grid_thetas` puts it
+        # last), which must be simulated for the step never to move to a worse node
+        picks = {i: np.union1d(np.argsort(ranked[i].criterion, kind="stable")[:self.top_k],
+                               [len(requests[i][1]) - 1]) for i in screened}
         asked = [(m, t[picks[i]] if i in picks else t) for i, (m, t) in enumerate(requests)]
         results = super().evaluate_many(asked)
         out = []
@@ -168,8 +171,9 @@ class ScreenEvaluator(SimEvaluator):
             screened = np.ones(len(thetas), bool)
             screened[picks[i]] = False                       # not simulated, not diverged
             best = picks[i][int(np.argmin(res.criterion))]
-            _log.info("screen: %s, %d rows, the %d best by the linear criterion simulated; the "
-                      "simulated best is linear rank %d", motion, len(thetas), len(picks[i]),
+            _log.info("screen: %s, %d rows, %d simulated (the linear criterion's best and the "
+                      "last row); the simulated best is linear rank %d", motion, len(thetas),
+                      len(picks[i]),
                       int(np.flatnonzero(np.argsort(ranked[i].criterion, kind="stable")
                                          == best)[0]) + 1)
             out.append(EvalResult(criterion=crit, diverged=div, screened=screened))
