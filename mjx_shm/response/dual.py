@@ -47,6 +47,11 @@ def _times(d, s):
     return None if d is None else d * s
 
 
+def _module(x):
+    """The array module of x's value (NumPy, or JAX for JAX arrays)."""
+    return tree.xp_of(_value(x))
+
+
 def _dual(v, d):
     """A Dual, or the plain value where the tangent is zero."""
     return v if d is None else Dual(v, d)
@@ -133,41 +138,37 @@ class Namespace:
     """The array functions the scalar programs call through `tree.xp_of`, on Duals."""
 
     @staticmethod
-    def _xp(x):
-        return tree.xp_of(_value(x))
-
-    @staticmethod
     def sqrt(x):
-        v = Namespace._xp(x).sqrt(_value(x))
+        v = _module(x).sqrt(_value(x))
         return _dual(v, _times(_tangent(x), 0.5 / v))
 
     @staticmethod
     def sin(x):
-        xp = Namespace._xp(x)
+        xp = _module(x)
         return _dual(xp.sin(_value(x)), _times(_tangent(x), xp.cos(_value(x))))
 
     @staticmethod
     def cos(x):
-        xp = Namespace._xp(x)
+        xp = _module(x)
         return _dual(xp.cos(_value(x)), _times(_tangent(x), -xp.sin(_value(x))))
 
     @staticmethod
     def exp2(x):
-        v = Namespace._xp(x).exp2(_value(x))
+        v = _module(x).exp2(_value(x))
         return _dual(v, _times(_tangent(x), v * np.log(2.0)))
 
     @staticmethod
     def log2(x):
         v = _value(x)
-        return _dual(Namespace._xp(x).log2(v), _times(_tangent(x), 1.0 / (v * np.log(2.0))))
+        return _dual(_module(x).log2(v), _times(_tangent(x), 1.0 / (v * np.log(2.0))))
 
     @staticmethod
     def floor(x):
-        return Namespace._xp(x).floor(_value(x))             # derivative 0 almost everywhere
+        return _module(x).floor(_value(x))             # derivative 0 almost everywhere
 
     @staticmethod
     def abs(x):
-        xp = Namespace._xp(x)
+        xp = _module(x)
         return _dual(xp.abs(_value(x)), _times(_tangent(x), xp.sign(_value(x))))
 
     @staticmethod

@@ -56,7 +56,8 @@ class LinearEvaluator(SimEvaluator):
         self.linearizer = linearizer or linear.Linearizer(settings.sim_config())
         self._band_mask = np.asarray(spectra.band_mask(self.freqs, *self.band))
 
-    def _is_linear(self, motion: str) -> bool:
+    def is_linear(self, motion: str) -> bool:
+        """Whether `motion`'s gains come from the linearised model."""
         return motion in self.linear_motions
 
     def linear_gains(self, requests, mask=None) -> list[tuple[spectra.GainsArrays, np.ndarray]]:
@@ -91,8 +92,8 @@ class LinearEvaluator(SimEvaluator):
     def _routed(self, requests, linear_fn, time_fn) -> list:
         """`linear_fn` on the requests of linear motions, `time_fn` on the others (each
         group in one call), the results in request order."""
-        linear_rows = [i for i, (m, _) in enumerate(requests) if self._is_linear(m)]
-        time_rows = [i for i, (m, _) in enumerate(requests) if not self._is_linear(m)]
+        linear_rows = [i for i, (m, _) in enumerate(requests) if self.is_linear(m)]
+        time_rows = [i for i, (m, _) in enumerate(requests) if not self.is_linear(m)]
         out = [None] * len(requests)
         for rows, fn in ((linear_rows, linear_fn), (time_rows, time_fn)):
             if rows:
@@ -152,7 +153,7 @@ class ScreenEvaluator(SimEvaluator):
     def evaluate_many(self, requests) -> list[EvalResult]:
         requests = [(m, np.atleast_2d(np.asarray(t, dtype=float))) for m, t in requests]
         screened = [i for i, (m, t) in enumerate(requests)
-                    if self.linear._is_linear(m) and len(t) > self.top_k]
+                    if self.linear.is_linear(m) and len(t) > self.top_k]
         ranked = dict(zip(screened, self.linear.linear_criteria(
             [requests[i] for i in screened])))
         # the top k, and the last row: a grid step's incumbent (`loop.grid_thetas` puts it
