@@ -12,6 +12,12 @@ import importlib
 import os
 import sys
 
+# One BLAS thread unless the user says otherwise: the CPU work runs on threads of its own
+# (native backend, the linearised model's passes), and OpenBLAS's threads on top of them
+# oversubscribe the cores (the linear evaluator's frequency responses ran 2-4x slower with
+# them on the 2-core machine, bench/LINEAR.md). Read by OpenBLAS when NumPy loads.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 from mjx_shm import __version__, interrupt
 from mjx_shm.console import bounded, one_line
 

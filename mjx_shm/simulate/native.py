@@ -32,7 +32,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from mjx_shm.model import params as params_lib
+from mjx_shm.model import names, params as params_lib
 from mjx_shm.simulate import codegen, fused, signal as signal_lib, tree
 from mjx_shm.simulate.backend import Batch, CpuBackend
 from mjx_shm.simulate.rollout import ModelSetup, Responses, SimConfig, cardan_xyz, signal_record
@@ -178,12 +178,22 @@ class NativeSimulator(ModelSetup):
         params_lib.apply_params_mj(m, np.asarray(theta, dtype=float), self.param_map)
         return m
 
-    def _coefficients(self, thetas):
-        k, c = params_lib.contact_coefficients(np.atleast_2d(thetas), self.fixed)
-        return np.asarray(k, dtype=np.float64), np.asarray(c, dtype=np.float64)
+    def coefficients(self, thetas) -> tuple[np.ndarray, np.ndarray]:
+        """Contact stiffness and damping (N, P) of each row (`params.contact_coefficients`)
+        in NumPy float64: a parameter's value or the fixed feet value per pair (no JAX
+        program compiled per batch size)."""
+        thetas = np.atleast_2d(np.asarray(thetas, dtype=np.float64))
+
+        def col(name, value):
+            return (thetas[:, names.PARAM_INDEX[name]] if name else
+                    np.full(len(thetas), float(value)))
+        k = [col(p[3], self.fixed.feet_stiffness) for p in names.CONTACT_PAIRS]
+        c = [col(p[4], self.fixed.feet_damping) for p in names.CONTACT_PAIRS]
+        return np.stack(k, axis=1), np.stack(c, axis=1)
 
     def _settle_row(self, stiff, damp, k, c):
-        """Settled (qpos, friction deflections, settle time) from the model's qpos0."""
+        """Settled (qpos, friction deflections, settle time, at rest) from the model's qpos0;
+        at rest: every |qvel| below `settle_tol` when settling stopped."""
         cfg = self.config
         q = np.array(self.base.qpos0, dtype=np.float64)
         v = np.zeros(self.base.nv)
@@ -191,7 +201,7 @@ class NativeSimulator(ModelSetup):
         n_chunks = max(1, int(round(cfg.settle_time / (cfg.settle_chunk * cfg.timestep))))
         t = self._lib.shm_settle(q, v, z, stiff, damp + self._settle_damping, k, c, n_chunks,
                                  cfg.settle_chunk, cfg.settle_tol)
-        return q, z, float(t)
+        return q, z, float(t), bool(np.all(np.abs(v) < cfg.settle_tol))
 
     def pose(self, q) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(xpos (B, 3), xmat (B, 3, 3)) of the response bodies and the pelvis position (3,)
@@ -201,17 +211,41 @@ class NativeSimulator(ModelSetup):
         out = out.reshape(-1, 12)
         return out[:, :3], out[:, 3:].reshape(-1, 3, 3), pelvis
 
+    def joint_arrays(self, theta) -> tuple[np.ndarray, np.ndarray]:
+        """This row's joint stiffness (njnt,) and dof damping (nv,), as the step reads them:
+        `row_model`'s values without copying the model (2 ms per copy)."""
+        theta, pm = np.asarray(theta, dtype=np.float64), self.param_map
+        stiff = np.array(self.base.jnt_stiffness, dtype=np.float64)
+        damp = np.array(self.base.dof_damping, dtype=np.float64)
+        stiff[list(pm.stiff_jnt)] = theta[list(pm.stiff_param)]
+        damp[list(pm.damp_dof)] = theta[list(pm.damp_param)]
+        return stiff, damp
+
+    def settle_rows(self, thetas) -> tuple[np.ndarray, ...]:
+        """Each row settled as `simulate_rows` settles it, rows over the threads: (qpos
+        (N, nq), friction deflections (N, P, 3), settle time (N,), at rest (N,) bool: every
+        |qvel| below `settle_tol` when settling stopped); what a linearisation about the
+        settled state starts from (`response.linear`)."""
+        thetas = np.atleast_2d(np.asarray(thetas, dtype=np.float64))
+        k, c = self.coefficients(thetas)
+
+        def one(i):
+            return self._settle_row(*self.joint_arrays(thetas[i]), np.ascontiguousarray(k[i]),
+                                    np.ascontiguousarray(c[i]))
+
+        rows = self._map(one, range(len(thetas)))
+        return (np.stack([r[0] for r in rows]), np.stack([r[1] for r in rows]),
+                np.array([r[2] for r in rows]), np.array([r[3] for r in rows]))
+
     def _row(self, theta, k, c, disp, vel):
         """Segments (T, 3, 6), diverged, settle time of one row; disp, vel (T_steps, 3)."""
         cfg = self.config
-        m = self.row_model(theta)
-        stiff = np.ascontiguousarray(m.jnt_stiffness, dtype=np.float64)
-        damp = np.ascontiguousarray(m.dof_damping, dtype=np.float64)
-        q, z, t_settle = self._settle_row(stiff, damp, k, c)
+        stiff, damp = self.joint_arrays(theta)
+        q, z, t_settle, _ = self._settle_row(stiff, damp, k, c)
         pos0, rot0, pelvis0 = self.pose(q)
         n_samples = len(disp) // cfg.substeps
         pose = np.zeros((n_samples, 12 * len(self._resp_bodies)))
-        status = self._lib.shm_excite(q, np.zeros(m.nv), z, stiff, damp, k, c, n_samples,
+        status = self._lib.shm_excite(q, np.zeros(self.base.nv), z, stiff, damp, k, c, n_samples,
                                       cfg.substeps, disp, vel, pelvis0, cfg.max_excursion, pose)
         if status < 0:
             return np.zeros((n_samples, 3, 6)), True, t_settle
@@ -231,18 +265,21 @@ class NativeSimulator(ModelSetup):
                              "signal indices")
         motion = [tuple(np.ascontiguousarray(x, dtype=np.float64)
                         for x in signal_lib.translation(s)) for s in signals]
-        k, c = self._coefficients(thetas)
+        k, c = self.coefficients(thetas)
         jobs = [(thetas[i], np.ascontiguousarray(k[i]), np.ascontiguousarray(c[i]),
                  *motion[which[i]]) for i in range(len(thetas))]
-        if self.threads == 1 or len(jobs) == 1:
-            rows = [self._row(*job) for job in jobs]
-        else:
-            if self._pool is None:
-                self._pool = cf.ThreadPoolExecutor(self.threads,
-                                                   thread_name_prefix="mjx_shm-native")
-            rows = list(self._pool.map(lambda job: self._row(*job), jobs))
+        rows = self._map(lambda job: self._row(*job), jobs)
         return (np.stack([r[0] for r in rows]), np.array([r[1] for r in rows]),
                 np.array([r[2] for r in rows]))
+
+    def _map(self, fn, jobs) -> list:
+        """fn over jobs on the pool of `threads` threads (in this thread for one job)."""
+        jobs = list(jobs)
+        if self.threads == 1 or len(jobs) == 1:
+            return [fn(job) for job in jobs]
+        if self._pool is None:
+            self._pool = cf.ThreadPoolExecutor(self.threads, thread_name_prefix="mjx_shm-native")
+        return list(self._pool.map(fn, jobs))
 
     def simulate(self, theta, signal) -> Responses:
         """Settles and shakes one parameter set (as `mujoco_c.CSimulator.simulate`)."""
