@@ -1,10 +1,12 @@
 """MuJoCo C backend speed with the current contact code against an older version of
-`simulate/contact.py` (A/B in one process, runs interleaved). Plain Python:
-`python bench/contact_ab.py OLD_CONTACT.py` (e.g. `git show REV:mjx_shm/simulate/contact.py`).
+`simulate/physics/contact.py` (A/B in one process, runs interleaved). Plain Python:
+`python bench/contact_ab.py OLD_CONTACT.py` (e.g.
+`git show REV:mjx_shm/simulate/physics/contact.py`).
 One 2.5 s simulation (0.5 s settling, 2 s vertical shaking) per run, 6 runs each, first dropped.
 """
 import time, numpy as np, importlib.util, sys
-from mjx_shm.simulate import mujoco_c, rollout, signal, contact
+from mjx_shm.simulate.engines import mujoco_c, rollout
+from mjx_shm.simulate.physics import signal, contact
 from mjx_shm.model import params
 spec = importlib.util.spec_from_file_location("contact_old", sys.argv[1])
 old = importlib.util.module_from_spec(spec); sys.modules["contact_old"] = old; spec.loader.exec_module(old)

@@ -26,7 +26,8 @@ import pandas as pd
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import gpu_bench  # noqa: E402
 
-from mjx_shm.simulate import fused, rollout, signal  # noqa: E402
+from mjx_shm.simulate.engines import fused, rollout  # noqa: E402
+from mjx_shm.simulate.physics import signal  # noqa: E402
 
 
 def _timed(fn):

@@ -23,7 +23,8 @@ import numpy as np
 import pandas as pd
 
 from mjx_shm.model import params
-from mjx_shm.simulate import rollout, signal
+from mjx_shm.simulate.engines import rollout
+from mjx_shm.simulate.physics import signal
 
 GRID = params.get_set("thesis_grid").to_array()
 
@@ -89,7 +90,7 @@ def step_cost(batch: int):
 
 def _c_worker(args):
     jax.config.update("jax_platforms", "cpu")   # the C workers must not grab GPU memory
-    from mjx_shm.simulate import mujoco_c
+    from mjx_shm.simulate.engines import mujoco_c
     theta, duration = args
     sim = mujoco_c.CSimulator(rollout.SimConfig(settle_time=0.5))
     sig = signal.random_vibration(duration=duration, axis="x", fade_in=0.2)

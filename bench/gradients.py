@@ -195,7 +195,7 @@ def roughness(out: Path, duration: float, settle_time: float, with_tangent: bool
     """
     from mjx_shm.criterion import criteria, reference as reference_lib
     from mjx_shm.search.evaluate import BAND, synthesize_table, welch_for
-    from mjx_shm.simulate import rollout
+    from mjx_shm.simulate.engines import rollout
 
     settings = SimSettings(duration=duration, settle_time=settle_time, backend="mjx")
     # Reference: the sweeps' synthetic one (thesis_grid gains + 5 % noise, MuJoCo C, frozen

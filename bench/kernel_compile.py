@@ -2,10 +2,10 @@
 
 Plain Python: `python bench/kernel_compile.py --out DIR [--pieces kin,vel,dynamics,solve,full]
 [--variants exact,fast] [--timeout 60]`.
-Why: on one H100 (2026-12-13) the settle kernel of `simulate/kernel.py` (one 12,199-operation
-physics step inside a loop, one load or store per state entry) had not finished compiling
-after 185 s; the kernels now read and write packed rows (bench/FINDINGS.md, "Why the fused
-kernels read and write packed rows").
+Why: on one H100 (2026-12-13) the settle kernel of `simulate/engines/kernel.py` (one
+12,199-operation physics step inside a loop, one load or store per state entry) had not
+finished compiling after 185 s; the kernels now read and write packed rows
+(bench/FINDINGS.md, "Why the fused kernels read and write packed rows").
 Each piece below is a prefix of the step (kinematics; + velocities; + mass matrix and bias;
 + the L^T D L solve; the full step with contacts and integration) in a 10-step loop of one
 block of 32 rows, in the kernels' packed layout (one load, one store), compiled in its own
@@ -32,7 +32,7 @@ PIECES = ("kin", "vel", "dynamics", "solve", "full")
 def _piece_fn(sim, piece):
     """(q, v) tuples -> (q, v) tuples through a prefix of the step; outputs folded into v[0]
     so nothing is dead code."""
-    from mjx_shm.simulate import tree
+    from mjx_shm.simulate.physics import tree
 
     tm = sim.tree
     theta = tuple(1000.0 + 0.0 * i for i in range(32))
@@ -69,7 +69,7 @@ def _worker(piece, steps, out, fast_math):
     import numpy as np
     from jax.experimental import pallas as pl
 
-    from mjx_shm.simulate import fused, kernel, rollout
+    from mjx_shm.simulate.engines import fused, kernel, rollout
 
     sim = fused.FusedSimulator(rollout.SimConfig(), kernel="xla", fast_math=fast_math)
     fn = _piece_fn(sim, piece)

@@ -65,7 +65,8 @@ def _worker(args):
 
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     import gpu_bench
-    from mjx_shm.simulate import rollout, signal
+    from mjx_shm.simulate.engines import rollout
+    from mjx_shm.simulate.physics import signal
 
     dev = jax.devices()[0]
     out = Path(args.out)

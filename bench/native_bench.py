@@ -28,8 +28,9 @@ import numpy as np
 from mujoco import rollout as mj_rollout
 
 from mjx_shm.model import params
-from mjx_shm.simulate import mujoco_c, native, signal
-from mjx_shm.simulate.rollout import SimConfig
+from mjx_shm.simulate.engines import mujoco_c, native
+from mjx_shm.simulate.engines.rollout import SimConfig
+from mjx_shm.simulate.physics import signal
 
 
 def _cpu_name() -> str:

@@ -41,7 +41,8 @@ def run_one(args):
     motion, dt = args
     from mjx_shm.model import names, params
     from mjx_shm.response import spectra
-    from mjx_shm.simulate import mujoco_c, rollout, signal
+    from mjx_shm.simulate.engines import mujoco_c, rollout
+    from mjx_shm.simulate.physics import signal
 
     theta = params.get_set("thesis_grid").to_array()
     axis = names.motion_axis_letter(motion)

@@ -32,7 +32,7 @@ def lower_kernels(kernels, batch, settle_time, excite_steps, fast_math):
     import numpy as np
 
     from mjx_shm.model import params
-    from mjx_shm.simulate import fused, rollout
+    from mjx_shm.simulate.engines import fused, rollout
 
     sim = fused.FusedSimulator(rollout.SimConfig(chunk_size=batch, settle_time=settle_time),
                                kernel="pallas", fast_math=fast_math)

@@ -5,7 +5,8 @@ returns for the same row and signal (the reference)."""
 import numpy as np
 
 from mjx_shm.model import names, params
-from mjx_shm.simulate import backend, mujoco_c
+from mjx_shm.simulate import backend
+from mjx_shm.simulate.engines import mujoco_c
 from mjx_shm.simulate.settings import SimSettings
 
 # m, rad: the pool runs the same float64 C code in another process, so only round-off could

@@ -1,6 +1,6 @@
 """Combined three-axis ride signals: measured files (checks, integration) and the SYNTHETIC road ride.
 
-References: `simulate.signal.from_csv` (the single-axis loader the ride must agree with), the
+References: `physics.signal.from_csv` (the single-axis loader the ride must agree with), the
 analytic integrals of whole-period sinusoids, the ISO 8608:2016 class values (Gd(n0) at
 n0 = 0.1 cycle/m: A 16e-6 m^3, each class 4x the previous), the integral of the ISO 8608 PSD,
 and the closed-form 2-DOF quarter-car transmissibility.
@@ -15,7 +15,7 @@ import pandas as pd
 import pytest
 
 from mjx_shm.comfort import ride
-from mjx_shm.simulate import signal as signal_lib
+from mjx_shm.simulate.physics import signal as signal_lib
 
 SAME_TOL = 1e-12       # m, m/s, m/s^2: ride column vs from_csv on the same data
 EXACT_TOL = 1e-9       # relative: whole-period sines integrated in the frequency domain

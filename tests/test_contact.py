@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_shm.simulate import contact
+from mjx_shm.simulate.physics import contact
 
 _TOL = 1e-9
 

@@ -1,4 +1,4 @@
-"""Divergence rule (mjx_shm.simulate.divergence): implausible responses and MuJoCo's own
+"""Divergence rule (mjx_shm.simulate.physics.divergence): implausible responses and MuJoCo's own
 instability warnings flag a run, it is scored +inf and named in the log (issue 25).
 
 The unstable joint of the issue (Swx = 1e9, Dwx = 0 in lateral motion) runs through the real
@@ -13,10 +13,10 @@ import pytest
 
 from mjx_shm.model import names, params
 from mjx_shm.search.evaluate import _criteria, criterion_function, welch_for
+from mjx_shm.simulate.engines.rollout import Responses
+from mjx_shm.simulate.physics import divergence
 from mjx_shm.simulate.settings import SimSettings
 from mjx_shm.simulate.simulation import Simulation
-from mjx_shm.simulate import divergence
-from mjx_shm.simulate.rollout import Responses
 
 T, DT = 200, 0.01                 # samples of the synthetic responses, s between them
 PLATFORM_PEAK = 0.06              # m, about the sweeps' random vibration (0.3 m/s^2 rms)

@@ -27,8 +27,9 @@ from mjx_shm.criterion import reference as reference_lib
 from mjx_shm.model import names, params
 from mjx_shm.response import spectra
 from mjx_shm.search import evaluate
-from mjx_shm.simulate import backend as backend_lib, rollout, simulation
-from mjx_shm.simulate import signal as signal_lib
+from mjx_shm.simulate import backend as backend_lib, simulation
+from mjx_shm.simulate.engines import rollout
+from mjx_shm.simulate.physics import signal as signal_lib
 from mjx_shm.simulate.settings import (
     ENSEMBLE_SEED_STRIDE, FADE_IN_S, MOTION_SEED_OFFSET, WELCH_SEGMENT_S, SettingsError,
     SimSettings,

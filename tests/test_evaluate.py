@@ -170,14 +170,14 @@ def test_small_requests_are_remembered_as_copies_and_big_ones_are_not(monkeypatc
 
 def test_importing_the_simulation_prints_no_warp_notice():
     """mujoco-mjx prints two lines about its optional Warp backend when warp-lang is missing
-    (as on CI); `simulate.mjx_quiet` drops exactly those and lets any other line through."""
+    (as on CI); `simulate.engines.mjx_quiet` drops exactly those and lets any other line through."""
     import subprocess
     import sys
 
-    from mjx_shm.simulate import mjx_quiet
+    from mjx_shm.simulate.engines import mjx_quiet
 
     proc = subprocess.run([sys.executable, "-c", "import mjx_shm.search.evaluate, "
-                           "mjx_shm.simulate.mujoco_c, mjx_shm.search.refine"],
+                           "mjx_shm.simulate.engines.mujoco_c, mjx_shm.search.refine"],
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "warp" not in proc.stdout.lower()

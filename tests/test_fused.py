@@ -1,4 +1,4 @@
-"""The fused backend's physics (simulate/tree.py, fused.py) against MuJoCo C, in float64.
+"""The fused backend's physics (simulate/physics/tree.py, fused.py) against MuJoCo C, in float64.
 
 The scalar code runs eagerly on NumPy floats here (no XLA compilation: a traced step of this
 model takes minutes to compile on XLA:CPU), the same code that the GPU kernel and the XLA
@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 from mjx_shm.model import builder, params
-from mjx_shm.simulate import contact, fused, mujoco_c, rollout, signal, tree
+from mjx_shm.simulate.engines import fused, mujoco_c, rollout
+from mjx_shm.simulate.physics import contact, signal, tree
 
 
 @pytest.fixture(scope="module")
@@ -232,7 +233,7 @@ def test_pack_unpack_columns():
     (power-of-two splits) reads them back; width 1 and a zero-padded tail included."""
     import jax.numpy as jnp
 
-    from mjx_shm.simulate import kernel
+    from mjx_shm.simulate.engines import kernel
 
     rng = np.random.default_rng(0)
     for n_cols, width in ((1, 1), (5, 8), (27, 32), (120, 128)):
@@ -251,7 +252,7 @@ def test_packed_input_columns():
     (kernel.TH, Q, Z, POSE, AMP) and refuses more signals than the 128 columns hold."""
     import jax.numpy as jnp
 
-    from mjx_shm.simulate import kernel
+    from mjx_shm.simulate.engines import kernel
 
     sim = fused.FusedSimulator(rollout.SimConfig(chunk_size=32), kernel="pallas")
     runner = sim._runner
@@ -278,7 +279,7 @@ def test_kernel_reads_each_rows_signal_along_three_axes():
     one weight per signal) gives each row its own signal's x, y, z: for one-axis signals the
     same values as `signal.translation` (x e), for a combined (T, 3) signal its columns,
     whatever the other signals hold. Eager NumPy: the kernel's own arithmetic, no compile."""
-    from mjx_shm.simulate import kernel
+    from mjx_shm.simulate.engines import kernel
 
     one = signal.random_vibration(duration=0.2, fade_in=0.05, seed=2)
     rng = np.random.default_rng(5)
@@ -397,7 +398,7 @@ def test_kernel_path_compiles_one_shape_per_chunk():
 
 
 def test_ahead_of_time_runs_the_announced_shapes_and_falls_back_otherwise():
-    from mjx_shm.simulate import kernel
+    from mjx_shm.simulate.engines import kernel
 
     aot = kernel.AheadOfTime(lambda x, y, n: (x * n + y.sum(), y), static_argnames=("n",))
     spec = jax.ShapeDtypeStruct
@@ -416,7 +417,7 @@ def test_precompiled_kernels_are_the_ones_the_batches_run():
     """`FusedSimulator.precompile` must announce exactly the shapes and dtypes that settling
     and excitation then pass (else the background compilations are wasted): cheap stand-ins
     for the two kernels, the real call path around them."""
-    from mjx_shm.simulate import kernel
+    from mjx_shm.simulate.engines import kernel
 
     sim = fused.FusedSimulator(rollout.SimConfig(chunk_size=32, settle_time=0.01),
                                kernel="interpret")
@@ -483,7 +484,7 @@ class _SignalRecordingRunner:
 def test_more_signals_than_one_kernel_call_reads_run_in_groups():
     """30 rows, each with a signal of its own (an identify analysis's draws): the kernel is
     called with at most MAX_KERNEL_SIGNALS signals at a time and every row gets its own."""
-    from mjx_shm.simulate import kernel as kernel_lib
+    from mjx_shm.simulate.engines import kernel as kernel_lib
 
     assert fused.MAX_KERNEL_SIGNALS == kernel_lib.IN_WIDTH - kernel_lib.AMP
     cfg = rollout.SimConfig(chunk_size=8, settle_time=0.1)

@@ -245,7 +245,7 @@ def test_identify_block_excitation_draws():
 
 
 def test_study_simulates_distinct_draws_and_widens_intervals(tmp_path):
-    from mjx_shm.simulate import native
+    from mjx_shm.simulate.engines import native
 
     if native.compiler() is None:
         pytest.skip("no C compiler for the native backend")

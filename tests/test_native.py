@@ -1,4 +1,4 @@
-"""The native CPU backend (simulate/native.py, codegen.py) against the MuJoCo C reference.
+"""The native CPU backend (simulate/engines/native.py, codegen.py) against the MuJoCo C reference.
 
 The reference is `mujoco_c.CSimulator`: MuJoCo's own `mj_step1`/`mj_step2` with the contact
 law evaluated in float64 between them. The native step is the fused scalar program written as
@@ -16,8 +16,10 @@ import pytest
 
 from mjx_shm.model import params
 from mjx_shm.model import names
-from mjx_shm.simulate import backend, codegen, mujoco_c, native, signal
-from mjx_shm.simulate.rollout import SimConfig
+from mjx_shm.simulate import backend
+from mjx_shm.simulate.engines import mujoco_c, native
+from mjx_shm.simulate.engines.rollout import SimConfig
+from mjx_shm.simulate.physics import codegen, signal
 
 # Largest allowed difference of the responses (m, rad) after 1 s of shaking (issue 21: 1e-9).
 AGREEMENT = 1e-9

@@ -13,7 +13,8 @@ import pytest
 
 from mjx_shm.model import builder, names, params
 from mjx_shm.response import spectra
-from mjx_shm.simulate import mujoco_c, rollout, signal
+from mjx_shm.simulate.engines import mujoco_c, rollout
+from mjx_shm.simulate.physics import signal
 
 _WEIGHT_RTOL = 0.01      # contacts carry the weight at rest
 _CREEP_M = 5e-4          # pelvis drift at rest over 40 s (issue 19)

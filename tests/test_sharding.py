@@ -15,13 +15,14 @@ _SCRIPT = textwrap.dedent("""
     import numpy as np
     from mjx_shm.model import names, params
     from mjx_shm.search.loop import choose
-    from mjx_shm.simulate import rollout, signal
+    from mjx_shm.simulate.engines import rollout
+    from mjx_shm.simulate.physics import signal
     assert len(jax.local_devices()) == 4, jax.local_devices()
     grid = params.get_set("thesis_grid").to_array()
     thetas = np.repeat(grid[None], 6, axis=0)
     thetas[:, names.PARAM_INDEX["Sp"]] *= np.array([0.8, 0.9, 1.0, 1.1, 1.2, 1.3])
     sig = signal.random_vibration(duration=0.4, seed=2, axis="z", fade_in=0.1)
-    from mjx_shm.simulate import mujoco_c
+    from mjx_shm.simulate.engines import mujoco_c
     cfg = rollout.SimConfig(settle_time=0.2, chunk_size=6, devices=4)
     sim = rollout.Simulator(cfg)
     settled, t = sim.settle(thetas)

@@ -1,4 +1,4 @@
-"""Tests of simulate.signal: the Sec 2.7 random vibration and measured-record import.
+"""Tests of simulate.physics.signal: the Sec 2.7 random vibration and measured-record import.
 
 Tolerances are derived from the sampling (each test says how); the signals are NumPy float64.
 """
@@ -8,7 +8,7 @@ import pandas as pd
 import pytest
 from scipy import signal as sps
 
-from mjx_shm.simulate.signal import PlatformSignal, from_csv, random_vibration, ramp_in
+from mjx_shm.simulate.physics.signal import PlatformSignal, from_csv, random_vibration, ramp_in
 
 DT = 1e-3
 DURATION = 40.0
@@ -297,7 +297,7 @@ def test_translation_of_one_axis_and_combined_signals():
     """`translation`: a one-axis signal becomes x(t) times its unit vector, the same floats
     the simulators' per-step products gave (bitwise, signed zeros included); a (T, 3) signal
     passes through; wrong shapes and a missing axis are refused."""
-    from mjx_shm.simulate.signal import translation
+    from mjx_shm.simulate.physics.signal import translation
 
     sig = random_vibration(2.0, DT, seed=5, fade_in=0.5)
     for j, axis in enumerate("xyz"):

@@ -12,7 +12,8 @@ import pytest
 
 from mjx_shm.model import builder, names, params
 from mjx_shm.response import spectra
-from mjx_shm.simulate import mujoco_c, rollout, signal
+from mjx_shm.simulate.engines import mujoco_c, rollout
+from mjx_shm.simulate.physics import signal
 
 # MJX and MuJoCo C run the same float64 arithmetic in a different order; over 1 s of shaking
 # the responses agree to ~1e-10 m (measured 2026-12-12); 1e-7 m / 1e-6 rad leaves margin.

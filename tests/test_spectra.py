@@ -139,7 +139,7 @@ def test_evaluator_gains_pad_rows_to_a_bucket_and_slice_back():
     """responses_to_gains pads the batch to a power of two (one compiled shape for many grid
     sizes); rows keep their own gains and a diverged row becomes NaN."""
     from mjx_shm.search.evaluate import bucket_rows, responses_to_gains
-    from mjx_shm.simulate.rollout import Responses
+    from mjx_shm.simulate.engines.rollout import Responses
 
     x = np.arange(5.0)[:, None]
     assert bucket_rows(x, 8).shape == (8, 1) and bucket_rows(x, 8)[5:].ravel().tolist() == [4] * 3

@@ -8,7 +8,8 @@ import pandas as pd
 
 from mjx_shm import cli
 from mjx_shm.model import names, params
-from mjx_shm.simulate import native, rollout, signal
+from mjx_shm.simulate.engines import native, rollout
+from mjx_shm.simulate.physics import signal
 from mjx_shm.sweep.config import load_config
 
 

@@ -348,7 +348,7 @@ def test_mujoco_workers_die_with_their_parent(tmp_path):
         import os, sys, threading
         import numpy as np
         from mjx_shm.model import params
-        from mjx_shm.simulate import mujoco_pool
+        from mjx_shm.simulate.engines import mujoco_pool
         from mjx_shm.simulate.settings import SimSettings
         settings = SimSettings(duration=30.0, sample_rate=50.0, settle_time=0.5)
         pool = mujoco_pool.MujocoC(settings.sim_config(), workers=2)

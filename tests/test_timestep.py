@@ -26,7 +26,8 @@ import pytest
 
 from mjx_shm.model import names, params
 from mjx_shm.response import spectra
-from mjx_shm.simulate import native, rollout, signal
+from mjx_shm.simulate.engines import native, rollout
+from mjx_shm.simulate.physics import signal
 
 TIMESTEPS = (1e-3, 5e-4, 2e-4)
 SEEDS = {"lateral": 1, "vertical": 2}          # as the evaluator's signal_seed 0 + offset

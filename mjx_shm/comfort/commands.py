@@ -267,8 +267,8 @@ def model_ride(*, road: str | None = None, speed: float = 80.0, duration: float 
 def _run_model(args: argparse.Namespace) -> int:
     """--params with --ride/--road: simulate, then the table, figures and report in --out."""
     from mjx_shm.comfort import plots, run as run_lib
-    from mjx_shm.simulate import rollout
     from mjx_shm.simulate.commands import load_params
+    from mjx_shm.simulate.engines import rollout
 
     if (args.ride is None) == (args.road is None):
         raise ValueError("--params needs one of --ride FILE or --road CLASS (with --speed)")

@@ -2,7 +2,7 @@
 
 `RideSignal` holds the seat (platform) translation along x, y, z at once, sampled at the
 physics time step, with acceleration, velocity and displacement exactly consistent, built
-the way `mjx_shm.simulate.signal` builds its single-axis signals (frequency-domain
+the way `mjx_shm.simulate.physics.signal` builds its single-axis signals (frequency-domain
 integration, optional integrated-raised-cosine ramp-in). `RideSignal.axis_signal("z")` is the
 single-axis `PlatformSignal` of one column, so today's one-axis simulators can already run
 any one axis of a ride; feeding all three at once needs the simulator change described in
@@ -27,7 +27,7 @@ import warnings
 import numpy as np
 import pandas as pd
 
-from mjx_shm.simulate.signal import PlatformSignal, integrate_spectrum, ramp_in
+from mjx_shm.simulate.physics.signal import PlatformSignal, integrate_spectrum, ramp_in
 
 AXES: tuple[str, ...] = ("x", "y", "z")
 ACC_COLUMNS: dict[str, str] = {"x": "ax", "y": "ay", "z": "az"}
@@ -205,7 +205,7 @@ def ride_from_file(path: str | os.PathLike, dt: float = 1e-3, *, f_hp: float = 0
                    fade_in: float = 0.0, time_column: str = "time",
                    columns: dict[str, str] | None = None,
                    band_hi: float = BAND_HI) -> RideSignal:
-    """A `RideSignal` from a seat-acceleration file, as `simulate.signal.from_csv` builds a
+    """A `RideSignal` from a seat-acceleration file, as `simulate.physics.signal.from_csv` builds a
     single axis: linear resampling onto t = i dt (`numpy.interp`), mean removed, Fourier
     components below `f_hp` zeroed, integrated in the frequency domain (A/(i w), -A/w^2, so
     x has no drift), optional ramp-in over `fade_in` s. The returned acceleration is the
@@ -371,7 +371,7 @@ def synthetic_ride(road_class: str = "C", speed_kmh: float = 80.0, duration: flo
     lateral forces, no gravity component of the tilt): they underestimate what an
     accelerometer on a real seat reads.
     Acceleration, velocity and displacement are the exact lines' sums (inverse real FFT), with
-    the same ramp-in over `fade_in` s as `simulate.signal.random_vibration`.
+    the same ramp-in over `fade_in` s as `simulate.physics.signal.random_vibration`.
     """
     car = CarParams() if car is None else car
     if not speed_kmh > 0:

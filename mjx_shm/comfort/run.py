@@ -1,7 +1,7 @@
 """The tuned model driven by a combined three-axis ride, and the comfort table of its response.
 
 `simulate_rides(thetas, rides, which, backend)` settles each parameter set on the seat and
-shakes the platform with its ride (x, y, z at once; `simulate.signal.translation`), all rows
+shakes the platform with its ride (x, y, z at once; `simulate.physics.signal.translation`), all rows
 in one batch of the chosen backend. `response_rows` turns one row's record into the tidy
 ISO 2631-1 table of `comfort.commands.location_rows`: the platform as the seat, and head,
 trunk and pelvis, each acceleration the central second difference of the recorded positions.
@@ -15,7 +15,9 @@ import logging
 import numpy as np
 
 from mjx_shm.model import names
-from mjx_shm.simulate import backend as backend_lib, divergence, rollout
+from mjx_shm.simulate import backend as backend_lib
+from mjx_shm.simulate.engines import rollout
+from mjx_shm.simulate.physics import divergence
 
 _log = logging.getLogger(__name__)
 

@@ -82,8 +82,8 @@ def run(spec: dict, out: Path, ride_for) -> tuple[pd.DataFrame, pd.DataFrame, ob
     """
     from mjx_shm.comfort import plots, run as run_lib
     from mjx_shm.model import names
-    from mjx_shm.simulate import rollout
     from mjx_shm.simulate.commands import load_params
+    from mjx_shm.simulate.engines import rollout
 
     base = load_params(spec["params"]).to_array()
     points = grid_points(spec["grid"])

@@ -29,9 +29,9 @@ from mjx_shm.search.space import LogSpace
 from mjx_shm.model import names
 from mjx_shm.response import spectra
 from mjx_shm.search import evaluate, least_squares, objective
+from mjx_shm.simulate.engines import rollout
 from mjx_shm.simulate.settings import SimSettings
 from mjx_shm.simulate.simulation import Simulation
-from mjx_shm.simulate import rollout
 
 STEP = 1e-3          # central-difference step in u (a 0.1 % change of a stiffness)
 AGREE_RTOL = 1e-3    # autodiff and central differences agree when |dJ_i| <= this * |J_i|

@@ -28,8 +28,8 @@ def motion_axis_letter(motion: str) -> str:
 
 
 # Simulation backends (`simulation.backend`): auto picks; mjx: batched MJX; fused: this model's
-# dynamics as one GPU kernel per batch (simulate/fused.py); mujoco: the MuJoCo C engine;
-# native: the fused step compiled to C, rows over CPU threads (simulate/native.py).
+# dynamics as one GPU kernel per batch (simulate/engines/fused.py); mujoco: the MuJoCo C engine;
+# native: the fused step compiled to C, rows over CPU threads (simulate/engines/native.py).
 BACKENDS: tuple[str, ...] = ("auto", "mjx", "fused", "mujoco", "native")
 
 # Table 3-1: gains required by each seat motion's criterion, in the order of

@@ -25,7 +25,8 @@ from mjx_shm.model import builder, names, params as params_lib
 from mjx_shm.response import spectra, table as table_lib
 from mjx_shm.search.loop import EvalResult
 from mjx_shm.search.settings import BAND
-from mjx_shm.simulate import contact, distributed, rollout
+from mjx_shm.simulate.engines import distributed, rollout
+from mjx_shm.simulate.physics import contact
 from mjx_shm.simulate.settings import SimSettings
 from mjx_shm.simulate.simulation import Simulation
 

@@ -35,8 +35,8 @@ from mjx_shm.response import spectra
 from mjx_shm.search.bounds import Bounds
 from mjx_shm.search.evaluate import noisy_gains_table, welch_for
 from mjx_shm.search.settings import BAND, MODES
-from mjx_shm.simulate import mujoco_c, rollout
-from mjx_shm.simulate.mjx_quiet import mjx
+from mjx_shm.simulate.engines import mujoco_c, rollout
+from mjx_shm.simulate.engines.mjx_quiet import mjx
 from mjx_shm.simulate.settings import SimSettings
 
 REMAT_CHUNK = 1             # checkpoint every physics step (fastest on CPU; GRADIENTS.md)

@@ -30,7 +30,7 @@ import jax
 import numpy as np
 
 from mjx_shm.model import names
-from mjx_shm.simulate import fused, rollout
+from mjx_shm.simulate.engines import fused, rollout
 
 _log = logging.getLogger(__name__)
 
@@ -189,7 +189,7 @@ def resolve_backend(name: str, devices: int | None = None) -> str:
         if multi:
             return "mjx"
         if jax.default_backend() != "gpu":
-            from mjx_shm.simulate import native
+            from mjx_shm.simulate.engines import native
 
             return "native" if native.compiler() is not None else "mujoco"
         n = jax.local_device_count() if devices is None else int(devices)
@@ -203,13 +203,13 @@ def resolve_backend(name: str, devices: int | None = None) -> str:
 
 
 def _mujoco(config: rollout.SimConfig, workers: int | None) -> Backend:
-    from mjx_shm.simulate import mujoco_pool
+    from mjx_shm.simulate.engines import mujoco_pool
 
     return mujoco_pool.MujocoC(config, workers)
 
 
 def _native(config: rollout.SimConfig, workers: int | None) -> Backend:
-    from mjx_shm.simulate import native
+    from mjx_shm.simulate.engines import native
 
     return native.Native(config, workers)
 
@@ -230,7 +230,7 @@ def make_backend(name: str, config: rollout.SimConfig, workers: int | None = Non
     back to MuJoCo C, with a warning naming the reason, if it cannot be built here."""
     chosen = resolve_backend(name, config.devices)
     if name == "auto" and chosen == "native":
-        from mjx_shm.simulate import native
+        from mjx_shm.simulate.engines import native
 
         try:
             return _ADAPTERS["native"](config, workers)

@@ -48,7 +48,8 @@ def load_params(spec: str):
 
 def _run(args: argparse.Namespace) -> int:
     from mjx_shm.model import names
-    from mjx_shm.simulate import signal as signal_lib, timeseries
+    from mjx_shm.simulate import timeseries
+    from mjx_shm.simulate.physics import signal as signal_lib
     from mjx_shm.simulate.settings import SimSettings
     from mjx_shm.simulate.simulation import Simulation
 

@@ -12,7 +12,7 @@ import math
 import numbers
 
 from mjx_shm.model import names
-from mjx_shm.simulate import signal as signal_lib
+from mjx_shm.simulate.physics import signal as signal_lib
 
 # Each motion gets its own random vibration: `signal_seed` + this offset.
 MOTION_SEED_OFFSET: dict[str, int] = {"fore_aft": 0, "lateral": 1, "vertical": 2}
@@ -134,7 +134,7 @@ class SimSettings:
         """The simulator's static settings (`rollout.SimConfig`, which imports JAX). Its chunk
         is `chunk_size` x `ensemble` rows: the records of one parameter set run side by side,
         never one chunk after another (that would lengthen the chain an ensemble shortens)."""
-        from mjx_shm.simulate import rollout
+        from mjx_shm.simulate.engines import rollout
 
         return rollout.SimConfig(timestep=self.timestep, sample_rate=self.sample_rate,
                                  settle_time=self.settle_time,

@@ -1,7 +1,7 @@
 """Running parameter vectors through a backend: `Simulation` batches (motion, thetas)
 requests for the backend `simulate.backend.make_backend` chose, serves rows it simulated
 ahead (`prefetch`) or recently (small requests) from memory, and judges divergence
-(`simulate.divergence`) the same way for every backend. With `SimSettings.ensemble` K > 1
+(`simulate.physics.divergence`) the same way for every backend. With `SimSettings.ensemble` K > 1
 each parameter set is shaken K times side by side in the same batch, one record each
 (docs/signal.md, "Ensembles")."""
 
@@ -14,9 +14,10 @@ import logging
 import numpy as np
 
 from mjx_shm.model import names
-from mjx_shm.simulate import divergence, rollout
-from mjx_shm.simulate import signal as signal_lib
 from mjx_shm.simulate.backend import make_backend
+from mjx_shm.simulate.engines import rollout
+from mjx_shm.simulate.physics import divergence
+from mjx_shm.simulate.physics import signal as signal_lib
 from mjx_shm.simulate.settings import SimSettings
 
 _log = logging.getLogger(__name__)

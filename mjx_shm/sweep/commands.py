@@ -108,7 +108,7 @@ def _logging() -> None:
 def _distributed(args: argparse.Namespace) -> None:
     """`jax.distributed.initialize` when asked; must run before any JAX backend starts."""
     if args.distributed or args.coordinator or args.num_processes or args.process_id is not None:
-        from mjx_shm.simulate import distributed
+        from mjx_shm.simulate.engines import distributed
 
         distributed.initialize(args.coordinator, args.num_processes, args.process_id)
 

@@ -150,7 +150,7 @@ def run_sweep(config: SweepConfig, evaluator: Evaluator | None = None,
     """
     out = Path(out) if out is not None else config.output
     if "jax" in sys.modules:          # under jax.distributed, process i > 0 keeps a mirror
-        from mjx_shm.simulate import distributed
+        from mjx_shm.simulate.engines import distributed
 
         out = distributed.output_folder(out)
     start = config.start_theta()      # fails early on an unknown start set

@@ -106,8 +106,8 @@ def _worker_init() -> None:
 
 def _simulator(model_kwargs: dict, timestep: float):
     from mjx_shm.model import builder
-    from mjx_shm.simulate.mujoco_c import CSimulator
-    from mjx_shm.simulate.rollout import SimConfig
+    from mjx_shm.simulate.engines.mujoco_c import CSimulator
+    from mjx_shm.simulate.engines.rollout import SimConfig
 
     key = (tuple(sorted(model_kwargs.items())), timestep)
     if key not in _SIMS:
@@ -120,7 +120,7 @@ def run_job(job: dict) -> dict:
     """One simulation (runs in a worker). job: kind "response" (variant, motion, duration,
     seed) or "backrest" (params, motion, duration, seed, every)."""
     from mjx_shm.model import params as params_lib
-    from mjx_shm.simulate.signal import random_vibration
+    from mjx_shm.simulate.physics.signal import random_vibration
 
     t0 = time.perf_counter()
     variant = VARIANT_BY_NAME[job["variant"]]

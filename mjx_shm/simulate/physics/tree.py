@@ -26,6 +26,8 @@ subtree centre of mass; the generalised forces are the same up to round-off):
 Supported: free, slide and hinge joints; no limits, friction loss, tendons, actuators or
 gravity compensation (`TreeModel.from_model` refuses a model that has them). Checked against
 MuJoCo C `mj_step` in tests/test_fused.py.
+
+Layer: physics (`simulate.physics`): imports `mjx_shm.model` and other physics modules only.
 """
 
 from __future__ import annotations
@@ -41,7 +43,7 @@ import numpy as np
 
 class Traced:
     """Base of stand-ins for scalars that translate these programs into another language
-    (`simulate.codegen` writes them as C): `xp_of` returns their `namespace`, the few array
+    (`simulate.physics.codegen` writes them as C): `xp_of` returns their `namespace`, the few array
     functions the programs call (where, sqrt, sin, ...)."""
 
     namespace = None

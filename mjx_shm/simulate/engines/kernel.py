@@ -2,9 +2,9 @@
 
 `fused.FusedSimulator` on a GPU. Each GPU thread owns one parameter set and loops over all
 physics steps with the state in registers: one kernel launch per batch instead of ~490 per
-physics step (bench/FINDINGS.md, "MJX on a GPU is launch-bound" and "The fused step"). The step is `simulate.tree`'s scalar code,
-unchanged; the loops, the decimation, the rest checks and the divergence rule are those of
-`rollout.Simulator` (see `_settle_kernel`, `_excite_kernel`).
+physics step (bench/FINDINGS.md, "MJX on a GPU is launch-bound" and "The fused step"). The
+step is `physics.tree`'s scalar code, unchanged; the loops, the decimation, the rest checks
+and the divergence rule are those of `rollout.Simulator` (see `_settle_kernel`, `_excite_kernel`).
 
 Layout: one row per parameter set; each kernel reads its inputs as ONE (block, 128) load and
 writes ONE packed store per recorded sample. Why: Triton's coalescing pass walks the whole
@@ -21,6 +21,9 @@ Excitation outputs per recorded sample (width 32): for each response body its po
 relative to the settled one (3) and the five entries of R_settled^T R that the Cardan angles
 need (r00, r10, r20, r21, r22), then the divergence flag (column 24); the angles are taken
 afterwards in plain JAX.
+
+Layer: engine (`simulate.engines`): imports `mjx_shm.model`, `simulate.physics` and other
+engines only.
 """
 
 from __future__ import annotations
@@ -36,7 +39,8 @@ import numpy as np
 from jax.experimental import pallas as pl
 
 from mjx_shm.model import names
-from mjx_shm.simulate import rollout, tree
+from mjx_shm.simulate.engines import rollout
+from mjx_shm.simulate.physics import tree
 
 _log = logging.getLogger(__name__)
 N_CHANNELS = 8          # per response body: dx, dy, dz, r00, r10, r20, r21, r22

@@ -1,5 +1,5 @@
 """The `fused` backend: the same settle/excite programs as `rollout.Simulator`, with MJX's step
-replaced by this model's dynamics unrolled into scalar arithmetic (`simulate.tree`).
+replaced by this model's dynamics unrolled into scalar arithmetic (`simulate.physics.tree`).
 
 Same physics, same contact law, same recording and divergence rules as the MJX backend (tests
 compare both with MuJoCo C); what changes is how XLA sees one step: a chain of elementwise
@@ -9,6 +9,9 @@ the gradient refinement keeps MJX.
 
 State between settle and excite: a dict of qpos (nq,), qvel (nv,) and the settled pose of the
 response bodies (xpos (3, 3), xmat (3, 3, 3)), batch axis first.
+
+Layer: engine (`simulate.engines`): imports `mjx_shm.model`, `simulate.physics` and other
+engines only.
 """
 
 from __future__ import annotations
@@ -20,7 +23,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjx_shm.model import names
-from mjx_shm.simulate import contact, rollout, tree
+from mjx_shm.simulate.engines import rollout
+from mjx_shm.simulate.physics import contact, tree
 
 
 KERNELS = ("auto", "pallas", "interpret", "xla")
@@ -59,7 +63,7 @@ def kernel_signals(x: np.ndarray, n_signals: int) -> np.ndarray:
 class FusedSimulator(rollout.Simulator):
     """`rollout.Simulator` with the fused step (backend `fused`).
 
-    kernel: "pallas" runs each batch chunk as one GPU kernel (`simulate.kernel`); "xla" keeps
+    kernel: "pallas" runs each batch chunk as one GPU kernel (`engines.kernel`); "xla" keeps
     the vmapped scans of the base class with the fused step inside (any platform; on XLA:CPU
     its compilation takes minutes); "interpret" is the Pallas kernel run by Pallas's
     interpreter (CPU tests of the kernel's loops); "auto" is pallas on one GPU, else xla.
@@ -86,7 +90,7 @@ class FusedSimulator(rollout.Simulator):
         self.kernel = kernel
         self._runner = None
         if kernel in ("pallas", "interpret"):
-            from mjx_shm.simulate import kernel as kernel_lib
+            from mjx_shm.simulate.engines import kernel as kernel_lib
 
             self._runner = kernel_lib.KernelRunner(self, block=block, num_warps=num_warps,
                                                    interpret=kernel == "interpret")

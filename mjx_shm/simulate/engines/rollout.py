@@ -10,6 +10,9 @@ traced, so a new parameter grid never recompiles. The platform moves along x, y 
 once: each signal is a (T, 3) displacement and velocity (`signal.translation`; a one-axis
 signal has two zero columns), and the signals of a batch are one traced (S, T, 3) array, so
 the three motions, or several rides, share one compiled program.
+
+Layer: engine (`simulate.engines`): imports `mjx_shm.model`, `simulate.physics` and other
+engines only.
 """
 
 from __future__ import annotations
@@ -24,8 +27,9 @@ import mujoco
 import numpy as np
 
 from mjx_shm.model import names, params as params_lib
-from mjx_shm.simulate import contact, distributed
-from mjx_shm.simulate.mjx_quiet import mjx
+from mjx_shm.simulate.engines import distributed
+from mjx_shm.simulate.engines.mjx_quiet import mjx
+from mjx_shm.simulate.physics import contact
 
 
 @dataclasses.dataclass(frozen=True)
@@ -359,7 +363,7 @@ class Simulator(ModelSetup):
                 np.concatenate(times))
 
     def excite(self, thetas, settled, settle_time, signal) -> Responses:
-        """Shakes settled bodies with `signal` (a `simulate.signal.PlatformSignal`, one-axis
+        """Shakes settled bodies with `signal` (a `simulate.physics.signal.PlatformSignal`, one-axis
         or (T, 3), or a `comfort.ride.RideSignal`)."""
         n = np.atleast_2d(np.asarray(thetas)).shape[0]
         segs, div = self.excite_rows(thetas, settled, [signal], np.zeros(n, dtype=int))
@@ -444,7 +448,7 @@ def check_rows(signals, which) -> np.ndarray:
 
 def stacked_translation(signals) -> tuple[np.ndarray, np.ndarray]:
     """The signals' displacements and velocities as (S, T, 3) arrays (`signal.translation`)."""
-    from mjx_shm.simulate import signal as signal_lib
+    from mjx_shm.simulate.physics import signal as signal_lib
 
     pairs = [signal_lib.translation(s) for s in signals]
     return np.stack([d for d, _ in pairs]), np.stack([v for _, v in pairs])

@@ -1,5 +1,8 @@
 """The `mujoco` backend: `mujoco_c.CSimulator` in a pool of worker processes, one row per job
-(the fastest backend on CPU-only machines, bench/RESULTS.md)."""
+(the fastest backend on CPU-only machines, bench/RESULTS.md).
+
+Layer: engine (`simulate.engines`): imports `mjx_shm.model`, `simulate.physics` and other
+engines only."""
 
 from __future__ import annotations
 
@@ -14,8 +17,8 @@ import time
 import jax
 import numpy as np
 
-from mjx_shm.simulate import rollout
 from mjx_shm.simulate.backend import Batch, CpuBackend
+from mjx_shm.simulate.engines import rollout
 
 _log = logging.getLogger(__name__)
 _WORKER = {}
@@ -119,7 +122,7 @@ def _worker_init(config: rollout.SimConfig, parent: int | None = None):
     jax.config.update("jax_platforms", "cpu")
     import mujoco
 
-    from mjx_shm.simulate import mujoco_c
+    from mjx_shm.simulate.engines import mujoco_c
 
     mujoco.set_mju_user_warning(_mujoco_message)
 

@@ -10,6 +10,8 @@ A `PlatformSignal` may also carry (T, 3) arrays, the platform moving along x, y 
 (T, 3) displacement and velocity of either kind.
 
 Signals are NumPy (float64) and built once: they are static inputs of the jitted simulation.
+
+Layer: physics (`simulate.physics`): imports `mjx_shm.model` and other physics modules only.
 """
 
 from __future__ import annotations

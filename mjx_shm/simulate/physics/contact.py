@@ -36,6 +36,8 @@ The law, for each pair of `names.CONTACT_PAIRS`:
   step to step and from the settled body into the excitation.
 - The force acts at the body's deepest point; it is returned as MuJoCo `xfrc_applied` rows
   (force, torque about the body's centre of mass) by `to_xfrc`.
+
+Layer: physics (`simulate.physics`): imports `mjx_shm.model` and other physics modules only.
 """
 
 from __future__ import annotations
@@ -46,7 +48,7 @@ import mujoco
 import numpy as np
 
 from mjx_shm.model import names
-from mjx_shm.simulate import tree
+from mjx_shm.simulate.physics import tree
 
 # Smoothing inside the support map: |u|^(q-1) has an infinite slope at u=0 for n>2 (the flat
 # face of a high-degree superellipsoid), which would give NaN gradients. (u^2+eps^2) moves the

@@ -1,16 +1,18 @@
 """C source from this model's scalar programs: the CPU twin of the fused GPU kernel.
 
-The fused step (`simulate.tree` for the rigid-body tree, `contact.pair_contact` for the seat)
+The fused step (`physics.tree` for the rigid-body tree, `contact.pair_contact` for the seat)
 is written on scalars, with Python floats as trace-time constants. Run on `Expr` values
 instead of JAX arrays, the same code writes itself down as straight-line C: every operation
 becomes one `const double` statement, constants are folded by Python exactly as when JAX
 traces it, and identical expressions are emitted once. So the native CPU backend
-(`simulate.native`) steps the very physics the GPU kernel runs, from one definition: a change
+(`engines.native`) steps the very physics the GPU kernel runs, from one definition: a change
 to the law or the tree changes the generated C with it.
 
 C semantics are chosen to match NumPy's float64 results: `maximum`/`minimum` propagate NaN,
 `where` is a select, `**` is `pow`; no -ffast-math (the backend is checked against MuJoCo C to
 1e-9, tests/test_native.py).
+
+Layer: physics (`simulate.physics`): imports `mjx_shm.model` and other physics modules only.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ import math
 
 import numpy as np
 
-from mjx_shm.simulate import tree
+from mjx_shm.simulate.physics import tree
 
 # C helpers the generated statements call (NaN-propagating max/min like np.maximum/minimum).
 PRELUDE = """\

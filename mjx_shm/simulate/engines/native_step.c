@@ -1,7 +1,7 @@
-/* Settling and shaking loops of the native CPU backend (mjx_shm/simulate/native.py).
+/* Settling and shaking loops of the native CPU backend (mjx_shm/simulate/engines/native.py).
  *
  * The physics step `shm_step` and the kinematics `shm_pose` are generated from the fused
- * scalar program (mjx_shm/simulate/codegen.py) and precede this file in one translation
+ * scalar program (mjx_shm/simulate/physics/codegen.py) and precede this file in one translation
  * unit, with SHM_NQ, SHM_NV, SHM_NP (contact pairs), SHM_NPOSE (pose outputs: xpos and xmat
  * of each response body) and SHM_DT defined. The loops follow MuJoCo C backend's
  * (mujoco_c.CSimulator) settle and simulate, step for step.

@@ -1,9 +1,10 @@
 """Native CPU backend: the fused scalar program compiled to C, rows in parallel over cores.
 
-The physics step of the fused GPU kernel (`simulate.tree` for the body, `fused.contact_wrenches`
-for the seat) is written out as straight-line C by `simulate.codegen` and compiled once per
-model with the system's C compiler; the settling and shaking loops (`native_step.c`) run
-whole trajectories without returning to Python, one row per thread, with the GIL released.
+The physics step of the fused GPU kernel (`physics.tree` for the body,
+`fused.contact_wrenches` for the seat) is written out as straight-line C by `physics.codegen`
+and compiled once per model with the system's C compiler; the settling and shaking loops
+(`native_step.c`) run whole trajectories without returning to Python, one row per thread,
+with the GIL released.
 Same model, parameters, contact law, settling, recording and divergence rules as the MuJoCo C
 reference backend (`mujoco_c.CSimulator`), to round-off (tests/test_native.py); docs/
 simulation.md says why this route and what it measured.
@@ -12,6 +13,9 @@ The compiled library is cached under ~/.cache/mjx_shm/native (MJX_SHM_NATIVE_CAC
 overrides; the compiler is $CC, else cc), keyed by the hash of its source and flags: a new
 model or law compiles once, a few seconds. Where no build is possible `NativeSimulator` raises
 `NativeUnavailable`, and backend `auto` falls back to MuJoCo C with a warning naming the reason.
+
+Layer: engine (`simulate.engines`): imports `mjx_shm.model`, `simulate.physics` and other
+engines only.
 """
 
 from __future__ import annotations
@@ -33,9 +37,11 @@ import mujoco
 import numpy as np
 
 from mjx_shm.model import params as params_lib
-from mjx_shm.simulate import codegen, fused, signal as signal_lib, tree
 from mjx_shm.simulate.backend import Batch, CpuBackend
-from mjx_shm.simulate.rollout import ModelSetup, Responses, SimConfig, cardan_xyz, signal_record
+from mjx_shm.simulate.engines import fused
+from mjx_shm.simulate.engines.rollout import (ModelSetup, Responses, SimConfig, cardan_xyz,
+                                              signal_record)
+from mjx_shm.simulate.physics import codegen, signal as signal_lib, tree
 
 _log = logging.getLogger(__name__)
 
@@ -100,7 +106,7 @@ def step_source(tm: tree.TreeModel, geom, law, dt: float, bodies, pelvis: int) -
                          damp=(tm.nv,), k=(geom.n_pairs,), c=(geom.n_pairs,), px=(3,), pv=(3,)),
         step, ("qn", "vn", "zn", "pose", "pelvis"))
     pose_c = codegen.c_function("shm_pose", dict(q=(tm.nq,)), pose, ("pose", "pelvis"))
-    loops = importlib.resources.files("mjx_shm.simulate").joinpath("native_step.c").read_text()
+    loops = importlib.resources.files(__package__).joinpath("native_step.c").read_text()
     header = (f"#define SHM_NQ {tm.nq}\n#define SHM_NV {tm.nv}\n#define SHM_NP {geom.n_pairs}\n"
               f"#define SHM_NPOSE {n_pose}\n#define SHM_DT {codegen.literal(dt)}\n")
     return "\n".join([codegen.PRELUDE, header, step_c, pose_c, loops])

@@ -4,6 +4,9 @@ mujoco-mjx prints "Failed to import warp: ..." and "Failed to import mujoco_warp
 when warp-lang is missing. This package never uses MJX's Warp implementation and does not
 depend on warp-lang, so those lines are noise in every sweep log, once per worker process.
 Other output of the import passes through unchanged.
+
+Layer: engine (`simulate.engines`): imports `mjx_shm.model`, `simulate.physics` and other
+engines only.
 """
 
 from __future__ import annotations

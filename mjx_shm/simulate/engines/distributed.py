@@ -15,6 +15,9 @@ mismatch (e.g. a mirror that lost its last write) into a clear error instead of 
 Launch (docs/multi_gpu.md): on every host,
     mjx-shm sweep FILE.yaml --coordinator HOST0:PORT --num-processes N --process-id I
 or `--distributed` alone where JAX detects the cluster itself (SLURM, Open MPI).
+
+Layer: engine (`simulate.engines`): imports `mjx_shm.model`, `simulate.physics` and other
+engines only.
 """
 
 from __future__ import annotations

@@ -2,6 +2,9 @@
 the C engine (`mj_step1`, contact forces in NumPy via `contact.contact_forces`, `mj_step2`).
 
 It is the reference the MJX rollout is tested against, and a fallback for CPU-only machines.
+
+Layer: engine (`simulate.engines`): imports `mjx_shm.model`, `simulate.physics` and other
+engines only.
 """
 
 from __future__ import annotations
@@ -12,8 +15,8 @@ import mujoco
 import numpy as np
 
 from mjx_shm.model import params as params_lib
-from mjx_shm.simulate import contact, divergence, signal as signal_lib
-from mjx_shm.simulate.rollout import (ModelSetup, Responses, SimConfig, cardan_xyz,
+from mjx_shm.simulate.physics import contact, divergence, signal as signal_lib
+from mjx_shm.simulate.engines.rollout import (ModelSetup, Responses, SimConfig, cardan_xyz,
                                       signal_record)
 
 

@@ -18,6 +18,8 @@ relative to settled reached 0.064 rad (bound 1 rad, 15x); translations exceeded 
 own peak displacement by 0.022 m (bound 0.25 m, 11x); sample-to-sample speeds reached
 0.23 m/s and 1.03 rad/s (bounds 5 m/s and 30 rad/s, 20-30x). A teleport by a reset moves a
 segment by 0.1-0.3 m within one 10 ms sample: 10-30 m/s.
+
+Layer: physics (`simulate.physics`): imports `mjx_shm.model` and other physics modules only.
 """
 
 from __future__ import annotations
