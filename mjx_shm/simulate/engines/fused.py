@@ -208,10 +208,11 @@ class FusedSimulator(rollout.Simulator):
 
     # ---- one step ---------------------------------------------------------------------
     def contact_wrenches(self, kin, vel, k, c, px, pv, bristle):
-        """`contact_wrenches` (the module function) with this simulator's pairs and law."""
+        """`contact.contact_wrenches` with this simulator's pairs and law."""
         cfg = self.config
-        return contact_wrenches(self.geom, self._pairs, cfg.contact_law, cfg.timestep, kin,
-                                vel, k, c, px, pv, bristle, fast=self.tree.fast_math)
+        return contact.contact_wrenches(self.geom, self._pairs, cfg.contact_law, cfg.timestep,
+                                        kin, vel, k, c, px, pv, bristle,
+                                        fast=self.tree.fast_math)
 
     def _fused_step(self, qpos, qvel, bristle, stiff, damp, k, c, px, pv):
         """One physics step from arrays qpos (nq,), qvel (nv,), bristle (P, 3). Returns the
@@ -295,26 +296,3 @@ class FusedSimulator(rollout.Simulator):
             return segs, diverged
         plat = disp[sub - 1:n_samples * sub:sub]
         return segs, plat, diverged
-
-
-def contact_wrenches(geom: contact.ContactGeometry, pairs, law: contact.ContactLaw, dt: float,
-                     kin, vel, k, c, px, pv, bristle, fast: bool = False):
-    """`contact.pair_contact` for every pair, in scalar form: spatial forces (torque about the
-    world origin, force) per body, and the next step's friction deflections (a tuple of
-    3-tuples per pair). pairs: `geom.pair(p)` for every pair; kin, vel: `tree.kinematics`
-    and `tree.velocities` of the state."""
-    wrenches, new_bristle = {}, []
-    origin = (0.0, 0.0, 0.0)
-    for p, pair in enumerate(pairs):
-        b = int(geom.body_id[p])
-        rmat = kin.xmat[b]
-        rot = tree.matmul(rmat, tree.const(geom.geom_mat[p]))
-        centre = tree.vadd(kin.xpos[b], tree.matvec(rmat, tree.const(geom.geom_pos[p])))
-        w, v0 = vel[b]   # spatial velocity: a point x moves at v0 + w x x
-        out = contact.pair_contact(pair, centre, rot, w, v0, origin, px, pv, k[p], c[p],
-                                   bristle[p], law, dt, fast=fast)
-        force, point = out["force"], out["point"]
-        wrench = (tree.cross(point, force), force)
-        wrenches[b] = wrench if b not in wrenches else tree.sum_spatial(wrenches[b], wrench)
-        new_bristle.append(out["bristle"])
-    return wrenches, tuple(new_bristle)

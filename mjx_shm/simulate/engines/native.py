@@ -1,10 +1,10 @@
 """Native CPU backend: the fused scalar program compiled to C, rows in parallel over cores.
 
 The physics step of the fused GPU kernel (`physics.tree` for the body,
-`fused.contact_wrenches` for the seat) is written out as straight-line C by `physics.codegen`
-and compiled once per model with the system's C compiler; the settling and shaking loops
-(`native_step.c`) run whole trajectories without returning to Python, one row per thread,
-with the GIL released.
+`physics.contact.contact_wrenches` for the seat) is written out as straight-line C by
+`physics.codegen` and compiled once per model with the system's C compiler; the settling and
+shaking loops (`native_step.c`) run whole trajectories without returning to Python, one row
+per thread, with the GIL released.
 Same model, parameters, contact law, settling, recording and divergence rules as the MuJoCo C
 reference backend (`mujoco_c.CSimulator`), to round-off (tests/test_native.py); docs/
 simulation.md says why this route and what it measured.
@@ -38,10 +38,9 @@ import numpy as np
 
 from mjx_shm.model import params as params_lib
 from mjx_shm.simulate.backend import Batch, CpuBackend
-from mjx_shm.simulate.engines import fused
 from mjx_shm.simulate.engines.rollout import (ModelSetup, Responses, SimConfig, cardan_xyz,
                                               signal_record)
-from mjx_shm.simulate.physics import codegen, signal as signal_lib, tree
+from mjx_shm.simulate.physics import codegen, contact, signal as signal_lib, tree
 
 _log = logging.getLogger(__name__)
 
@@ -92,7 +91,7 @@ def step_source(tm: tree.TreeModel, geom, law, dt: float, bodies, pelvis: int) -
     def step(q, v, z, stiff, damp, k, c, px, pv):
         kin = tree.kinematics(tm, q)
         vel, acc = tree.velocities(tm, kin, v)
-        wrenches, zn = fused.contact_wrenches(geom, pairs, law, dt, kin, vel, k, c, px, pv, z)
+        wrenches, zn = contact.contact_wrenches(geom, pairs, law, dt, kin, vel, k, c, px, pv, z)
         qn, vn = tree.euler_step(tm, q, v, stiff, damp, wrenches, kin=kin, vel_acc=(vel, acc))
         return dict(qn=qn, vn=vn, zn=zn, pose=pose_of(kin), pelvis=kin.xpos[pelvis])
 

@@ -474,3 +474,26 @@ def to_xfrc(geom: ContactGeometry, force, point, xipos, xp=np):
     rows = xp.concatenate([force, torque], axis=-1)             # (P, 6)
     onehot = (np.arange(geom.nbody)[:, None] == bid[None, :]).astype(float)  # (nbody, P)
     return xp.asarray(onehot) @ rows
+
+
+def contact_wrenches(geom: ContactGeometry, pairs, law: ContactLaw, dt: float,
+                     kin, vel, k, c, px, pv, bristle, fast: bool = False):
+    """`pair_contact` for every pair, in scalar form (the fused step's and the native C
+    step's): spatial forces (torque about the world origin, force) per body, and the next
+    step's friction deflections (a tuple of 3-tuples per pair). pairs: `geom.pair(p)` for every pair; kin, vel: `tree.kinematics`
+    and `tree.velocities` of the state."""
+    wrenches, new_bristle = {}, []
+    origin = (0.0, 0.0, 0.0)
+    for p, pair in enumerate(pairs):
+        b = int(geom.body_id[p])
+        rmat = kin.xmat[b]
+        rot = tree.matmul(rmat, tree.const(geom.geom_mat[p]))
+        centre = tree.vadd(kin.xpos[b], tree.matvec(rmat, tree.const(geom.geom_pos[p])))
+        w, v0 = vel[b]   # spatial velocity: a point x moves at v0 + w x x
+        out = pair_contact(pair, centre, rot, w, v0, origin, px, pv, k[p], c[p], bristle[p],
+                           law, dt, fast=fast)
+        force, point = out["force"], out["point"]
+        wrench = (tree.cross(point, force), force)
+        wrenches[b] = wrench if b not in wrenches else tree.sum_spatial(wrenches[b], wrench)
+        new_bristle.append(out["bristle"])
+    return wrenches, tuple(new_bristle)
