@@ -70,7 +70,7 @@ def test_comfort_params_road_writes_table_figures_report(tmp_path, capsys):
     assert df.synthetic.all()
     # The seat rows are the ride's own motion: its displacement, recorded at 100 Hz,
     # second-differenced and weighted independently here.
-    r = commands.model_ride(road="C", speed=80.0, duration=2.0, seed=0)
+    r = run.model_ride(road="C", speed=80.0, duration=2.0, seed=0)
     x = r.displacement[9::10]
     acc = (x[2:, 2] - 2 * x[1:-1, 2] + x[:-2, 2]) * 100.0 ** 2
     acc = acc[50:]

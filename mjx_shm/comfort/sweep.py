@@ -26,6 +26,10 @@ import numpy as np
 import pandas as pd
 import yaml
 
+from mjx_shm.comfort import plots, run as run_lib, table
+from mjx_shm.model import names, params as params_lib
+from mjx_shm.simulate.engines import rollout
+
 SEAT_PARAMS = ("Sp", "Ds", "Sth", "Dss", "Sto", "Dsb")
 GRID_AXES = SEAT_PARAMS + ("speed",)
 _KEYS = {"name", "params", "ride", "skip", "metric", "grid", "simulation", "method", "tau"}
@@ -70,29 +74,35 @@ def load(path: str | Path) -> dict:
 
 def grid_points(grid: dict[str, list[float]]) -> pd.DataFrame:
     """Every combination of the grid axes, the first axis slowest."""
-    names = list(grid)
-    return pd.DataFrame(list(itertools.product(*grid.values())), columns=names)
+    return pd.DataFrame(list(itertools.product(*grid.values())), columns=list(grid))
 
 
-def run(spec: dict, out: Path, ride_for) -> tuple[pd.DataFrame, pd.DataFrame, object]:
+def ride_of(spec: dict, speed: float | None):
+    """The ride of `spec["ride"]` (`run.model_ride`), at `speed` km/h on a synthetic road
+    (None: the ride's own speed), sampled at the simulation's time step."""
+    r = spec["ride"]
+    dt = float(spec["simulation"].get("timestep", 1e-3))
+    if "file" in r:
+        return run_lib.model_ride(file=Path(r["file"]), dt=dt)
+    return run_lib.model_ride(road=r["road"], speed=float(speed if speed is not None
+                                                          else r.get("speed", 80.0)),
+                              duration=float(r.get("duration", 12.0)),
+                              seed=int(r.get("seed", 0)), dt=dt)
+
+
+def run(spec: dict, out: Path) -> tuple[pd.DataFrame, pd.DataFrame, object]:
     """Simulates the grid as one batch and writes the table, the figure and a report.
 
-    ride_for(speed_kmh or None) -> the ride (`comfort.commands` builds it from spec["ride"]).
     Returns (grid table, full tidy table, the `run.RideRecord`).
     """
-    from mjx_shm.comfort import plots, run as run_lib
-    from mjx_shm.model import names
-    from mjx_shm.simulate.commands import load_params
-    from mjx_shm.simulate.engines import rollout
-
-    base = load_params(spec["params"]).to_array()
+    base = params_lib.load_params(spec["params"]).to_array()
     points = grid_points(spec["grid"])
     thetas = np.tile(base, (len(points), 1))
     for name in points.columns:
         if name in SEAT_PARAMS:
             thetas[:, names.PARAM_INDEX[name]] = points[name].to_numpy()
     speeds = sorted(set(points["speed"])) if "speed" in points else [None]
-    rides = [ride_for(v) for v in speeds]
+    rides = [ride_of(spec, v) for v in speeds]
     which = (np.array([speeds.index(v) for v in points["speed"]]) if "speed" in points
              else np.zeros(len(points), dtype=int))
     sim = spec["simulation"]
@@ -139,7 +149,7 @@ def _report(spec, grid, label, record, out: Path, synthetic: bool) -> None:
              f"first {spec['skip']:g} s; backend {record.backend}, {len(grid)} rows in one "
              f"batch. Metric: **{label}** (ISO 2631-1 seat-surface weighting applied at the "
              "body; docs/comfort.md).", "", "![sweep](sweep.png)", "",
-             markdown_table(grid.drop(columns=["metric"])), ""]
+             table.markdown_table(grid.drop(columns=["metric"])), ""]
     if best is not None:
         where = ", ".join(f"{k} = {best[k]:g}" for k in spec["grid"])
         lines += [f"Smallest {label}: {best.value:.4g} at {where}.", ""]
@@ -147,11 +157,3 @@ def _report(spec, grid, label, record, out: Path, synthetic: bool) -> None:
         lines += [f"{int(grid.diverged.sum())} row(s) diverged (value left empty).", ""]
     (out / "report.md").write_text("\n".join(lines))
 
-
-def markdown_table(df: pd.DataFrame) -> str:
-    """A pipe table of `df`, numbers to 5 significant digits."""
-    cell = lambda v: f"{v:.5g}" if isinstance(v, (float, np.floating)) else str(v)  # noqa: E731
-    rows = ["| " + " | ".join(map(str, df.columns)) + " |",
-            "|" + "---|" * len(df.columns)]
-    rows += ["| " + " | ".join(cell(v) for v in r) + " |" for r in df.itertuples(index=False)]
-    return "\n".join(rows)

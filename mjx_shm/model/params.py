@@ -222,6 +222,17 @@ def get_set(name: str) -> Params:
     return sets[name]
 
 
+def load_params(spec: str) -> Params:
+    """A bundled set name, or a YAML file of `name: value` (missing names from thesis_grid):
+    what `mjx-shm simulate --params` and `mjx-shm comfort --params` accept."""
+    path = Path(spec)
+    if path.suffix in (".yaml", ".yml"):
+        if not path.is_file():
+            raise FileNotFoundError(f"parameter file {path} does not exist")
+        return Params.from_yaml(path, base=get_set("thesis_grid"))
+    return get_set(spec)
+
+
 # --- Grid bounds and resolutions -------------------------------------------
 # Table 3-5 exactly as printed: name -> (lower, upper, resolutions).
 GRID_TABLE_PRINTED: dict[str, tuple[float, float, tuple[float, ...]]] = {

@@ -1,9 +1,7 @@
-"""One interface to every simulation backend, and the one place that chooses among them.
+"""The one place that chooses among the simulation backends (`make_backend`,
+`resolve_backend`), above the engines that implement them.
 
-A backend settles and shakes a batch of parameter vectors, row i with its own platform signal,
-and returns the recorded responses (`Batch`). `Simulation` (simulate/simulation.py) batches
-requests, caches rows and judges divergence on top of any backend; it never asks which one it
-has. The backends (`names.BACKENDS`):
+The backends (`names.BACKENDS`), each implementing `engines.protocol.Backend`:
 
 - "mjx": `rollout.Simulator`, one jitted, vmapped MJX program per batch chunk (GPU, or
   vectorised CPU);
@@ -14,169 +12,23 @@ has. The backends (`names.BACKENDS`):
 - "native": the fused scalar step compiled to C (`native`), rows over threads (CPU);
 - "auto": `resolve_backend`'s choice for this machine.
 
-Adding a backend: one `Backend` subclass (or a `Batched` around a simulator with
-`settle(thetas)` and `excite_rows(thetas, settled, signals, which)`), one entry in
-`_ADAPTERS` and its name in `names.BACKENDS` (docs/simulation.md, "Backends").
+Adding a backend: one `Backend` subclass in its engine module (or a `Batched` around a
+simulator with `settle(thetas)` and `excite_rows(thetas, settled, signals, which)`), one entry
+in `_ADAPTERS` and its name in `names.BACKENDS` (docs/simulation.md, "Backends").
 """
 
 from __future__ import annotations
 
-import abc
 import logging
-import time
-from typing import Callable, NamedTuple
+from typing import Callable
 
 import jax
-import numpy as np
 
 from mjx_shm.model import names
-from mjx_shm.simulate.engines import fused, rollout
+from mjx_shm.simulate.engines import fused, mujoco_pool, native, rollout
+from mjx_shm.simulate.engines.protocol import Backend, Batched, Fallback
 
 _log = logging.getLogger(__name__)
-
-
-class Batch(NamedTuple):
-    """What a backend returns for N rows of T recorded samples.
-
-    segments: (N, T, 3, 6) responses (`rollout.Responses.segments`).
-    diverged: (N,) bool, the backend's own flags (non-finite state, pelvis excursion).
-    settle_time: (N,) s taken to settle.
-    warnings: per row, the engine's warning counters ({name: count}, `divergence.
-      engine_warnings`), or None where the backend has none.
-    """
-
-    segments: np.ndarray
-    diverged: np.ndarray
-    settle_time: np.ndarray
-    warnings: list[dict] | None = None
-
-
-class Backend(abc.ABC):
-    """A simulation backend. Subclasses set `name` and implement `simulate`."""
-
-    name: str = ""
-
-    @property
-    def segments_dtype(self) -> np.dtype:
-        """dtype of `Batch.segments` (what the gains programs compile for): JAX's float."""
-        return np.dtype(jax.numpy.result_type(float))
-
-    @property
-    def accelerated(self) -> bool:
-        """Whether it runs compiled programs on a GPU, where compilation rather than
-        simulation decides a short sweep's start (so warming other programs up pays)."""
-        return jax.default_backend() == "gpu"
-
-    def describe(self) -> str:
-        """Where it runs, for the log (e.g. "1 x NVIDIA H100 80GB HBM3, jax 0.11.2")."""
-        devices = jax.local_devices()
-        kinds = sorted({getattr(d, "device_kind", d.platform) for d in devices})
-        return f"{len(devices)} x {', '.join(kinds)}, jax {jax.__version__}"
-
-    @abc.abstractmethod
-    def simulate(self, thetas: np.ndarray, signals: list, which: np.ndarray) -> Batch:
-        """Settles each row of `thetas` (N, 32) and shakes it with `signals[which[i]]`
-        (`signal.PlatformSignal`s of one length; keep their number fixed: batched backends
-        compile one program per count)."""
-
-    def close(self, kill: bool = False) -> None:
-        """Releases workers or devices: after their current job, or at once (kill)."""
-
-
-class CpuBackend(Backend):
-    """A backend of float64 CPU code (MuJoCo C, native): no compiled GPU programs."""
-
-    @property
-    def segments_dtype(self) -> np.dtype:
-        return np.dtype(np.float64)
-
-    @property
-    def accelerated(self) -> bool:
-        return False
-
-
-class Batched(Backend):
-    """A backend around a batched simulator (`rollout.Simulator`'s `settle` and
-    `excite_rows`), made on the first batch (model load and compilation happen there)."""
-
-    def __init__(self, name: str, make: Callable[[], object]):
-        self.name, self._make, self.simulator = name, make, None
-
-    def start(self, signals) -> None:
-        """Makes the simulator; called before the first batch (with its signals)."""
-        self.simulator = self._make()
-
-    def simulate(self, thetas, signals, which) -> Batch:
-        first = self.simulator is None
-        t0 = time.perf_counter()
-        if first:
-            self.start(signals)
-        settled, t_settle = self.simulator.settle(thetas)
-        segs, div = self.simulator.excite_rows(thetas, settled, signals, which)
-        if first:   # from empty caches this is mostly compilation: worth a line in the log
-            _log.info("%s simulator ready: first batch of %d rows in %.1f s", self.name,
-                      len(thetas), time.perf_counter() - t0)
-        return Batch(segs, div, t_settle)
-
-
-class Fused(Batched):
-    """The fused kernel (`fused.FusedSimulator`): both kernels compile side by side while
-    the first batch waits for settling (`FusedSimulator.precompile`)."""
-
-    def __init__(self, config: rollout.SimConfig):
-        super().__init__("fused", lambda: fused.FusedSimulator(config))
-
-    def start(self, signals) -> None:
-        super().start(signals)
-        self.simulator.precompile(signals)
-
-    def describe(self) -> str:
-        return (f"{super().describe()}, fast_math "
-                f"{'on' if fused.default_fast_math() else 'off'}")
-
-
-class Fallback(Backend):
-    """`primary` until its first batch fails, then `fallback()` for good; after a first
-    success errors are the caller's. Why: `auto` picks the fused kernel on one GPU, and an
-    unknown GPU or a Triton that cannot build the kernel should cost a warning, not the run
-    (MJX gives the same responses); a backend named explicitly reports its error."""
-
-    def __init__(self, primary: Backend, fallback: Callable[[], Backend]):
-        self.current, self._fallback = primary, fallback
-
-    @property
-    def name(self) -> str:
-        return self.current.name
-
-    @property
-    def segments_dtype(self) -> np.dtype:
-        return self.current.segments_dtype
-
-    @property
-    def accelerated(self) -> bool:
-        return self.current.accelerated
-
-    def describe(self) -> str:
-        return self.current.describe()
-
-    def simulate(self, thetas, signals, which) -> Batch:
-        if self._fallback is None:
-            return self.current.simulate(thetas, signals, which)
-        try:
-            out = self.current.simulate(thetas, signals, which)
-        except Exception as err:  # noqa: BLE001 - any compiler failure of the primary
-            failed, self.current = self.current, self._fallback()
-            self._fallback = None
-            _log.warning("%s backend failed on its first batch (%s: %s); backend auto falls "
-                         "back to %s", failed.name, type(err).__name__, err, self.current.name)
-            failed.close(kill=True)
-            return self.current.simulate(thetas, signals, which)
-        self._fallback = None
-        return out
-
-    def close(self, kill: bool = False) -> None:
-        self.current.close(kill=kill)
-
 
 def resolve_backend(name: str, devices: int | None = None) -> str:
     """The backend `name` stands for on this machine. auto: the fused kernel on one GPU
@@ -189,8 +41,6 @@ def resolve_backend(name: str, devices: int | None = None) -> str:
         if multi:
             return "mjx"
         if jax.default_backend() != "gpu":
-            from mjx_shm.simulate.engines import native
-
             return "native" if native.compiler() is not None else "mujoco"
         n = jax.local_device_count() if devices is None else int(devices)
         return "fused" if n == 1 else "mjx"
@@ -202,24 +52,12 @@ def resolve_backend(name: str, devices: int | None = None) -> str:
     return name
 
 
-def _mujoco(config: rollout.SimConfig, workers: int | None) -> Backend:
-    from mjx_shm.simulate.engines import mujoco_pool
-
-    return mujoco_pool.MujocoC(config, workers)
-
-
-def _native(config: rollout.SimConfig, workers: int | None) -> Backend:
-    from mjx_shm.simulate.engines import native
-
-    return native.Native(config, workers)
-
-
 # name -> (SimConfig, workers) -> Backend. A new backend is one entry here.
 _ADAPTERS: dict[str, Callable[[rollout.SimConfig, int | None], Backend]] = {
     "mjx": lambda config, workers: Batched("mjx", lambda: rollout.Simulator(config)),
-    "fused": lambda config, workers: Fused(config),
-    "mujoco": _mujoco,
-    "native": _native,
+    "fused": lambda config, workers: fused.Fused(config),
+    "mujoco": mujoco_pool.MujocoC,
+    "native": native.Native,
 }
 
 
@@ -230,8 +68,6 @@ def make_backend(name: str, config: rollout.SimConfig, workers: int | None = Non
     back to MuJoCo C, with a warning naming the reason, if it cannot be built here."""
     chosen = resolve_backend(name, config.devices)
     if name == "auto" and chosen == "native":
-        from mjx_shm.simulate.engines import native
-
         try:
             return _ADAPTERS["native"](config, workers)
         except native.NativeUnavailable as err:

@@ -34,26 +34,15 @@ def register(subparsers) -> None:
     p.set_defaults(func=_run)
 
 
-def load_params(spec: str):
-    """A bundled set name, or a YAML file of `name: value` (missing names from thesis_grid)."""
-    from mjx_shm.model import params as params_lib
-
-    path = Path(spec)
-    if path.suffix in (".yaml", ".yml"):
-        if not path.is_file():
-            raise FileNotFoundError(f"parameter file {path} does not exist")
-        return params_lib.Params.from_yaml(path, base=params_lib.get_set("thesis_grid"))
-    return params_lib.get_set(spec)
-
-
 def _run(args: argparse.Namespace) -> int:
-    from mjx_shm.model import names
+    # at call time: the simulation loads JAX and MuJoCo, which `mjx-shm --help` never needs
+    from mjx_shm.model import names, params as params_lib
     from mjx_shm.simulate import timeseries
     from mjx_shm.simulate.physics import signal as signal_lib
     from mjx_shm.simulate.settings import SimSettings
     from mjx_shm.simulate.simulation import Simulation
 
-    theta = load_params(args.params).to_array()
+    theta = params_lib.load_params(args.params).to_array()
     given = {"timestep": args.timestep, "duration": args.duration,
              "sample_rate": args.sample_rate, "settle_time": args.settle_time,
              "signal_seed": args.seed, "backend": args.backend}

@@ -24,6 +24,7 @@ import numpy as np
 
 from mjx_shm.model import names
 from mjx_shm.simulate.engines import rollout
+from mjx_shm.simulate.engines.protocol import Batched
 from mjx_shm.simulate.physics import contact, tree
 
 
@@ -296,3 +297,19 @@ class FusedSimulator(rollout.Simulator):
             return segs, diverged
         plat = disp[sub - 1:n_samples * sub:sub]
         return segs, plat, diverged
+
+
+class Fused(Batched):
+    """The `fused` backend (`FusedSimulator`): both kernels compile side by side while the
+    first batch waits for settling (`FusedSimulator.precompile`)."""
+
+    def __init__(self, config: rollout.SimConfig):
+        super().__init__("fused", lambda: FusedSimulator(config))
+
+    def start(self, signals) -> None:
+        super().start(signals)
+        self.simulator.precompile(signals)
+
+    def describe(self) -> str:
+        return (f"{super().describe()}, fast_math "
+                f"{'on' if default_fast_math() else 'off'}")

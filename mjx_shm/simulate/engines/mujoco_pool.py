@@ -17,8 +17,8 @@ import time
 import jax
 import numpy as np
 
-from mjx_shm.simulate.backend import Batch, CpuBackend
 from mjx_shm.simulate.engines import rollout
+from mjx_shm.simulate.engines.protocol import Batch, CpuBackend
 
 _log = logging.getLogger(__name__)
 _WORKER = {}

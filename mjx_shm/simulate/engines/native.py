@@ -37,7 +37,7 @@ import mujoco
 import numpy as np
 
 from mjx_shm.model import params as params_lib
-from mjx_shm.simulate.backend import Batch, CpuBackend
+from mjx_shm.simulate.engines.protocol import Batch, CpuBackend
 from mjx_shm.simulate.engines.rollout import (ModelSetup, Responses, SimConfig, cardan_xyz,
                                               signal_record)
 from mjx_shm.simulate.physics import codegen, contact, signal as signal_lib, tree
