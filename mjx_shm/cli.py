@@ -10,12 +10,13 @@ import importlib
 import os
 import sys
 
+from mjx_shm.console import gl_message
+
 _COMMAND_MODULES = (
     "mjx_shm.model.commands",      # params, view, render
     "mjx_shm.simulate.commands",   # simulate
     "mjx_shm.response.commands",   # gains
-    "mjx_shm.sweep.commands",      # sweep, reference
-    "mjx_shm.sweep.identify_step", # identify
+    "mjx_shm.sweep.commands",      # sweep, recover, refine, reference, identify
     "mjx_shm.plot.commands",       # plot, reproduce
     "mjx_shm.comfort.commands",    # comfort
 )
@@ -33,24 +34,6 @@ def build_parser() -> argparse.ArgumentParser:
             continue
         module.register(sub)
     return parser
-
-
-# What to do when MUJOCO_GL names a backend whose library is missing (issue 25).
-GL_ADVICE = {
-    "osmesa": "install OSMesa (`apt-get install libosmesa6`) or use MUJOCO_GL=egl",
-    "egl": "install EGL (`apt-get install libegl1`, with a GPU driver for hardware EGL) or "
-           "use MUJOCO_GL=osmesa (`apt-get install libosmesa6`)",
-    "glfw": "glfw needs a display; use MUJOCO_GL=egl or MUJOCO_GL=osmesa offscreen",
-}
-
-
-def gl_message(backend: str, err: BaseException) -> str:
-    """One line: MUJOCO_GL's value, what failed, what to install or set instead."""
-    what = f"{type(err).__name__}: {err}".splitlines()[0]
-    advice = GL_ADVICE.get(backend.lower(), "use MUJOCO_GL=egl or MUJOCO_GL=osmesa, or unset "
-                                             "it (`mjx-shm render` then tries egl, then osmesa)")
-    return (f"MUJOCO_GL={backend}: MuJoCo cannot load this OpenGL backend ({what}); {advice}, "
-            f"or unset MUJOCO_GL")
 
 
 def gl_import_error() -> str | None:

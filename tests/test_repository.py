@@ -222,7 +222,7 @@ def _upward_imports():
     found: dict[tuple[str, str], list[str]] = {}
     for path in _tracked():
         parts = path.split("/")
-        if not (len(parts) == 3 and parts[0] == "mjx_shm" and parts[1] in rank
+        if not (len(parts) >= 3 and parts[0] == "mjx_shm" and parts[1] in rank
                 and path.endswith(".py")):
             continue
         tree = ast.parse((ROOT / path).read_text(), path)

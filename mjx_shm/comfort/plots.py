@@ -10,6 +10,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from mjx_shm.comfort import metrics
+from mjx_shm.plot.figures import param_unit
 
 AXIS_WEIGHTING = {"x": "Wd", "y": "Wd", "z": "Wk"}
 
@@ -98,8 +99,6 @@ def comfort_band_figure(table: pd.DataFrame, *, title: str = "") -> Figure:
 
 
 def _axis_label(name: str) -> str:
-    from mjx_shm.plot.figures import param_unit
-
     return "speed [km/h]" if name == "speed" else f"{name} {param_unit(name)}".strip()
 
 

@@ -40,7 +40,7 @@ from mjx_shm.identify import information, jacobian
 from mjx_shm.search.space import LogSpace
 from mjx_shm.search import evaluate
 from mjx_shm.simulate.backend import make_backend, resolve_backend
-from mjx_shm.simulate.engines import rollout
+from mjx_shm.simulate.engines import mujoco_c, rollout
 from mjx_shm.simulate.settings import SimSettings
 from mjx_shm.simulate.simulation import judged
 
@@ -120,8 +120,6 @@ def seeded_responses(settings: SimSettings, thetas, seeds, motions) -> list[dict
                for s in seeds for m in motions]                          # (N motions,)
     rows = np.repeat(thetas, len(motions), axis=0)                      # (N motions, 32)
     if resolve_backend(settings.backend, settings.devices) == "mujoco":
-        from mjx_shm.simulate.engines import mujoco_c
-
         csim = mujoco_c.CSimulator(config)
         resp = [csim.simulate(theta, sig) for theta, sig in zip(rows, signals)]
         segs = [r.segments for r in resp]

@@ -7,7 +7,8 @@ import os
 import sys
 from pathlib import Path
 
-from mjx_shm.model import params as params_mod
+from mjx_shm.console import gl_message
+from mjx_shm.model import anthropometry, builder, params as params_mod
 
 
 def register(subparsers) -> None:
@@ -44,8 +45,6 @@ def _params(args) -> int:
 
 
 def _load(args):
-    from mjx_shm.model import anthropometry, builder
-
     if args.params in params_mod.SETS:
         theta = params_mod.get_set(args.params)
     else:
@@ -106,8 +105,6 @@ def _render_here(args) -> int:
     try:
         renderer = mujoco.Renderer(m, height=args.height, width=args.width)
     except Exception as err:          # the GL backend loaded but gives no context
-        from mjx_shm.cli import gl_message
-
         print(f"mjx-shm render: error: {gl_message(os.environ['MUJOCO_GL'], err)}",
               file=sys.stderr)
         return 2

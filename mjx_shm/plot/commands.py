@@ -6,11 +6,11 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from mjx_shm.sweep import commands as sweep_commands
+
 
 def register(subparsers) -> None:
     """Add the `plot` and `reproduce` subcommands; `mjx-shm sweep` then ends with the report."""
-    from mjx_shm.sweep import commands as sweep_commands
-
     if _report_after_sweep not in sweep_commands.AFTER_SWEEP:
         sweep_commands.AFTER_SWEEP.append(_report_after_sweep)
     p = subparsers.add_parser(
@@ -49,7 +49,7 @@ def _plot(args: argparse.Namespace) -> int:
     if not (out / "nodes.parquet").is_file():
         raise FileNotFoundError(f"{out}: no nodes.parquet (not a sweep results folder; "
                                 f"run `mjx-shm sweep FILE.yaml` first)")
-    from mjx_shm.plot.report import make_report   # lazy: matplotlib
+    from mjx_shm.plot.report import make_report   # at call time: matplotlib loads for a report
 
     report = make_report(out, surfaces=args.surfaces, all_dofs=args.all_dofs)
     print(wrote_line(report))
@@ -59,7 +59,7 @@ def _plot(args: argparse.Namespace) -> int:
 def wrote_line(report: Path) -> str:
     """What `make_report` wrote, e.g. "wrote R/report.md and 13 figures in R/plots (3 gains,
     9 criterion surfaces, criterion history)"."""
-    from mjx_shm.plot.report import PLOTS
+    from mjx_shm.plot.report import PLOTS   # at call time: matplotlib loads for a report
 
     plots = Path(report).parent / PLOTS
     kinds = (("gains_*.png", "gains"), ("surface_p*.png", "criterion surfaces"),
@@ -75,7 +75,7 @@ def wrote_line(report: Path) -> str:
 
 
 def _reproduce(args: argparse.Namespace) -> int:
-    from mjx_shm.plot.reproduce import reproduce   # lazy: matplotlib, simulators
+    from mjx_shm.plot.reproduce import reproduce   # at call time: matplotlib, simulators
 
     duration = args.duration if args.duration is not None else (12.0 if args.quick else 40.0)
     if args.workers < 1:
@@ -87,6 +87,6 @@ def _reproduce(args: argparse.Namespace) -> int:
 
 def _report_after_sweep(output) -> None:
     """The plots and report.md of a sweep just finished (`mjx-shm sweep` without --no-report)."""
-    from mjx_shm.plot.report import make_report
+    from mjx_shm.plot.report import make_report   # at call time: matplotlib loads for a report
 
     make_report(output)

@@ -20,6 +20,7 @@ from matplotlib.lines import Line2D
 from matplotlib.ticker import FixedLocator, FormatStrFormatter, NullFormatter
 
 from mjx_shm.model import names
+from mjx_shm.model.params import PARAM_UNITS
 
 FREQ_RANGE: tuple[float, float] = (0.3, 8.0)   # Hz, the thesis's plotted band
 REFERENCE_SOURCES = ("reference", "reference_synthetic")
@@ -53,8 +54,6 @@ def gain_unit(dof: str) -> str:
 
 def param_unit(name: str) -> str:
     """``[N/m]``-style unit of a Table 2-4 parameter for an axis label; "" if unknown."""
-    from mjx_shm.model.params import PARAM_UNITS   # lazy: the model package's other parts
-
     unit = PARAM_UNITS.get(name)
     return f"[{unit}]" if unit else ""
 

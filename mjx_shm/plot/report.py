@@ -26,8 +26,10 @@ import pandas as pd
 import pyarrow.parquet as pq
 import yaml
 
-from mjx_shm.model import names
+from mjx_shm.model import names, params as params_mod
+from mjx_shm.model.params import PARAM_UNITS
 from mjx_shm.plot import figures
+from mjx_shm.search.grid import Axis
 from mjx_shm.sweep.store import MANIFEST, NODES, PASSES, REFINE_HISTORY as REFINE, atomic_write
 
 log = logging.getLogger(__name__)
@@ -169,8 +171,6 @@ def _table_meta(path: Path) -> dict[str, str]:
 def known_answer(out: Path, manifest: dict) -> tuple[str, dict[str, float]] | None:
     """(set name, values) of the parameter set a SYNTHETIC reference was simulated from,
     when it is a bundled set (`params.SETS`); None otherwise."""
-    from mjx_shm.model import params as params_mod
-
     name = synthetic_source(out, manifest)
     if name is None or name not in params_mod.SETS:
         return None
@@ -180,8 +180,6 @@ def known_answer(out: Path, manifest: dict) -> tuple[str, dict[str, float]] | No
 def boundary_warnings(nodes: pd.DataFrame) -> list[str]:
     """Steps whose chosen values lie on or outside their grid's edges, or whose every
     node diverged (the same notes `search.loop.search_pair` logs)."""
-    from mjx_shm.search.grid import Axis
-
     out = []
     grids = nodes[nodes["step"] >= 0]
     for (p, s), rows in grids.groupby(["pass", "step"], sort=True):
@@ -352,8 +350,6 @@ def make_report(out_dir: str | Path, *, surfaces: str = "all", all_dofs: bool = 
     if not tuned:                          # a fitting strategy: its free parameters
         tuned = list(manifest.get("fit", {}).get("free", []))
     if len(passes) and tuned:
-        from mjx_shm.model.params import PARAM_UNITS
-
         first, final = passes.iloc[0], passes.iloc[-1]
         md += ["## Tuned parameters", "", f"Start (pass 0) and final (pass {last}) values.", ""]
         header = ["parameter", "unit", "start", "final", "changed"]
@@ -452,8 +448,6 @@ def _refine_section(out: Path, plots: Path, crit_name: str) -> list[str]:
                   ["best", *[_fmt(best[c]) for c in crit_cols], _fmt(best["criterion"])]])
     changed = [n for n in names.PARAM_NAMES if n in hist and first[n] != best[n]]
     if changed:
-        from mjx_shm.model.params import PARAM_UNITS
-
         md += ["", *_table(["parameter", "unit", "first", "best"],
                            [[n, PARAM_UNITS[n], _fmt(first[n]), _fmt(best[n])]
                             for n in changed])]

@@ -26,9 +26,12 @@ import jax
 
 from mjx_shm.model import names
 from mjx_shm.simulate.engines import fused, mujoco_pool, native, rollout
-from mjx_shm.simulate.engines.protocol import Backend, Batched, Fallback
+# The protocol's names, importable with the choice (`engines.protocol` defines them).
+from mjx_shm.simulate.engines.protocol import Backend, Batch, Batched, CpuBackend, Fallback
 
 _log = logging.getLogger(__name__)
+
+__all__ = ["Backend", "Batch", "CpuBackend", "make_backend", "resolve_backend"]
 
 def resolve_backend(name: str, devices: int | None = None) -> str:
     """The backend `name` stands for on this machine. auto: the fused kernel on one GPU

@@ -35,7 +35,7 @@ def register(subparsers) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    # at call time: the simulation loads JAX and MuJoCo, which `mjx-shm --help` never needs
+    # at call time: this module stays free of JAX and MuJoCo until a simulation runs
     from mjx_shm.model import names, params as params_lib
     from mjx_shm.simulate import timeseries
     from mjx_shm.simulate.physics import signal as signal_lib

@@ -134,7 +134,7 @@ class SimSettings:
         """The simulator's static settings (`rollout.SimConfig`, which imports JAX). Its chunk
         is `chunk_size` x `ensemble` rows: the records of one parameter set run side by side,
         never one chunk after another (that would lengthen the chain an ensemble shortens)."""
-        from mjx_shm.simulate.engines import rollout
+        from mjx_shm.simulate.engines import rollout   # at call time: this module imports no JAX
 
         return rollout.SimConfig(timestep=self.timestep, sample_rate=self.sample_rate,
                                  settle_time=self.settle_time,

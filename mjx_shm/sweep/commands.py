@@ -1,16 +1,30 @@
-"""CLI: ``mjx-shm sweep FILE.yaml`` and ``mjx-shm reference synth``."""
+"""CLI: ``mjx-shm sweep FILE.yaml``, ``recover``, ``refine``, ``reference synth`` and
+``identify``."""
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import logging
 import signal
 import sys
 import threading
+from dataclasses import asdict, replace
 from pathlib import Path
 
+import numpy as np
+
 from mjx_shm.console import log_to_stderr
+from mjx_shm.model import names, params as params_lib
+from mjx_shm.simulate.engines import distributed
+from mjx_shm.sweep import runner
+from mjx_shm.sweep.config import (SIMULATION_KEYS, IdentifySpec, default_refine, load_config,
+                                  simulation_spec, with_overrides)
+from mjx_shm.sweep.identify_step import identify_after_search
+from mjx_shm.sweep.recovery import RecoverySpec, recover
+from mjx_shm.sweep.refine_step import refine_after_search
+from mjx_shm.sweep.store import PARAMS
 
 
 # Steps the primary process runs on a finished sweep's output folder, unless --no-report: the
@@ -99,6 +113,7 @@ def register(subparsers) -> None:
                        ("--settle-time", float), ("--signal-seed", int), ("--backend", str)):
         s.add_argument(flag, type=kind, help="simulation setting (overrides --sweep)")
     s.set_defaults(func=_synth)
+    _register_identify(subparsers)
 
 
 def _logging() -> None:
@@ -108,8 +123,6 @@ def _logging() -> None:
 def _distributed(args: argparse.Namespace) -> None:
     """`jax.distributed.initialize` when asked; must run before any JAX backend starts."""
     if args.distributed or args.coordinator or args.num_processes or args.process_id is not None:
-        from mjx_shm.simulate.engines import distributed
-
         distributed.initialize(args.coordinator, args.num_processes, args.process_id)
 
 
@@ -118,14 +131,12 @@ def terminate_on_sigterm():
     """SIGTERM raises `runner.Terminated` (a KeyboardInterrupt) in the main thread, so a
     terminated sweep saves its manifest as "interrupted" and ends its workers, as Ctrl-C
     does, instead of dying with status "running" and orphaned workers (issue 25)."""
-    from mjx_shm.sweep.runner import Terminated
-
     if threading.current_thread() is not threading.main_thread():
         yield
         return
 
     def handler(signum, frame):
-        raise Terminated()
+        raise runner.Terminated()
 
     old = signal.signal(signal.SIGTERM, handler)
     try:
@@ -136,9 +147,6 @@ def terminate_on_sigterm():
 
 def _sweep(args: argparse.Namespace) -> int:
     from tqdm.contrib.logging import logging_redirect_tqdm
-
-    from mjx_shm.sweep.config import load_config, with_overrides
-    from mjx_shm.sweep.runner import run_sweep
 
     _logging()
     config = with_overrides(load_config(args.file, force=args.force), output=args.out,
@@ -152,7 +160,7 @@ def _sweep(args: argparse.Namespace) -> int:
     # tqdm's bars are escape sequences in a redirected log: bars only on a terminal
     progress = primary and not args.no_progress and sys.stderr.isatty()
     with terminate_on_sigterm(), logging_redirect_tqdm():
-        run_sweep(config, restart=args.restart, progress=progress)
+        runner.run_sweep(config, restart=args.restart, progress=progress)
     if primary and not args.no_report:
         for step in AFTER_SWEEP:
             try:
@@ -163,9 +171,6 @@ def _sweep(args: argparse.Namespace) -> int:
 
 
 def _recover(args: argparse.Namespace) -> int:
-    from mjx_shm.sweep.config import load_config
-    from mjx_shm.sweep.recovery import RecoverySpec, recover
-
     _logging()
     config = load_config(args.sweep)
     split = lambda text: tuple(x.strip() for x in text.split(",") if x.strip())  # noqa: E731
@@ -183,12 +188,6 @@ def _recover(args: argparse.Namespace) -> int:
 
 
 def _refine(args: argparse.Namespace) -> int:
-    from dataclasses import replace
-
-    from mjx_shm.model import params as params_lib
-    from mjx_shm.sweep.config import default_refine, load_config
-    from mjx_shm.sweep.refine_step import refine_after_search
-
     _logging()
     config = load_config(args.file)
     if config.refine is None:
@@ -204,17 +203,13 @@ def _refine(args: argparse.Namespace) -> int:
 
 
 def _synth(args: argparse.Namespace) -> int:
-    from dataclasses import asdict
-
-    from mjx_shm.sweep.config import SIMULATION_KEYS, load_config, simulation_spec
-
     _logging()
     base = asdict(load_config(args.sweep).simulation) if args.sweep else {}
     for key in SIMULATION_KEYS:   # no flags for the ensemble keys: references are long records
         if getattr(args, key, None) is not None:
             base[key] = getattr(args, key)
     sim = simulation_spec(base, source="command line")
-    try:
+    try:   # at call time: a simulator stack that cannot load is one line, not a traceback
         from mjx_shm.search.evaluate import synthesize_reference
     except ModuleNotFoundError as err:
         if err.name != "mjx_shm.search.evaluate":
@@ -223,4 +218,115 @@ def _synth(args: argparse.Namespace) -> int:
     out = synthesize_reference(args.params, args.seed, args.noise, Path(args.out), sim)
     print(f"wrote SYNTHETIC reference gains of {args.params!r} (seed {args.seed}, noise "
           f"{args.noise:g}) to {out or args.out}")
+    return 0
+
+
+def _register_identify(subparsers) -> None:
+    """Add the `identify` subcommand (the sweep's `identify:` step on its own)."""
+    p = subparsers.add_parser(
+        "identify", help="which parameters the gains determine: sensitivities, intervals, "
+                         "recovery study",
+        description="Gauss-Newton identifiability of a parameter set against a sweep's "
+                    "reference (docs/identify.md): Jacobian of the criterion's weighted "
+                    "residuals in log space, information matrix, standard errors, 95 %% "
+                    "intervals, correlations and labels; optionally a recovery study of N "
+                    "hidden sets with SYNTHETIC references. Settings not given here come from "
+                    "the sweep's `identify:` block, else the defaults.")
+    p.add_argument("--sweep", required=True, help="sweep definition (reference, simulation, "
+                                                  "criterion, pairs)")
+    p.add_argument("--params", help="bundled parameter set or params YAML file (default: the "
+                                    "sweep's params.yaml if it finished, else its start)")
+    p.add_argument("--out", help="output folder (default: <the sweep's output>/identify)")
+    p.add_argument("--free", help="comma-separated free parameters, or 'all' (default: the "
+                                  "sweep's pairs)")
+    p.add_argument("--motions", help="comma-separated motions (default: all three)")
+    p.add_argument("--jacobian", choices=("central", "autodiff", "both"))
+    p.add_argument("--sigma", choices=("residuals", "coherence"))
+    p.add_argument("--step", type=float, help="central-difference step in log space")
+    p.add_argument("--recovery", type=int, metavar="N", help="hidden sets of a recovery study")
+    p.add_argument("--noise", type=float, help="recovery references' relative noise")
+    p.add_argument("--iterations", type=int, help="Levenberg-Marquardt iterations per fit")
+    p.add_argument("--seed", type=int, help="recovery draws' seed")
+    p.add_argument("--same-excitation", action="store_true", default=None,
+                   help="recovery references with the fit's own excitation (noise only)")
+    p.add_argument("--excitation-draws", type=_draws, metavar="M",
+                   help="simulations with other excitation seeds for the intervals' excitation "
+                        "term, or 'auto' (default: 8 where the reference's excitation differs "
+                        "from the model's, 0 where it is the same)")
+    p.add_argument("--duration", type=float, help="override simulation.duration (s)")
+    p.add_argument("--settle-time", type=float, help="override simulation.settle_time (s)")
+    p.add_argument("--backend", help="override simulation.backend")
+    p.add_argument("--chunk-size", type=int, help="override batch.chunk_size (rows per "
+                                                  "compiled batch call on a GPU)")
+    p.set_defaults(func=_identify)
+
+
+def _draws(text: str) -> str | int:
+    if text == "auto":
+        return text
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected auto or an integer >= 0, got {text!r}")
+    return value
+
+
+def _theta(config, given: str | None) -> tuple[np.ndarray, str]:
+    if given:
+        path = Path(given)
+        p = params_lib.Params.from_yaml(path) if path.is_file() else params_lib.get_set(given)
+        return p.to_array(), given
+    done = Path(config.output) / PARAMS
+    if done.is_file():
+        return params_lib.Params.from_yaml(done).to_array(), str(done)
+    return config.start_theta(), "the sweep's start"
+
+
+def _identify(args: argparse.Namespace) -> int:
+    log_to_stderr()
+    config = load_config(args.sweep)
+    spec = config.identify or IdentifySpec()
+    if args.free:
+        free = tuple(names.PARAM_NAMES) if args.free == "all" else tuple(
+            n.strip() for n in args.free.split(",") if n.strip())
+        spec = replace(spec, params=free)
+    if args.motions:
+        spec = replace(spec, motions=tuple(m.strip() for m in args.motions.split(",")))
+    for key in ("jacobian", "sigma", "step", "recovery", "noise", "iterations", "seed",
+                "same_excitation"):
+        if getattr(args, key) is not None:
+            spec = replace(spec, **{key: getattr(args, key)})
+    if args.excitation_draws is not None:
+        spec = replace(spec, excitation_draws=(None if args.excitation_draws == "auto"
+                                               else args.excitation_draws))
+    # identify simulates long records (identify.study.identify_at): an override of the
+    # duration then need not suit the sweep's ensemble
+    sim = dataclasses.asdict(config.simulation.long_record())
+    for key in ("duration", "settle_time", "backend"):
+        if getattr(args, key) is not None:
+            sim[key] = getattr(args, key)
+    config = replace(config, simulation=simulation_spec(sim, source="command line"))
+    if args.chunk_size is not None:
+        config = replace(config, simulation=replace(config.simulation, chunk_size=args.chunk_size))
+    theta, where = _theta(config, args.params)
+    out = Path(args.out) if args.out else Path(config.output) / "identify"
+    logging.getLogger(__name__).info("identify: parameter set from %s", where)
+    # a synthetic reference the sweep has already simulated is reused from its folder (never
+    # written there: with changed simulation settings it is simulated into `out`)
+    cached = Path(config.output) / "reference_synthetic.parquet"
+    folder = (config.output if cached.is_file() and args.duration is None
+              and args.settle_time is None else out)
+    res = identify_after_search(config, theta, out, spec=spec, reference_folder=folder)
+    labels = res["summary"]["label"].value_counts().to_dict()
+    print(f"wrote {out / 'identify.parquet'} and {out / 'identify_report.md'}: "
+          + ", ".join(f"{v} {k}" for k, v in labels.items()))
+    if res["recovery"] is not None:
+        cov = res["recovery"]["coverage"]
+        print(f"recovery study (SYNTHETIC references): coverage of 95 % intervals "
+              f"{float(cov['coverage'].iloc[-1]):.2f} over {int(cov['fits'].iloc[-1])} "
+              f"parameter fits (noise-only intervals "
+              f"{float(cov['coverage_noise_only'].iloc[-1]):.2f}; excitation term "
+              f"{res['recovery']['excitation'][2]})")
     return 0

@@ -1,4 +1,5 @@
-"""The `identify:` step of a sweep and the `mjx-shm identify` command (docs/identify.md).
+"""The `identify:` step of a sweep (docs/identify.md); `mjx-shm identify` (sweep/commands.py)
+runs it on its own.
 
 The analysis itself is `mjx_shm.identify` (which never reads a sweep definition); this module
 turns a sweep definition into its settings: the simulation, reference, criterion and free
@@ -7,15 +8,13 @@ parameters (by default those of the sweep's pairs).
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
 import logging
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from mjx_shm.console import log_to_stderr
+from mjx_shm.identify import recovery, study
+from mjx_shm.search.evaluate import sweep_reference
 from mjx_shm.sweep.config import IdentifySpec
 
 log = logging.getLogger(__name__)
@@ -35,9 +34,6 @@ def identify_after_search(config, theta, out: str | Path, reference=None,
       spec: settings (default `config.identify`, or the defaults when it has none).
       reference_folder: where a synthetic reference is cached (default `out`).
     """
-    from mjx_shm.identify import recovery, study
-    from mjx_shm.search.evaluate import sweep_reference
-
     spec = spec or config.identify or IdentifySpec()
     out = Path(out)
     settings = config.simulation
@@ -58,120 +54,3 @@ def identify_after_search(config, theta, out: str | Path, reference=None,
              f", recovery study of {rs.n} hidden sets" if rs else "", out)
     return study.identify_at(settings, reference, np.asarray(theta, dtype=float), ids, out,
                              base_recovery=config.start_theta())
-
-
-def register(subparsers) -> None:
-    """Add the `identify` subcommand."""
-    p = subparsers.add_parser(
-        "identify", help="which parameters the gains determine: sensitivities, intervals, "
-                         "recovery study",
-        description="Gauss-Newton identifiability of a parameter set against a sweep's "
-                    "reference (docs/identify.md): Jacobian of the criterion's weighted "
-                    "residuals in log space, information matrix, standard errors, 95 %% "
-                    "intervals, correlations and labels; optionally a recovery study of N "
-                    "hidden sets with SYNTHETIC references. Settings not given here come from "
-                    "the sweep's `identify:` block, else the defaults.")
-    p.add_argument("--sweep", required=True, help="sweep definition (reference, simulation, "
-                                                  "criterion, pairs)")
-    p.add_argument("--params", help="bundled parameter set or params YAML file (default: the "
-                                    "sweep's params.yaml if it finished, else its start)")
-    p.add_argument("--out", help="output folder (default: <the sweep's output>/identify)")
-    p.add_argument("--free", help="comma-separated free parameters, or 'all' (default: the "
-                                  "sweep's pairs)")
-    p.add_argument("--motions", help="comma-separated motions (default: all three)")
-    p.add_argument("--jacobian", choices=("central", "autodiff", "both"))
-    p.add_argument("--sigma", choices=("residuals", "coherence"))
-    p.add_argument("--step", type=float, help="central-difference step in log space")
-    p.add_argument("--recovery", type=int, metavar="N", help="hidden sets of a recovery study")
-    p.add_argument("--noise", type=float, help="recovery references' relative noise")
-    p.add_argument("--iterations", type=int, help="Levenberg-Marquardt iterations per fit")
-    p.add_argument("--seed", type=int, help="recovery draws' seed")
-    p.add_argument("--same-excitation", action="store_true", default=None,
-                   help="recovery references with the fit's own excitation (noise only)")
-    p.add_argument("--excitation-draws", type=_draws, metavar="M",
-                   help="simulations with other excitation seeds for the intervals' excitation "
-                        "term, or 'auto' (default: 8 where the reference's excitation differs "
-                        "from the model's, 0 where it is the same)")
-    p.add_argument("--duration", type=float, help="override simulation.duration (s)")
-    p.add_argument("--settle-time", type=float, help="override simulation.settle_time (s)")
-    p.add_argument("--backend", help="override simulation.backend")
-    p.add_argument("--chunk-size", type=int, help="override batch.chunk_size (rows per "
-                                                  "compiled batch call on a GPU)")
-    p.set_defaults(func=_identify)
-
-
-def _draws(text: str) -> str | int:
-    if text == "auto":
-        return text
-    try:
-        value = int(text)
-    except ValueError:
-        value = -1
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected auto or an integer >= 0, got {text!r}")
-    return value
-
-
-def _theta(config, given: str | None) -> tuple[np.ndarray, str]:
-    from mjx_shm.model import params as params_lib
-    from mjx_shm.sweep.store import PARAMS
-
-    if given:
-        path = Path(given)
-        p = params_lib.Params.from_yaml(path) if path.is_file() else params_lib.get_set(given)
-        return p.to_array(), given
-    done = Path(config.output) / PARAMS
-    if done.is_file():
-        return params_lib.Params.from_yaml(done).to_array(), str(done)
-    return config.start_theta(), "the sweep's start"
-
-
-def _identify(args: argparse.Namespace) -> int:
-    from mjx_shm.model import names
-    from mjx_shm.sweep.config import load_config, simulation_spec
-
-    log_to_stderr()
-    config = load_config(args.sweep)
-    spec = config.identify or IdentifySpec()
-    if args.free:
-        free = tuple(names.PARAM_NAMES) if args.free == "all" else tuple(
-            n.strip() for n in args.free.split(",") if n.strip())
-        spec = replace(spec, params=free)
-    if args.motions:
-        spec = replace(spec, motions=tuple(m.strip() for m in args.motions.split(",")))
-    for key in ("jacobian", "sigma", "step", "recovery", "noise", "iterations", "seed",
-                "same_excitation"):
-        if getattr(args, key) is not None:
-            spec = replace(spec, **{key: getattr(args, key)})
-    if args.excitation_draws is not None:
-        spec = replace(spec, excitation_draws=(None if args.excitation_draws == "auto"
-                                               else args.excitation_draws))
-    # identify simulates long records (identify.study.identify_at): an override of the
-    # duration then need not suit the sweep's ensemble
-    sim = dataclasses.asdict(config.simulation.long_record())
-    for key in ("duration", "settle_time", "backend"):
-        if getattr(args, key) is not None:
-            sim[key] = getattr(args, key)
-    config = replace(config, simulation=simulation_spec(sim, source="command line"))
-    if args.chunk_size is not None:
-        config = replace(config, simulation=replace(config.simulation, chunk_size=args.chunk_size))
-    theta, where = _theta(config, args.params)
-    out = Path(args.out) if args.out else Path(config.output) / "identify"
-    log.info("identify: parameter set from %s", where)
-    # a synthetic reference the sweep has already simulated is reused from its folder (never
-    # written there: with changed simulation settings it is simulated into `out`)
-    cached = Path(config.output) / "reference_synthetic.parquet"
-    folder = (config.output if cached.is_file() and args.duration is None
-              and args.settle_time is None else out)
-    res = identify_after_search(config, theta, out, spec=spec, reference_folder=folder)
-    labels = res["summary"]["label"].value_counts().to_dict()
-    print(f"wrote {out / 'identify.parquet'} and {out / 'identify_report.md'}: "
-          + ", ".join(f"{v} {k}" for k, v in labels.items()))
-    if res["recovery"] is not None:
-        cov = res["recovery"]["coverage"]
-        print(f"recovery study (SYNTHETIC references): coverage of 95 % intervals "
-              f"{float(cov['coverage'].iloc[-1]):.2f} over {int(cov['fits'].iloc[-1])} "
-              f"parameter fits (noise-only intervals "
-              f"{float(cov['coverage_noise_only'].iloc[-1]):.2f}; excitation term "
-              f"{res['recovery']['excitation'][2]})")
-    return 0

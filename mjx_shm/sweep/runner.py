@@ -8,11 +8,15 @@ run continues where it stopped and a finished one is replayed without evaluating
 from __future__ import annotations
 
 import logging
-import sys
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
+
+from mjx_shm.response import table as table_lib
+from mjx_shm.search.evaluate import build_evaluator, check_reference
 from mjx_shm.search.loop import Evaluator, SearchResult, search
+from mjx_shm.simulate.engines import distributed
 from mjx_shm.sweep.config import SweepConfig
 from mjx_shm.sweep.fitting import fit_sweep
 from mjx_shm.sweep.identify_step import identify_after_search
@@ -27,13 +31,6 @@ MAX_BIN_HZ = 0.5      # coarser Welch bins than this get a warning (`preflight`)
 
 def build_default_evaluator(config: SweepConfig) -> Evaluator:
     """The simulator-backed evaluator (`mjx_shm.search.evaluate.build_evaluator`)."""
-    try:
-        from mjx_shm.search.evaluate import build_evaluator   # lazy: heavy (JAX, MuJoCo)
-    except ModuleNotFoundError as err:
-        if err.name != "mjx_shm.search.evaluate":
-            raise
-        raise ValueError("the simulator-backed evaluator (mjx_shm.search.evaluate) is not "
-                         "available in this installation") from err
     return build_evaluator(config.simulation, config.reference, config.criterion,
                            config.start_theta(), [g.size + 1 for g in config.pairs],
                            Path(config.output))
@@ -73,12 +70,6 @@ def preflight(config: SweepConfig, out: Path, restart: bool = False) -> None:
                     "%g Hz): the criterion sees few bins; the thesis analyses 40 s (0.1 Hz)",
                     config.simulation.duration, bin_hz, MAX_BIN_HZ)
     if config.reference.file is not None:
-        try:
-            from mjx_shm.search.evaluate import check_reference   # lazy: heavy (JAX)
-        except ModuleNotFoundError as err:
-            if err.name != "mjx_shm.search.evaluate":
-                raise
-            return                     # no simulator installed: the evaluator checks it
         where = f"{config.source}: " if config.source is not None else ""
         try:
             check_reference(config.reference.file, config.simulation,
@@ -149,10 +140,7 @@ def run_sweep(config: SweepConfig, evaluator: Evaluator | None = None,
       SweepInterrupted: Ctrl-C or SIGTERM; the manifest says "interrupted".
     """
     out = Path(out) if out is not None else config.output
-    if "jax" in sys.modules:          # under jax.distributed, process i > 0 keeps a mirror
-        from mjx_shm.simulate.engines import distributed
-
-        out = distributed.output_folder(out)
+    out = distributed.output_folder(out)   # under jax.distributed, process i > 0 keeps a mirror
     start = config.start_theta()      # fails early on an unknown start set
     preflight(config, out, restart)
     lock, created = _lock(out)
@@ -240,10 +228,6 @@ def write_gains(evaluator: Evaluator, result: SearchResult, out: Path) -> Path |
     table = getattr(evaluator, "gains_table", None)
     if table is None:
         return None
-    import numpy as np
-
-    from mjx_shm.response import table as table_lib
-
     thetas = np.stack([p.theta for p in result.passes])
     df = table(thetas, [p.pass_index for p in result.passes])
     synthetic = bool(getattr(getattr(evaluator, "reference", None), "synthetic", False))

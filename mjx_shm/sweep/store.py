@@ -29,7 +29,9 @@ import numpy as np
 import pandas as pd
 
 from mjx_shm.model import names
+from mjx_shm.model.params import Params
 from mjx_shm.search.loop import NodeCache, NodeRecords, PassSummary, SearchResult, StepResult
+from mjx_shm.sweep.lock import LOCK_NAME
 
 log = logging.getLogger(__name__)
 
@@ -87,8 +89,6 @@ def cache_from_frame(nodes: pd.DataFrame) -> NodeCache:
 
 def params_yaml(theta: np.ndarray, header: Iterable[str] = ()) -> str:
     """``name: value  # unit`` lines (`Params.to_yaml`), loadable as a start set."""
-    from mjx_shm.model.params import Params   # lazy, like the rest of the model package
-
     return Params.from_array(np.asarray(theta, dtype=float)).to_yaml(header="\n".join(header))
 
 
@@ -123,8 +123,6 @@ def _now() -> str:
 
 def has_results(out: Path) -> bool:
     """Anything in `out` but its lock file."""
-    from mjx_shm.sweep.lock import LOCK_NAME
-
     return any(p.name != LOCK_NAME for p in Path(out).iterdir())
 
 

@@ -6,7 +6,11 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Sequence
 
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
 from mjx_shm.model import names
+from mjx_shm.plot.figures import DOF_WORDS, gain_unit, log_frequency_axes
 from mjx_shm.plot.reproduction.spectra import BAND, Results, get_spectrum
 from mjx_shm.plot.reproduction.variants import FIGURE_DOFS, FIGURE_GROUPS, variant_label
 
@@ -18,11 +22,6 @@ def gains_coherence_figure(results: Results, motion: str, variants: Sequence[str
                            title: str, dofs: Sequence[str] | None = None):
     """Gains (rows 1-3) and coherence (rows 4-6) of head, trunk, pelvis; one column per dof;
     variants overlaid; log frequency 0.3-8 Hz (the style of the thesis's Figs 4.4-4.6)."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    from mjx_shm.plot.figures import DOF_WORDS, gain_unit, log_frequency_axes
-
     dofs = dofs or FIGURE_DOFS[motion]
     fig = Figure(figsize=(2.9 * len(dofs) + 0.6, 9.0), layout="constrained")
     FigureCanvasAgg(fig)

@@ -10,8 +10,9 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from mjx_shm.model import names
+from mjx_shm.model import builder, names, params as params_lib
 from mjx_shm.plot.reproduction.spectra import segment_seconds, spectrum_from_records
+from mjx_shm.simulate.physics.signal import random_vibration
 
 # --- Variants ------------------------------------------------------------------------------
 
@@ -105,7 +106,7 @@ def _worker_init() -> None:
 
 
 def _simulator(model_kwargs: dict, timestep: float):
-    from mjx_shm.model import builder
+    # in the worker, after `_worker_init`: JAX reads JAX_PLATFORMS when it is first imported
     from mjx_shm.simulate.engines.mujoco_c import CSimulator
     from mjx_shm.simulate.engines.rollout import SimConfig
 
@@ -119,9 +120,6 @@ def _simulator(model_kwargs: dict, timestep: float):
 def run_job(job: dict) -> dict:
     """One simulation (runs in a worker). job: kind "response" (variant, motion, duration,
     seed) or "backrest" (params, motion, duration, seed, every)."""
-    from mjx_shm.model import params as params_lib
-    from mjx_shm.simulate.physics.signal import random_vibration
-
     t0 = time.perf_counter()
     variant = VARIANT_BY_NAME[job["variant"]]
     sim = _simulator(variant.model_kwargs, variant.timestep)
@@ -146,8 +144,6 @@ def run_job(job: dict) -> dict:
 def _backrest_run(sim, theta, sig, every: int) -> dict:
     """Backrest normal forces after settling and, every `every` steps of the shaking, the
     forces the contact law applied in that step."""
-    from mjx_shm.model import params as params_lib
-
     pairs = [p[0] for p in names.CONTACT_PAIRS]
     back = [pairs.index("C2_lower"), pairs.index("C2_upper")]
     m, d, z, t_settle = sim.settle(theta)

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjx_shm.model import names
-from mjx_shm.simulate.engines import rollout
+from mjx_shm.simulate.engines import kernel as kernel_lib, rollout
 from mjx_shm.simulate.engines.protocol import Batched
 from mjx_shm.simulate.physics import contact, tree
 
@@ -91,8 +91,6 @@ class FusedSimulator(rollout.Simulator):
         self.kernel = kernel
         self._runner = None
         if kernel in ("pallas", "interpret"):
-            from mjx_shm.simulate.engines import kernel as kernel_lib
-
             self._runner = kernel_lib.KernelRunner(self, block=block, num_warps=num_warps,
                                                    interpret=kernel == "interpret")
             self._settled_jit = kernel_lib.AheadOfTime(jax.vmap(self._settled_state))

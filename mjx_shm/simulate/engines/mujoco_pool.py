@@ -17,7 +17,7 @@ import time
 import jax
 import numpy as np
 
-from mjx_shm.simulate.engines import rollout
+from mjx_shm.simulate.engines import mujoco_c, rollout
 from mjx_shm.simulate.engines.protocol import Batch, CpuBackend
 
 _log = logging.getLogger(__name__)
@@ -121,8 +121,6 @@ def _worker_init(config: rollout.SimConfig, parent: int | None = None):
                                        "intra_op_parallelism_threads=1")
     jax.config.update("jax_platforms", "cpu")
     import mujoco
-
-    from mjx_shm.simulate.engines import mujoco_c
 
     mujoco.set_mju_user_warning(_mujoco_message)
 

@@ -26,10 +26,10 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from mjx_shm.model import names, params as params_lib
+from mjx_shm.model import builder, names, params as params_lib
 from mjx_shm.simulate.engines import distributed
 from mjx_shm.simulate.engines.mjx_quiet import mjx
-from mjx_shm.simulate.physics import contact
+from mjx_shm.simulate.physics import contact, signal as signal_lib
 
 
 @dataclasses.dataclass(frozen=True)
@@ -158,8 +158,6 @@ class ModelSetup:
 
     def _setup(self, config: SimConfig, model: mujoco.MjModel | None,
                fixed: params_lib.FixedParams | None) -> mujoco.MjModel:
-        from mjx_shm.model import builder
-
         self.config = config
         self.fixed = fixed or params_lib.FixedParams()
         m = model if model is not None else builder.load_model()
@@ -363,7 +361,7 @@ class Simulator(ModelSetup):
                 np.concatenate(times))
 
     def excite(self, thetas, settled, settle_time, signal) -> Responses:
-        """Shakes settled bodies with `signal` (a `simulate.physics.signal.PlatformSignal`, one-axis
+        """Shakes settled bodies with `signal` (a `physics.signal.PlatformSignal`, one-axis
         or (T, 3), or a `comfort.ride.RideSignal`)."""
         n = np.atleast_2d(np.asarray(thetas)).shape[0]
         segs, div = self.excite_rows(thetas, settled, [signal], np.zeros(n, dtype=int))
@@ -448,8 +446,6 @@ def check_rows(signals, which) -> np.ndarray:
 
 def stacked_translation(signals) -> tuple[np.ndarray, np.ndarray]:
     """The signals' displacements and velocities as (S, T, 3) arrays (`signal.translation`)."""
-    from mjx_shm.simulate.physics import signal as signal_lib
-
     pairs = [signal_lib.translation(s) for s in signals]
     return np.stack([d for d, _ in pairs]), np.stack([v for _, v in pairs])
 
