@@ -11,6 +11,9 @@
     and the circles.
 (c) In the command-line modules, where a function-level import keeps start-up light, each
     says why in a comment: on its own line, or on the line that opens its group of imports.
+(d) No module outside the command line imports a command-line module: a command module holds
+    no computation another module needs (the plot stage's command module registers its report
+    with the sweep's, CLI to CLI).
 
 The scanners are checked on sources written here (every import form, a known circle), so
 the checks can fail. Exact: no tolerance.
@@ -202,3 +205,11 @@ def test_cli_function_imports_say_why():
                    if in_function and not _has_reason(lines, line)]
     assert not silent, ("function-level imports in command-line modules without a reason "
                         "comment:\n" + "\n".join(silent))
+
+
+def test_no_module_imports_a_command_module():
+    graph, _ = _graph()
+    bad = sorted(f"{m} imports {t}" for m, targets in graph.items() if not _is_cli(m)
+                 for t in targets if _is_cli(t))
+    assert not bad, ("a command-line module imported by the stage (move what it needs into "
+                     "the stage):\n" + "\n".join(bad))

@@ -131,8 +131,8 @@ def response_rows(record: RideRecord, row: int, *, source: str, skip: float = 0.
     rows: list[dict] = []
     for loc, acc in response_accelerations(record, row).items():
         rows += table.location_rows(loc, {ax: a[first:] for ax, a in acc.items()}, fs,
-                              method=method, tau=tau, source=source, sim=row,
-                              synthetic=synthetic)
+                                    method=method, tau=tau, source=source, sim=row,
+                                    synthetic=synthetic)
     return rows
 
 

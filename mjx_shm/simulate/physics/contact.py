@@ -480,8 +480,8 @@ def contact_wrenches(geom: ContactGeometry, pairs, law: ContactLaw, dt: float,
                      kin, vel, k, c, px, pv, bristle, fast: bool = False):
     """`pair_contact` for every pair, in scalar form (the fused step's and the native C
     step's): spatial forces (torque about the world origin, force) per body, and the next
-    step's friction deflections (a tuple of 3-tuples per pair). pairs: `geom.pair(p)` for every pair; kin, vel: `tree.kinematics`
-    and `tree.velocities` of the state."""
+    step's friction deflections (a tuple of 3-tuples per pair). pairs: `geom.pair(p)` for
+    every pair; kin, vel: `tree.kinematics` and `tree.velocities` of the state."""
     wrenches, new_bristle = {}, []
     origin = (0.0, 0.0, 0.0)
     for p, pair in enumerate(pairs):
