@@ -14,6 +14,7 @@ The model driven by a combined three-axis ride (`--out` is a folder: table, plot
 from __future__ import annotations
 
 import argparse
+import logging
 from pathlib import Path
 
 from mjx_shm.comfort import table
@@ -29,8 +30,12 @@ def register(subparsers) -> None:
                     "head, trunk and pelvis (docs/comfort.md).")
     p.add_argument("--seat", type=Path, help="seat acceleration file (.csv/.parquet): time "
                    "(s) and any of ax, ay, az (m/s^2); its metrics only")
-    p.add_argument("--params", help="simulate the model (bundled set name or params YAML) "
-                   "driven by --ride or --road; --out is then a folder")
+    p.add_argument("--params", help="simulate the model (bundled set name or a YAML file of "
+                   "all 32 values) driven by --ride or --road; --out is then a folder")
+    p.add_argument("--base", metavar="SET",
+                   help="bundled set that completes a --params file (or a --sweep's params "
+                        "file) lacking some names (default: such a file is refused); outputs "
+                        "name it")
     p.add_argument("--ride", type=Path, help="with --params: measured seat-frame acceleration "
                    "file (time, ax, ay, az) moving the platform along x, y, z at once")
     p.add_argument("--sweep", type=Path, help="comfort sweep definition (YAML, see "
@@ -56,6 +61,9 @@ def register(subparsers) -> None:
     p.add_argument("--tau", type=float, default=1.0, help="running rms time constant, s")
     p.add_argument("--out", type=Path, help="output table (.parquet or .csv); a folder with "
                    "--params or --sweep")
+    p.add_argument("--keep-diverged", action="store_true",
+                   help="write the rows of a diverged simulation (--params, --timeseries) as "
+                        "NaN with diverged = true instead of refusing")
     p.set_defaults(func=_run)
 
 
@@ -70,12 +78,17 @@ def _run_model(args: argparse.Namespace) -> int:
         raise ValueError("--params simulates the model; --seat/--timeseries are for given "
                          "signals (run them separately)")
     out = args.out or Path("results/comfort")
-    df, record = run.ride_comfort(args.params, out, road=args.road, speed=args.speed,
-                                  duration=args.duration, seed=args.seed, file=args.ride,
-                                  backend=args.backend or "auto", skip=args.skip,
-                                  method=args.method, tau=args.tau)
+    # the one ride's divergence is told in this command's own line, not also logged
+    logging.getLogger("mjx_shm.comfort.run").setLevel(logging.ERROR)
+    df, record, warning = run.ride_comfort(
+        args.params, out, road=args.road, speed=args.speed, duration=args.duration,
+        seed=args.seed, file=args.ride, backend=args.backend or "auto", skip=args.skip,
+        method=args.method, tau=args.tau, base=args.base, keep_diverged=args.keep_diverged)
+    if warning:
+        print(warning)
     if record.diverged[0]:
-        print("warning: the simulation diverged; its metrics are not a valid model output")
+        print(f"warning: the simulation diverged ({record.reasons[0]}); its rows are NaN "
+              f"(diverged = true)")
     print(table.summary(df))
     print(f"{len(df)} rows, figures and report.md -> {out} (backend {record.backend}; "
           f"SYNTHETIC model output)")
@@ -90,10 +103,13 @@ def _run_sweep(args: argparse.Namespace) -> int:
     if args.backend is not None:
         spec["simulation"]["backend"] = args.backend
     out = args.out or Path("results") / spec["name"]
-    grid, _, record = sweep.run(spec, out)
+    grid, _, record = sweep.run(spec, out, base=args.base)
     print(table.markdown_table(grid.drop(columns=["metric"])))
     print(f"{grid.metric.iloc[0]} over {len(grid)} grid points in one batch (backend "
           f"{record.backend}) -> {out}")
+    if grid.diverged.any():      # the others are valid: kept, the diverged marked
+        print(f"warning: {int(grid.diverged.sum())} of {len(grid)} grid points diverged; their "
+              f"values are NaN (diverged = true) in {out / 'sweep.csv'} and marked in the figure")
     return 0
 
 
@@ -116,7 +132,8 @@ def _run(args: argparse.Namespace) -> int:
     df = table.signals_table(args.out, seat=args.seat, road=args.road, speed=args.speed,
                              duration=args.duration, seed=args.seed,
                              series=args.timeseries, write_ride_to=args.write_ride,
-                             method=args.method, tau=args.tau)
+                             method=args.method, tau=args.tau,
+                             keep_diverged=args.keep_diverged)
     if args.write_ride is not None:
         print(f"wrote the SYNTHETIC ride to {args.write_ride}")
     print(table.summary(df))

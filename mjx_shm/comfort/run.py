@@ -24,7 +24,7 @@ from mjx_shm.model import names, params as params_lib
 from mjx_shm.model.names import DOFS, RESPONSE_SEGMENTS
 from mjx_shm.simulate import backend as backend_lib
 from mjx_shm.simulate.engines import rollout
-from mjx_shm.simulate.physics import divergence
+from mjx_shm.simulate.physics import divergence, stability
 
 _log = logging.getLogger(__name__)
 
@@ -41,9 +41,10 @@ class RideRecord:
       segments: (N, T, 3, 6) head/trunk/pelvis x (x, y, z, roll, pitch, yaw), m and rad from
         the settled pose (`rollout.Responses`).
       which: (N,) the ride of each row.
-      diverged: (N,) bool.
+      diverged: (N,) bool; a diverged row's segments are NaN.
       settle_time: (N,) s.
       backend: the backend that ran.
+      reasons: N one-line reasons, None where a row is valid (`divergence.judge`).
     """
 
     time: np.ndarray
@@ -53,6 +54,7 @@ class RideRecord:
     diverged: np.ndarray
     settle_time: np.ndarray
     backend: str
+    reasons: tuple = ()
 
 
 def resolve(backend: str) -> str:
@@ -100,8 +102,9 @@ def simulate_rides(thetas, rides, which=None, backend: str = "auto",
     div, reasons = divergence.judge(div, segs, platform, float(time[1] - time[0]))
     for i in np.flatnonzero(div)[:5]:
         _log.warning("diverged: ride row %d of %d: %s", i + 1, n, reasons[i])
+    segs = divergence.blank(segs, div)                      # a diverged row's responses: NaN
     return RideRecord(time=time, platform=platform, segments=segs, which=which, diverged=div,
-                      settle_time=np.asarray(t_settle), backend=name)
+                      settle_time=np.asarray(t_settle), backend=name, reasons=tuple(reasons))
 
 
 def response_accelerations(record: RideRecord, row: int) -> dict[str, dict[str, np.ndarray]]:
@@ -125,14 +128,16 @@ def response_rows(record: RideRecord, row: int, *, source: str, skip: float = 0.
                   method: str = "fft", tau: float = 1.0, synthetic: bool = True) -> list[dict]:
     """The tidy ISO 2631-1 rows (`table.location_rows`) of one row of `record`, at the
     seat (platform) and at head, trunk and pelvis, over the record after its first `skip` s
-    (the ramp-in and the body's transient)."""
+    (the ramp-in and the body's transient). A diverged row's rows are NaN, flagged
+    diverged (`table.location_rows`)."""
     fs = sample_rate(record)
     first = int(round(skip * fs))
     rows: list[dict] = []
     for loc, acc in response_accelerations(record, row).items():
         rows += table.location_rows(loc, {ax: a[first:] for ax, a in acc.items()}, fs,
                                     method=method, tau=tau, source=source, sim=row,
-                                    synthetic=synthetic)
+                                    synthetic=synthetic,
+                                    diverged=bool(record.diverged[row]) and loc != "seat")
     return rows
 
 
@@ -152,26 +157,41 @@ def model_ride(*, road: str | None = None, speed: float = 80.0, duration: float 
 def ride_comfort(params: str, out: Path, *, road: str | None = None, speed: float = 80.0,
                  duration: float = 40.0, seed: int = 0, file: Path | None = None,
                  backend: str = "auto", skip: float = 2.0, method: str = "fft",
-                 tau: float = 1.0) -> tuple[pd.DataFrame, RideRecord]:
-    """`mjx-shm comfort --params`: the set `params` (bundled name or params YAML) driven by a
-    ride (`file`, or the SYNTHETIC road ride of `road`, `speed`, `duration`, `seed`; see
-    `model_ride`), simulated by `backend`, and its comfort table (comfort.parquet,
-    comfort.csv), ride (ride.csv), figures and report.md written into `out`. Returns the
-    table and the record (whose `diverged` says whether the numbers mean anything)."""
+                 tau: float = 1.0, base: str | None = None, keep_diverged: bool = False
+                 ) -> tuple[pd.DataFrame, RideRecord, str | None]:
+    """`mjx-shm comfort --params`: the set `params` (bundled name or a YAML file of all 32
+    values, or one `base` completes: `model.params.load_params`) driven by a ride (`file`, or
+    the SYNTHETIC road ride of `road`, `speed`, `duration`, `seed`; see `model_ride`),
+    simulated by `backend`, and its comfort table (comfort.parquet, comfort.csv), ride
+    (ride.csv), figures and report.md written into `out`.
+
+    A time step beyond the set's stability limit (`stability.check_timestep`) and a diverged
+    simulation are refused (ValueError, nothing written) unless `keep_diverged`: then the
+    rows are NaN, flagged diverged. Returns the table, the record (whose `diverged` and
+    `reasons` say whether the numbers mean anything) and the step limit's warning (None
+    where the step is stable)."""
     r = model_ride(road=road, speed=speed, duration=duration, seed=seed, file=file)
     if road is not None:
         source = f"SYNTHETIC road {road} {speed:g} km/h seed {seed}"
     else:
         source = file.name
-    theta = params_lib.load_params(params).to_array()
-    record = simulate_rides(theta[None], [r], None, backend, rollout.SimConfig(chunk_size=1))
+    loaded = params_lib.load_params(params, base)
+    theta = loaded.params.to_array()
+    config = rollout.SimConfig(chunk_size=1)
+    warning = stability.step_warning(config.timestep, theta, repr(loaded.label()),
+                                     keep_diverged, key="the simulation's timestep")
+    record = simulate_rides(theta[None], [r], None, backend, config)
+    diverged = bool(record.diverged[0])
+    if diverged and not keep_diverged:
+        raise ValueError(divergence.diverged_refusal(
+            f"the ride simulation of {loaded.label()!r}", {"": record.reasons[0]}))
     rows = response_rows(record, 0, source=source, skip=skip, method=method, tau=tau,
                          synthetic=True)
     df = pd.DataFrame(rows, columns=list(table.TABLE_COLUMNS))
     meta = {"standard": "ISO 2631-1:1997", "method": method, "tau_s": f"{tau:g}",
-            "synthetic": "true", "params": str(params), "ride": source,
+            "synthetic": "true", **loaded.meta(), "ride": source,
             "backend": record.backend, "skip_s": f"{skip:g}",
-            "diverged": str(bool(record.diverged[0])).lower()}
+            "diverged": str(diverged).lower()}
     out.mkdir(parents=True, exist_ok=True)
     table.write_table(df, out / "comfort.parquet", meta)
     df.to_csv(out / "comfort.csv", index=False)
@@ -180,7 +200,8 @@ def ride_comfort(params: str, out: Path, *, road: str | None = None, speed: floa
     first = int(round(skip * fs))
     acc = {loc: {ax: a[first:] for ax, a in d.items()}
            for loc, d in response_accelerations(record, 0).items()}
-    title = f"{params}, {source}"
+    title = f"{loaded.label()}, {source}" + (
+        "\nDIVERGED: no valid response (NaN)" if diverged else "")
     figures = {"spectra.png": plots.spectra_figure(acc, fs, title=title, method=method),
                "running_rms.png": plots.running_rms_figure(acc, fs, tau=tau, title=title,
                                                            method=method),
@@ -188,7 +209,7 @@ def ride_comfort(params: str, out: Path, *, road: str | None = None, speed: floa
     for name, fig in figures.items():
         fig.savefig(out / name, dpi=120)
     (out / "report.md").write_text(model_report(df, meta, list(figures)))
-    return df, record
+    return df, record, warning
 
 
 def model_report(df: pd.DataFrame, meta: dict[str, str], figures: list[str]) -> str:
@@ -205,8 +226,10 @@ def model_report(df: pd.DataFrame, meta: dict[str, str], figures: list[str]) -> 
         row["VDV z (m/s^1.75)"] = float(vdv.value.iloc[0]) if len(vdv) else math.nan
         row["Annex C"] = band.text.iloc[0] if len(band) else ""
         rows.append(row)
+    base = (f" (completed from `{meta['params_base']}`: {meta['params_from_base']})"
+            if meta.get("params_base") else "")
     lines = ["# Motion comfort (SYNTHETIC model output)", "",
-             f"Parameters `{meta['params']}`; ride: {meta['ride']}; backend "
+             f"Parameters `{meta['params']}`{base}; ride: {meta['ride']}; backend "
              f"{meta['backend']}; the first {meta['skip_s']} s left out; weighting by "
              f"{meta['method']}. The seat is the platform (the seat frame under the model's "
              "cushion contact); head, trunk and pelvis take the seat-surface weightings and "

@@ -24,11 +24,12 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-import yaml
 
+from mjx_shm import files
 from mjx_shm.comfort import plots, run as run_lib, table
 from mjx_shm.model import names, params as params_lib
 from mjx_shm.simulate.engines import rollout
+from mjx_shm.simulate.physics import stability
 
 SEAT_PARAMS = ("Sp", "Ds", "Sth", "Dss", "Sto", "Dsb")
 GRID_AXES = SEAT_PARAMS + ("speed",)
@@ -41,7 +42,7 @@ def load(path: str | Path) -> dict:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such sweep definition")
-    spec = yaml.safe_load(path.read_text()) or {}
+    spec = files.read_yaml(path, "comfort sweep definition") or {}
     if not isinstance(spec, dict):
         raise ValueError(f"{path}: a sweep definition is a mapping")
     unknown = set(spec) - _KEYS
@@ -90,12 +91,18 @@ def ride_of(spec: dict, speed: float | None):
                               seed=int(r.get("seed", 0)), dt=dt)
 
 
-def run(spec: dict, out: Path) -> tuple[pd.DataFrame, pd.DataFrame, object]:
+def run(spec: dict, out: Path, base: str | None = None
+        ) -> tuple[pd.DataFrame, pd.DataFrame, object]:
     """Simulates the grid as one batch and writes the table, the figure and a report.
 
-    Returns (grid table, full tidy table, the `run.RideRecord`).
+    base: the bundled set completing a `params` file that lacks names (`model.params.
+    load_params`; the command line's --base), named in the report.
+    Returns (grid table, full tidy table, the `run.RideRecord`). Diverged rows are kept,
+    their values NaN and flagged `diverged` (the table, the figure, the report).
     """
-    base = params_lib.load_params(spec["params"]).to_array()
+    source = params_lib.load_params(spec["params"], base)
+    spec = dict(spec, params=source.label())
+    base = source.params.to_array()
     points = grid_points(spec["grid"])
     thetas = np.tile(base, (len(points), 1))
     for name in points.columns:
@@ -110,6 +117,8 @@ def run(spec: dict, out: Path) -> tuple[pd.DataFrame, pd.DataFrame, object]:
                                sample_rate=float(sim.get("sample_rate", 100.0)),
                                settle_time=float(sim.get("settle_time", 3.0)),
                                chunk_size=len(points))
+    stability.check_timestep(config.timestep, base, f"the base set {source.label()!r}",
+                             key="simulation.timestep")
     record = run_lib.simulate_rides(thetas, rides, which, sim.get("backend", "auto"), config)
     synthetic = all(getattr(r, "synthetic", True) for r in rides)
     tidy = []

@@ -20,16 +20,18 @@ import pyarrow.parquet as pq
 from mjx_shm.comfort import metrics, ride
 from mjx_shm.model.names import DOFS, RESPONSE_SEGMENTS
 from mjx_shm.simulate import timeseries
+from mjx_shm.simulate.physics.divergence import diverged_refusal
 
 TABLE_COLUMNS = ("source", "sim", "location", "axis", "weighting", "k", "metric", "value",
-                 "unit", "text", "synthetic")
+                 "unit", "text", "synthetic", "diverged")
+DIVERGED_TEXT = "diverged: no value"       # a diverged run's rows (value NaN)
 TRANSLATIONS = ("x", "y", "z")
 ROTATIONS = ("roll", "pitch", "yaw")
 
 
 def location_rows(location: str, acc: dict[str, np.ndarray], fs: float, *, method: str = "fft",
                   tau: float = 1.0, source: str = "", sim: int = 0,
-                  synthetic: bool = False) -> list[dict]:
+                  synthetic: bool = False, diverged: bool = False) -> list[dict]:
     """Tidy rows of every metric for one measuring location.
 
     Args:
@@ -41,14 +43,21 @@ def location_rows(location: str, acc: dict[str, np.ndarray], fs: float, *, metho
     MSDV (Wf) for z. Per location: the comfort vibration total value of the translations
     ("xyz"), of the rotations and of all six (where given), the health total (7.2.3, x/y
     k = 1.4), and the Annex C comfort band(s) of the totals.
+    A diverged run (`diverged`) gets the same rows with every value NaN and the text
+    `DIVERGED_TEXT`: never 0 m/s^2, "not uncomfortable".
     """
     factors = metrics.COMFORT_FACTORS["seat"]
     rows: list[dict] = []
+    if diverged:       # the table's rows, from a still record, then every value NaN
+        acc = {ax: np.zeros(np.shape(a)) for ax, a in acc.items()}
 
     def row(axis, weighting, k, metric, value, unit, text=""):
+        if diverged and metric != "duration":
+            value, text = math.nan, DIVERGED_TEXT
         rows.append(dict(source=source, sim=int(sim), location=location, axis=axis,
                          weighting=weighting, k=float(k), metric=metric, value=float(value),
-                         unit=unit, text=text, synthetic=bool(synthetic)))
+                         unit=unit, text=text, synthetic=bool(synthetic),
+                         diverged=bool(diverged)))
 
     aw: dict[str, float] = {}
     for axis, a in acc.items():
@@ -104,9 +113,16 @@ def second_difference(x: np.ndarray, fs: float) -> np.ndarray:
 
 
 def timeseries_rows(path: Path, *, method: str = "fft", tau: float = 1.0,
-                    include_platform: bool = True) -> list[dict]:
-    """Rows for head, trunk, pelvis (and the platform as "seat") of a simulated time series."""
+                    include_platform: bool = True, keep_diverged: bool = False) -> list[dict]:
+    """Rows for head, trunk, pelvis (and the platform as "seat") of a simulated time series.
+
+    A diverged simulation (`simulate.timeseries.diverged_sims`) is refused, or with
+    `keep_diverged` given NaN rows flagged diverged."""
     df, meta = timeseries.read_timeseries(path)
+    diverged = timeseries.diverged_sims(df, meta)
+    if diverged and not keep_diverged:
+        raise ValueError(diverged_refusal(f"{path}: the time series", {
+            f"sim {k}": why for k, why in diverged.items()}))
     time, platform, axis, segments, sims = timeseries.from_long_table(df)
     step = np.diff(time)
     if time.size < 3 or np.ptp(step) > 1e-6 * np.median(step):
@@ -115,16 +131,19 @@ def timeseries_rows(path: Path, *, method: str = "fft", tau: float = 1.0,
     synthetic = meta.get("synthetic", "true").lower() == "true"   # model output by default
     ids = list(sims) if sims is not None else [0]
     rows: list[dict] = []
+    present = {(str(s), str(d)) for s, d in df[["segment", "dof"]].drop_duplicates()
+               .itertuples(index=False)}
     for b, sim in enumerate(ids):
+        bad = int(sim) in diverged
         if include_platform:
             rows += location_rows("seat", {axis: second_difference(platform[b], fs)}, fs,
                                   method=method, tau=tau, source=f"{path.name} (platform)",
                                   sim=sim, synthetic=synthetic)
         for s, seg in enumerate(RESPONSE_SEGMENTS):
             acc = {dof: second_difference(segments[b, :, s, d], fs) for d, dof in enumerate(DOFS)
-                   if np.all(np.isfinite(segments[b, :, s, d]))}
+                   if (seg, dof) in present}
             rows += location_rows(seg, acc, fs, method=method, tau=tau, source=path.name,
-                                  sim=sim, synthetic=synthetic)
+                                  sim=sim, synthetic=synthetic, diverged=bad)
     return rows
 
 
@@ -143,12 +162,14 @@ def seat_file_rows(path: Path, *, method: str = "fft", tau: float = 1.0) -> list
 def signals_table(out: Path, *, seat: Path | None = None, road: str | None = None,
                   speed: float = 80.0, duration: float = 40.0, seed: int = 0,
                   series: Path | None = None, write_ride_to: Path | None = None,
-                  method: str = "fft", tau: float = 1.0) -> pd.DataFrame:
+                  method: str = "fft", tau: float = 1.0,
+                  keep_diverged: bool = False) -> pd.DataFrame:
     """`mjx-shm comfort` on given signals: the rows of a measured seat file (`seat`), of a
     SYNTHETIC road ride at the seat (`road`, `speed`, `duration`, `seed`; also written to
     `write_ride_to` if given) and of a simulated time series (`series`; its platform as the
-    seat when neither of the others is given), written to `out` (.parquet with the settings
-    as metadata, or .csv). Returns the table."""
+    seat when neither of the others is given; a diverged one refused unless `keep_diverged`,
+    `timeseries_rows`), written to `out` (.parquet with the settings as metadata, or .csv).
+    Returns the table."""
     rows: list[dict] = []
     meta = {"standard": "ISO 2631-1:1997", "method": method, "tau_s": f"{tau:g}"}
     if seat is not None:
@@ -164,12 +185,15 @@ def signals_table(out: Path, *, seat: Path | None = None, road: str | None = Non
             write_ride(r, write_ride_to)
     if series is not None:
         rows += timeseries_rows(series, method=method, tau=tau,
-                                include_platform=seat is None and road is None)
+                                include_platform=seat is None and road is None,
+                                keep_diverged=keep_diverged)
         meta["timeseries"] = str(series)
     df = pd.DataFrame(rows, columns=list(TABLE_COLUMNS))
     meta["synthetic"] = "true" if df["synthetic"].any() else "false"
+    meta["diverged"] = "true" if df["diverged"].any() else "false"
     write_table(df, out, meta)
     return df
+
 
 def write_ride(r, path: Path) -> None:
     """The ride's seat acceleration as time, ax, ay, az (+ a synthetic label)."""
@@ -206,6 +230,9 @@ def summary(df: pd.DataFrame) -> str:
     lines = []
     for (source, sim, loc), g in df.groupby(["source", "sim", "location"], sort=False):
         tag = " SYNTHETIC" if g["synthetic"].any() else ""
+        if "diverged" in g and g["diverged"].any():
+            lines.append(f"{loc:>6} [{source}, sim {sim}]{tag}: DIVERGED, no values")
+            continue
         rms = g[g.metric == "rms"]
         parts = [f"{r.axis} {r.value:.3g}" for r in rms.itertuples()]
         band = g[g.metric == "comfort_band"]

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from mjx_shm import files
 from mjx_shm.criterion import reference as reference_lib
 from mjx_shm.identify import excitation as excitation_lib, figures, information
 from mjx_shm.identify import jacobian as jacobian_lib, recovery as recovery_lib
@@ -60,6 +61,8 @@ class IdentifySettings:
       excitation_draws: M draws of the excitation term (excitation.py); None: auto (8 where
         the reference's excitation differs from the model's, 0 where it is the same).
       recovery: a `RecoverySettings`, or None for no recovery study.
+      interval_scale: calibration factor (>= 1) on the intervals' half widths and labels
+        (`information.analyse`; a recovery study's calibration.json), 1: uncalibrated.
     """
 
     params: tuple[str, ...]
@@ -71,8 +74,12 @@ class IdentifySettings:
     sigma: str = "residuals"
     excitation_draws: int | None = None
     recovery: recovery_lib.RecoverySettings | None = None
+    interval_scale: float = 1.0
 
     def __post_init__(self):
+        if not (np.isfinite(self.interval_scale) and self.interval_scale >= 1.0):
+            raise ValueError(f"interval_scale must be a finite number >= 1, got "
+                             f"{self.interval_scale!r}")
         if self.jacobian not in JACOBIAN_MODES:
             raise ValueError(f"jacobian must be one of {', '.join(JACOBIAN_MODES)}, "
                              f"got {self.jacobian!r}")
@@ -108,25 +115,55 @@ def sensitivity_table(lay: residuals_lib.ResidualLayout, jac: np.ndarray,
     return pd.DataFrame(rows)
 
 
-def _write(df: pd.DataFrame, path: Path, synthetic: bool) -> Path:
+def _write(df: pd.DataFrame, path: Path, synthetic: bool, meta: dict | None = None) -> Path:
     df = df.copy()
     df["reference"] = "SYNTHETIC" if synthetic else "measured"
-    table_lib.write_table(df, path, {"synthetic": str(synthetic).lower()})
+    table_lib.write_table(df, path, {"synthetic": str(synthetic).lower(), **(meta or {})})
     return path
+
+
+def check_set(sim, theta, motions, label: str = "this parameter set", space=None) -> None:
+    """Refuses a parameter set that itself diverges in any of `motions` (one row per motion
+    on `sim`, the analysis's simulation; the rows are remembered, so the Jacobian's batch
+    reuses them): a diverged set has no Jacobian, whatever the step.
+
+    Args:
+      sim: a `Simulation` (`jacobian.fixed_settle_simulation`).
+      theta: (32,); with `space`, the set as the analysis's log coordinates give it back
+        (`LogSpace.embed` of its own free values: the same bytes as the Jacobian's centre).
+      label: how the message names the set.
+
+    Raises:
+      ValueError: naming the set, the motion and the reason.
+    """
+    theta = np.asarray(theta, dtype=float)
+    centre = (space.embed(space.to_u(space.free_of(theta))[None], theta) if space is not None
+              else theta[None])
+    for m, r in zip(motions, sim.run_many([(m, centre) for m in motions])):
+        if r.diverged[0]:
+            why = (r.reasons or (None,))[0] or "flagged by the simulation"
+            raise ValueError(f"identify: {label} itself diverges ({m} motion: {why}); a "
+                             f"diverged set has no Jacobian: analyse another set (--params)")
 
 
 def identify_at(settings: SimSettings, reference: reference_lib.Reference, theta,
                 ids: IdentifySettings, out: str | Path, band=evaluate.BAND,
-                base_recovery=None) -> dict:
+                base_recovery=None, label: str = "this parameter set",
+                simulation=None) -> dict:
     """The analysis at `theta` (32,) against `reference`, written to `out` (module docstring).
 
     base_recovery: (32,) start and fixed values of the recovery fits (default: theta).
+    label: how messages name `theta` (e.g. "params.yaml").
+    simulation: the analysis's `jacobian.fixed_settle_simulation(settings)`, kept open (None:
+      one of its own, closed at the end).
+    Raises ValueError, before anything is written, where `theta` itself diverges (no
+    Jacobian exists there), and apart from that where a perturbed simulation of the
+    central differences diverged (a smaller `step` may do).
     Returns {"analysis": Identifiability, "summary": DataFrame, "compare": DataFrame or None,
     "recovery": dict or None, "excitation": {"draws", "scale", "why", "relation", "seeds",
     "table"}, "wall_s": {...}}.
     """
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     if settings.ensemble > 1:      # autodiff runs one MJX rollout per motion: long records
         log.info("identify: long records of %g s, not the sweep's ensemble of %d records "
                  "(docs/identify.md)", settings.duration, settings.ensemble)
@@ -139,17 +176,19 @@ def identify_at(settings: SimSettings, reference: reference_lib.Reference, theta
     u0 = space.to_u(space.free_of(theta))
     wall, cmp = {}, None
     t0 = time.perf_counter()
-    sim = jacobian_lib.fixed_settle_simulation(settings)
+    sim = simulation or jacobian_lib.fixed_settle_simulation(settings)
     log.info("identify: simulation backend %s, %d residuals, %d free parameters", sim.backend,
              lay.size, space.size)
     try:
+        check_set(sim, theta, lay.motions, label, space)
         fn = jacobian_lib.simulated_residuals(sim, lay, space, theta)
         j_ad = None
         if ids.jacobian in ("central", "both"):
             r0, jac, div = jacobian_lib.central_difference(fn, u0, ids.step)
             if div:
-                raise ValueError("identify: a perturbed simulation diverged at this parameter "
-                                 "set; try a smaller step")
+                raise ValueError(f"identify: a perturbed simulation (u +- {ids.step:g} in log "
+                                 f"space) diverged although {label} itself does not; try a "
+                                 f"smaller step (--step, identify.step)")
             wall["central_s"] = time.perf_counter() - t0
         if ids.jacobian in ("autodiff", "both"):
             t1 = time.perf_counter()
@@ -172,7 +211,7 @@ def identify_at(settings: SimSettings, reference: reference_lib.Reference, theta
         draws = None
         if n_draws:
             draws = excitation_lib.draw_differences(
-                settings, [lay], space, theta, u0[None],
+                sim, [lay], space, theta, u0[None],
                 [excitation_lib.draw_seeds(settings.signal_seed, n_draws)], scale)[0]
             if draws is None:
                 raise ValueError("identify: the model diverged at this parameter set")
@@ -183,20 +222,23 @@ def identify_at(settings: SimSettings, reference: reference_lib.Reference, theta
             rec = recovery_lib.recovery_study(settings, space, base, ids.recovery, ids.motions,
                                               ids.criterion, band, ids.g_ref, simulation=sim)
     finally:
-        sim.close()
+        if simulation is None:
+            sim.close()
     sigma = (residuals_lib.coherence_sigma(lay, n_welch_segments(settings))
              if ids.sigma == "coherence" else None)
     if ids.sigma == "coherence" and sigma is None:
         log.warning("identify: the reference has no coherence; noise from the residuals")
     an = information.analyse(jac, r0, space, u0, sigma,
-                             excitation=None if draws is None else draws.excitation)
+                             excitation=None if draws is None else draws.excitation,
+                             interval_scale=ids.interval_scale)
     summary = an.table()
     summary["criterion"] = ids.criterion
     summary["sigma"] = an.sigma
     summary["sigma_noise"] = an.sigma_noise
     summary["residuals"] = lay.size
     summary["excitation_scale"] = an.excitation_scale
-    _write(summary, out / SUMMARY, synthetic)
+    out.mkdir(parents=True, exist_ok=True)
+    _write(summary, out / SUMMARY, synthetic, {"params": label})
     exc_table = None
     if draws is not None:
         exc_table = excitation_lib.excitation_table(draws, jac)
@@ -224,8 +266,9 @@ def identify_at(settings: SimSettings, reference: reference_lib.Reference, theta
     wall["total_s"] = time.perf_counter() - t0
     exc = {"draws": n_draws, "scale": scale, "why": why, "relation": relation,
            "seeds": () if draws is None else draws.seeds, "table": exc_table}
-    (out / REPORT).write_text("\n".join(report_lines(an, summary, cmp, rec, synthetic, ids,
-                                                     wall, exc)) + "\n")
+    text = "\n".join(report_lines(an, summary, cmp, rec, synthetic, ids, wall, exc,
+                                  label)) + "\n"
+    files.atomic_write(out / REPORT, lambda tmp: tmp.write_text(text))
     log.info("identify: %d parameters, %d residuals, sigma %.3g: %s -> %s", space.size, lay.size,
              an.sigma, ", ".join(f"{lab}: {list(summary['label']).count(lab)}"
                                  for lab in information.LABELS), out)
@@ -257,18 +300,30 @@ def excitation_line(an, exc: dict | None) -> str:
             f"sigma_n, is {an.sigma_noise:.4g} (sigma of the whole RSS {an.sigma:.4g}).")
 
 
+def calibration_line(an) -> str:
+    """Whether the intervals are calibrated (information.py, "Calibration")."""
+    if an.interval_scale == 1.0:
+        return ("Intervals: linearised and uncalibrated; a recovery study of this sweep "
+                "(`mjx-shm recover`) measures their coverage and the factor that calibrates "
+                "them (`identify: {calibration: .../calibration.json}`).")
+    return (f"Intervals: calibrated, every half width times {an.interval_scale:.3g} (a recovery "
+            f"study's calibration.json), and the labels follow the scaled widths.")
+
+
 def report_lines(an, summary, cmp, rec, synthetic: bool, ids: IdentifySettings, wall,
-                 exc: dict | None = None) -> list[str]:
-    """The markdown section (also embedded in a sweep's report.md)."""
+                 exc: dict | None = None, label: str | None = None) -> list[str]:
+    """The markdown section (also embedded in a sweep's report.md); `label` names the set."""
     tag = " (SYNTHETIC reference)" if synthetic else ""
+    named = f" ({label})" if label else ""
     md = [f"## Identifiability{tag}", "",
-          f"Gauss-Newton analysis at the parameter set below, {ids.criterion} criterion's "
+          f"Gauss-Newton analysis at the parameter set below{named}, {ids.criterion} criterion's "
           f"weighted residuals ({int(summary['residuals'].iloc[0])} of them over "
           f"{', '.join(ids.motions)}), Jacobian by {ids.jacobian} in u = log(theta + offset) "
           f"(docs/identify.md); noise sigma {an.sigma:.4g} from the {ids.sigma}. The intervals "
           f"include the excitation term where it is on. Labels: "
           f"determined if the 95 % interval is within a factor 2 (1.96 se_u < log 2), weakly "
           f"if within a factor 10, else not determined.", "", excitation_line(an, exc), "",
+          calibration_line(an), "",
           "| parameter | value | se (log) | se, noise only | 95 % interval | label |",
           "|---|---|---|---|---|---|"]
     md += [f"| {r.param} | {r.value:.4g} | {_g(r.se_u)} | {_g(r.se_u_noise_only)} | "

@@ -24,8 +24,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pyarrow.parquet as pq
-import yaml
 
+from mjx_shm import files
 from mjx_shm.model import names, params as params_mod
 from mjx_shm.model.params import PARAM_UNITS
 from mjx_shm.plot import figures
@@ -98,8 +98,8 @@ def _reference_spec(out: Path, manifest: dict):
     spec = manifest.get("reference")
     if spec is None and (out / "sweep.yaml").exists():
         try:
-            spec = (yaml.safe_load((out / "sweep.yaml").read_text()) or {}).get("reference")
-        except yaml.YAMLError:
+            spec = (files.read_yaml(out / "sweep.yaml") or {}).get("reference")
+        except (files.YamlError, AttributeError):     # not a mapping either
             spec = None
     return spec
 
@@ -236,9 +236,14 @@ def _determined_section(out: Path, manifest: dict, crit_name: str, synthetic: bo
             listed = ", ".join(f"{r.param} ({_fmt(r.ci95_lower)} .. {_fmt(r.ci95_upper)})"
                                for r in rows.itertuples()) or "none"
             md.append(f"- **{label}** ({len(rows)}): {listed}")
+        k = float(summary["interval_scale"].iloc[0]) if "interval_scale" in summary else 1.0
+        calibrated = (f"calibrated by a recovery study (half widths x {k:.3g})" if k != 1.0
+                      else "linearised and uncalibrated (a recovery study, `mjx-shm recover`, "
+                           "measures how often they cover known answers)")
         md += ["", "Intervals are 95 % Gauss-Newton intervals at the answer (section "
-               "Identifiability below); a parameter that is not determined keeps a value the "
-               "data do not support over its neighbours: read it as unknown.", ""]
+               f"Identifiability below), {calibrated}; a parameter that is not determined "
+               "keeps a value the data do not support over its neighbours: read it as "
+               "unknown.", ""]
     else:
         md += ["_No identifiability analysis in this folder (`identify: false`, or the sweep "
                "has not finished): every value below is reported with the same, unknown, "
@@ -288,7 +293,8 @@ def _unreachable(out: Path, manifest: dict) -> list[str]:
 
 
 def _save(fig, path: Path) -> None:
-    fig.savefig(path, dpi=110)
+    """The figure as PNG, replacing (never writing through) a link at `path`."""
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
 
 
 def make_report(out_dir: str | Path, *, surfaces: str = "all", all_dofs: bool = False) -> Path:
@@ -318,8 +324,7 @@ def make_report(out_dir: str | Path, *, surfaces: str = "all", all_dofs: bool = 
     gains, gains_syn = load_gains(out)
     synthetic, ref_text = reference_info(out, manifest, gains_syn)
     crit_name = str(nodes["criterion_name"].iloc[0]) if len(nodes) else ""
-    plots = out / PLOTS
-    plots.mkdir(parents=True, exist_ok=True)
+    plots = files.own_folder(out / PLOTS)        # a link there is replaced, not followed
     for pattern in _OUR_PNGS:              # a previous report's figures (e.g. dropped passes)
         for old in plots.glob(pattern):
             old.unlink()

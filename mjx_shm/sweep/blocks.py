@@ -8,24 +8,33 @@ Every key is documented in docs/sweeps.md.
 from __future__ import annotations
 
 import dataclasses
+import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Mapping
 
 import numpy as np
 
+from mjx_shm.console import short
 from mjx_shm.model import names, params as params_lib
 from mjx_shm.search.grid import Axis, GridError, PairGrid
 from mjx_shm.search.least_squares import LeastSquaresSettings
 from mjx_shm.search.loop import SCHEDULES, SearchSettings
 from mjx_shm.search.settings import BAND, MODES as REFINE_MODES, RefineSettings
-from mjx_shm.simulate.settings import FADE_IN_S, SettingsError, SimSettings
+from mjx_shm.simulate.settings import FADE_IN_S, SettingsError, SimSettings, check_memory
 from mjx_shm.sweep.inputs import (
     MAX_TABLE_FACTOR, ConfigError, Ctx, bundled_set, join_path, load_param_file,
     params_to_vector, table_axis,
 )
 
 CRITERIA = ("new", "original")            # Eqs 6.1-6.4 / Eqs 3.2-3.7
+
+
+def _block(value):
+    """An optional block: absent or `null` is empty; anything else (`[]` and `""` too) is
+    checked as given."""
+    return {} if value is None else value
 CHUNK_SIZE = 128                          # `batch.chunk_size` unless given
 
 # Stiffness -> its damping, for the same joint (Table 2-4) or contact (Table 2-5).
@@ -117,6 +126,10 @@ class IdentifySpec:
       excitation_draws: M simulations with other excitation seeds for the intervals'
         excitation term (mjx_shm.identify.excitation); None ("auto" in YAML): 8 where the
         reference's excitation differs from the model's, 0 where it is the same.
+      interval_scale: factor (>= 1) on the intervals' half widths (and so the labels), from a
+        recovery study's calibration (YAML `calibration: FILE`, the calibration.json that
+        `mjx-shm recover` writes, or `interval_scale: k`); 1: uncalibrated.
+      calibration: the calibration.json it came from (None where given as a number or 1).
     """
 
     params: tuple[str, ...] = ()
@@ -130,6 +143,8 @@ class IdentifySpec:
     iterations: int = 6
     same_excitation: bool = False
     excitation_draws: int | None = None
+    interval_scale: float = 1.0
+    calibration: Path | None = None
 
     def free_params(self, pairs) -> tuple[str, ...]:
         """`params`, or the parameters of `pairs` in order (each once)."""
@@ -147,7 +162,7 @@ def parse_reference(ctx: Ctx, value) -> ReferenceSpec:
     if "file" in d:
         path, how = ctx.file_path(d["file"], "reference.file")
         return ReferenceSpec(file=path, found_via=how)
-    s = ctx.mapping(d["synthetic"] or {}, "reference.synthetic", ("params", "seed", "noise"))
+    s = ctx.mapping(_block(d["synthetic"]), "reference.synthetic", ("params", "seed", "noise"))
     return ReferenceSpec(synthetic=SyntheticSpec(
         params=ctx.set_name(s.get("params", "thesis_grid"), "reference.synthetic.params"),
         seed=ctx.number(s.get("seed", 0), "reference.synthetic.seed", integer=True),
@@ -167,7 +182,7 @@ def parse_start(ctx: Ctx, value) -> StartSpec:
     d = ctx.mapping(value, "start", ("set", "file", "values"))
     if ("set" in d) == ("file" in d):
         raise ctx.error("start", "give exactly one of 'set' or 'file' (plus optional 'values')")
-    values = _values(ctx, d.get("values") or {}, "start.values")
+    values = _values(ctx, _block(d.get("values")), "start.values")
     if "set" in d:
         return StartSpec(set=ctx.set_name(d["set"], "start.set"), values=values)
     path, _ = ctx.file_path(d["file"], "start.file")
@@ -185,8 +200,8 @@ BATCH_KEYS = ("chunk_size", "devices")        # the YAML's `batch:` block
 
 def parse_simulation(ctx: Ctx, value, batch) -> SimSettings:
     """`SimSettings` from the `simulation:` and `batch:` blocks."""
-    d = ctx.mapping(value or {}, "simulation", SIMULATION_KEYS)
-    b = ctx.mapping(batch or {}, "batch", BATCH_KEYS)
+    d = ctx.mapping(_block(value), "simulation", SIMULATION_KEYS)
+    b = ctx.mapping(_block(batch), "batch", BATCH_KEYS)
     base = SimSettings()
     p = lambda k: f"simulation.{k}"  # noqa: E731
     devices = b.get("devices")
@@ -222,6 +237,10 @@ def parse_simulation(ctx: Ctx, value, batch) -> SimSettings:
     if per_sample < 1 - 1e-9 or abs(per_sample - round(per_sample)) > 1e-9 * per_sample:
         raise ctx.error(p("sample_rate"), f"{spec.sample_rate:g} Hz is not the simulation rate "
                                           f"{1 / spec.timestep:g} Hz divided by an integer")
+    try:                    # before anything is allocated: a record the machine can hold
+        check_memory(spec, spec.chunk_size * spec.ensemble)
+    except SettingsError as err:
+        raise ctx.error(p(err.key), err.problem) from None
     band_hz = BAND[1]                 # sampling must resolve the criterion band
     if spec.sample_rate <= 2 * band_hz:
         raise ctx.error(p("sample_rate"), f"{spec.sample_rate:g} Hz cannot resolve the "
@@ -332,7 +351,7 @@ LEAST_SQUARES_KEYS = tuple(f.name for f in dataclasses.fields(LeastSquaresSettin
 
 def parse_strategy(ctx: Ctx, value) -> tuple[str, LeastSquaresSettings | None]:
     """`loop.strategy` and, for least_squares, `loop.least_squares` (its settings)."""
-    d = ctx.mapping(value or {}, "loop", LOOP_KEYS)
+    d = ctx.mapping(_block(value), "loop", LOOP_KEYS)
     strategy = ctx.string(d.get("strategy", STRATEGIES[0]), "loop.strategy", STRATEGIES)
     block = d.get("least_squares")
     if strategy != "least_squares":
@@ -340,7 +359,7 @@ def parse_strategy(ctx: Ctx, value) -> tuple[str, LeastSquaresSettings | None]:
             raise ctx.error("loop.least_squares", f"settings of the least_squares strategy, "
                                                   f"but loop.strategy is {strategy}")
         return strategy, None
-    b = ctx.mapping(block or {}, "loop.least_squares", LEAST_SQUARES_KEYS)
+    b = ctx.mapping(_block(block), "loop.least_squares", LEAST_SQUARES_KEYS)
     base = LeastSquaresSettings()
     kinds = {f.name: f.type for f in dataclasses.fields(LeastSquaresSettings)}
     values = {}
@@ -355,7 +374,7 @@ def parse_strategy(ctx: Ctx, value) -> tuple[str, LeastSquaresSettings | None]:
 
 
 def parse_loop(ctx: Ctx, value) -> SearchSettings:
-    d = ctx.mapping(value or {}, "loop", LOOP_KEYS)
+    d = ctx.mapping(_block(value), "loop", LOOP_KEYS)
     base = SearchSettings()
     factor = ctx.number(d.get("refine_factor", base.refine_factor), "loop.refine_factor",
                         strict=True)
@@ -418,8 +437,10 @@ def parse_identify(ctx: Ctx, value) -> IdentifySpec | None:
         return None
     d = ctx.mapping({} if value is True else value, "identify",
                     ("params", "motions", "jacobian", "step", "sigma", "recovery", "noise",
-                     "seed", "iterations", "same_excitation", "excitation_draws"))
+                     "seed", "iterations", "same_excitation", "excitation_draws",
+                     "interval_scale", "calibration"))
     base = IdentifySpec()
+    scale, calibration = _interval_scale(ctx, d)
     free = _param_list(ctx, d, "identify")
     unbounded = [n for n in free if n not in params_lib.GRID_TABLE]
     if unbounded:
@@ -438,7 +459,34 @@ def parse_identify(ctx: Ctx, value) -> IdentifySpec | None:
                               integer=True),
         same_excitation=ctx.boolean(d.get("same_excitation", base.same_excitation),
                                     "identify.same_excitation"),
-        excitation_draws=_excitation_draws(ctx, d.get("excitation_draws", "auto")))
+        excitation_draws=_excitation_draws(ctx, d.get("excitation_draws", "auto")),
+        interval_scale=scale, calibration=calibration)
+
+
+def _interval_scale(ctx: Ctx, d: dict) -> tuple[float, Path | None]:
+    """`identify.interval_scale` (a number >= 1) or `identify.calibration` (a recovery
+    study's calibration.json, read here: the YAML's one translation), not both."""
+    if "interval_scale" in d and "calibration" in d:
+        raise ctx.error("identify", "give interval_scale or calibration, not both")
+    if "calibration" not in d:
+        scale = ctx.number(d.get("interval_scale", 1.0), "identify.interval_scale")
+        if scale < 1.0:
+            raise ctx.error("identify.interval_scale", f"must be >= 1 (a calibration only "
+                                                       f"widens intervals), got {scale!r}")
+        return float(scale), None
+    path, _ = ctx.file_path(d["calibration"], "identify.calibration")
+    try:
+        got = json.loads(path.read_text())
+        scale = got["interval_scale"]
+    except (OSError, ValueError, TypeError, KeyError) as err:
+        raise ctx.error("identify.calibration", f"{path} is not a recovery study's "
+                                                f"calibration.json ({type(err).__name__}: "
+                                                f"{str(err)[:200]})") from None
+    if isinstance(scale, bool) or not isinstance(scale, (int, float)) \
+            or not math.isfinite(scale) or scale < 1.0:
+        raise ctx.error("identify.calibration", f"{path}: interval_scale must be a number "
+                                                f">= 1, got {scale!r}")
+    return float(scale), path
 
 
 def _excitation_draws(ctx: Ctx, value) -> int | None:
@@ -447,5 +495,5 @@ def _excitation_draws(ctx: Ctx, value) -> int | None:
         return None
     if isinstance(value, str):
         raise ctx.error("identify.excitation_draws", f"expected auto or an integer >= 0, "
-                                                     f"got {value!r}")
+                                                     f"got {short(value)}")
     return ctx.number(value, "identify.excitation_draws", integer=True)

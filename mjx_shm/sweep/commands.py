@@ -4,24 +4,24 @@
 from __future__ import annotations
 
 import argparse
-import contextlib
-import dataclasses
 import logging
-import signal
 import sys
-import threading
-from dataclasses import asdict, replace
+from dataclasses import asdict, fields, replace
 from pathlib import Path
 
 import numpy as np
 
+from mjx_shm import files
 from mjx_shm.console import log_to_stderr
 from mjx_shm.model import names, params as params_lib
 from mjx_shm.simulate.engines import distributed
+from mjx_shm.simulate.physics import stability
 from mjx_shm.sweep import runner
+from mjx_shm.sweep.blocks import parse_identify
 from mjx_shm.sweep.config import (SIMULATION_KEYS, IdentifySpec, default_refine, load_config,
                                   simulation_spec, with_overrides)
 from mjx_shm.sweep.identify_step import identify_after_search
+from mjx_shm.sweep.inputs import ConfigError, Ctx
 from mjx_shm.sweep.recovery import RecoverySpec, recover
 from mjx_shm.sweep.refine_step import refine_after_search
 from mjx_shm.sweep.store import PARAMS
@@ -51,7 +51,8 @@ def register(subparsers) -> None:
                    help="override loop.strategy (pairwise: the thesis's two-parameter grid "
                         "search; least_squares: every parameter at once, the default)")
     p.add_argument("--force", action="store_true",
-                   help="accept more grid nodes per pass than max_nodes (default 1,000,000)")
+                   help="accept more grid nodes per pass than max_nodes (default 1,000,000), "
+                        "and drop the stored passes beyond a lower --max-passes")
     p.add_argument("--no-progress", action="store_true",
                    help="no progress bars (the default when stderr is not a terminal)")
     p.add_argument("--no-report", action="store_true", help="skip the plot report")
@@ -94,12 +95,17 @@ def register(subparsers) -> None:
                     "its `start` set or --start, without the grid search (docs/refine.md). "
                     "Writes refine.parquet and params_refined.yaml.")
     f.add_argument("file", help="sweep definition: reference, simulation, criterion, refine")
-    f.add_argument("--start", help="bundled parameter set name or a params YAML file "
-                                   "(default: the file's `start`)")
+    f.add_argument("--start", help="bundled parameter set name or a YAML file of all 32 "
+                                   "values (default: the file's `start`)")
+    f.add_argument("--base", metavar="SET",
+                   help="bundled set that completes a --start file lacking some names "
+                        "(default: such a file is refused)")
     f.add_argument("--out", help="output folder (default: <the file's output>/refine)")
     f.set_defaults(func=_refine)
 
-    r = subparsers.add_parser("reference", help="reference gains tables")
+    r = subparsers.add_parser("reference", help="reference gains tables",
+                              description="Make reference gains tables for a sweep's "
+                                          "`reference: {file: ...}` (docs/sweeps.md).")
     rsub = r.add_subparsers(dest="reference_command", required=True)
     s = rsub.add_parser("synth", help="synthesise a reference from a bundled parameter set",
                         description="Simulate a bundled parameter set and write its gains, "
@@ -126,25 +132,6 @@ def _distributed(args: argparse.Namespace) -> None:
         distributed.initialize(args.coordinator, args.num_processes, args.process_id)
 
 
-@contextlib.contextmanager
-def terminate_on_sigterm():
-    """SIGTERM raises `runner.Terminated` (a KeyboardInterrupt) in the main thread, so a
-    terminated sweep saves its manifest as "interrupted" and ends its workers, as Ctrl-C
-    does, instead of dying with status "running" and orphaned workers (issue 25)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def handler(signum, frame):
-        raise runner.Terminated()
-
-    old = signal.signal(signal.SIGTERM, handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, old)
-
-
 def _sweep(args: argparse.Namespace) -> int:
     from tqdm.contrib.logging import logging_redirect_tqdm
 
@@ -159,20 +146,19 @@ def _sweep(args: argparse.Namespace) -> int:
         log_to_stderr(logging.WARNING)
     # tqdm's bars are escape sequences in a redirected log: bars only on a terminal
     progress = primary and not args.no_progress and sys.stderr.isatty()
-    with terminate_on_sigterm(), logging_redirect_tqdm():
-        runner.run_sweep(config, restart=args.restart, progress=progress)
-    if primary and not args.no_report:
-        for step in AFTER_SWEEP:
-            try:
-                step(config.output)
-            except ImportError as err:
-                logging.getLogger(__name__).info("no report (%s)", err)
+    # SIGTERM and Ctrl-C are the CLI's (`mjx_shm.interrupt`): the sweep saves its manifest
+    # as "interrupted" and ends its workers for both
+    with logging_redirect_tqdm():
+        runner.run_sweep(config, restart=args.restart, progress=progress, force=args.force,
+                         after=AFTER_SWEEP if primary and not args.no_report else ())
     return 0
 
 
 def _recover(args: argparse.Namespace) -> int:
     _logging()
     config = load_config(args.sweep)
+    if not args.noise >= 0:
+        raise ValueError(f"--noise: expected a relative noise level >= 0, got {args.noise:g}")
     split = lambda text: tuple(x.strip() for x in text.split(",") if x.strip())  # noqa: E731
     spec = RecoverySpec(hidden=args.hidden, seed=args.seed, noise=args.noise,
                         conditions=split(args.conditions),
@@ -182,8 +168,9 @@ def _recover(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else config.output / "recovery"
     res = recover(config, spec, out)
     print((out / "recovery.md").read_text(), end="")
-    print(f"wrote {out / 'recovery_sets.parquet'} and {out / 'recovery_params.parquet'} "
-          f"(SYNTHETIC references, {len(res['sets'])} fits)")
+    print(f"wrote {out / 'recovery_sets.parquet'}, {out / 'recovery_params.parquet'} and "
+          f"{out / 'calibration.json'} (SYNTHETIC references, {len(res['sets'])} fits; interval "
+          f"scale {res['calibration']['interval_scale']:.3g})")
     return 0
 
 
@@ -192,23 +179,28 @@ def _refine(args: argparse.Namespace) -> int:
     config = load_config(args.file)
     if config.refine is None:
         config = replace(config, refine=default_refine(config.pairs))
-    theta = config.start_theta()
+    theta, label = config.start_theta(), "the start set"
     if args.start:
-        start = Path(args.start)
-        theta = (params_lib.Params.from_yaml(start) if start.is_file()
-                 else params_lib.get_set(args.start)).to_array()
+        source = params_lib.load_params(args.start, args.base)
+        theta, label = source.params.to_array(), repr(source.label())
+    stability.check_timestep(config.simulation.timestep, theta, label, key="simulation.timestep")
     out = Path(args.out) if args.out else config.output / "refine"
-    refine_after_search(config, theta, out)
+    refine_after_search(config, theta, out, start_label=label)
     return 0
 
 
 def _synth(args: argparse.Namespace) -> int:
+    files.check_target(args.out, (".parquet", ".csv"))    # before anything is simulated
     _logging()
     base = asdict(load_config(args.sweep).simulation) if args.sweep else {}
     for key in SIMULATION_KEYS:   # no flags for the ensemble keys: references are long records
         if getattr(args, key, None) is not None:
             base[key] = getattr(args, key)
     sim = simulation_spec(base, source="command line")
+    if not args.noise >= 0:
+        raise ValueError(f"--noise: expected a relative noise level >= 0, got {args.noise:g}")
+    stability.check_timestep(sim.timestep, params_lib.get_set(args.params).to_array(),
+                             repr(args.params), key="simulation.timestep")
     try:   # at call time: a simulator stack that cannot load is one line, not a traceback
         from mjx_shm.search.evaluate import synthesize_reference
     except ModuleNotFoundError as err:
@@ -228,20 +220,28 @@ def _register_identify(subparsers) -> None:
                          "recovery study",
         description="Gauss-Newton identifiability of a parameter set against a sweep's "
                     "reference (docs/identify.md): Jacobian of the criterion's weighted "
-                    "residuals in log space, information matrix, standard errors, 95 %% "
+                    "residuals in log space, information matrix, standard errors, 95 % "
                     "intervals, correlations and labels; optionally a recovery study of N "
                     "hidden sets with SYNTHETIC references. Settings not given here come from "
                     "the sweep's `identify:` block, else the defaults.")
     p.add_argument("--sweep", required=True, help="sweep definition (reference, simulation, "
                                                   "criterion, pairs)")
-    p.add_argument("--params", help="bundled parameter set or params YAML file (default: the "
-                                    "sweep's params.yaml if it finished, else its start)")
+    p.add_argument("--params", help="bundled parameter set or a YAML file of all 32 values "
+                                    "(default: the sweep's params.yaml if it finished, else "
+                                    "its start)")
+    p.add_argument("--base", metavar="SET",
+                   help="bundled set that completes a --params file lacking some names "
+                        "(default: such a file is refused); the report names it")
     p.add_argument("--out", help="output folder (default: <the sweep's output>/identify)")
     p.add_argument("--free", help="comma-separated free parameters, or 'all' (default: the "
                                   "sweep's pairs)")
     p.add_argument("--motions", help="comma-separated motions (default: all three)")
-    p.add_argument("--jacobian", choices=("central", "autodiff", "both"))
-    p.add_argument("--sigma", choices=("residuals", "coherence"))
+    p.add_argument("--jacobian", choices=("central", "autodiff", "both"),
+                   help="central differences, forward-mode autodiff (MJX), or both compared "
+                        "(default central)")
+    p.add_argument("--sigma", choices=("residuals", "coherence"),
+                   help="the gains' noise level: from the fit's residuals, or from the "
+                        "reference's coherence (default residuals)")
     p.add_argument("--step", type=float, help="central-difference step in log space")
     p.add_argument("--recovery", type=int, metavar="N", help="hidden sets of a recovery study")
     p.add_argument("--noise", type=float, help="recovery references' relative noise")
@@ -273,44 +273,68 @@ def _draws(text: str) -> str | int:
     return value
 
 
-def _theta(config, given: str | None) -> tuple[np.ndarray, str]:
+def _theta(config, given: str | None, base: str | None = None) -> tuple[np.ndarray, str]:
+    """The analysed set and how to name it: --params by the rule of every command
+    (`model.params.load_params`), else the finished sweep's params.yaml, else its start."""
     if given:
-        path = Path(given)
-        p = params_lib.Params.from_yaml(path) if path.is_file() else params_lib.get_set(given)
-        return p.to_array(), given
+        source = params_lib.load_params(given, base)
+        return source.params.to_array(), source.label()
     done = Path(config.output) / PARAMS
     if done.is_file():
-        return params_lib.Params.from_yaml(done).to_array(), str(done)
+        return params_lib.load_params(str(done)).params.to_array(), str(done)
     return config.start_theta(), "the sweep's start"
+
+
+class _Flags(Ctx):
+    """The `identify:` parser's checks on command-line values: errors name the flag."""
+
+    FLAGS = {"params": "--free"}
+
+    def error(self, path: str, problem: str) -> ConfigError:
+        key = path.split(".", 1)[-1].split("[", 1)[0]
+        return ConfigError(f"{self.FLAGS.get(key, '--' + key.replace('_', '-'))}: {problem}")
+
+
+def identify_spec(config, args: argparse.Namespace) -> IdentifySpec:
+    """The sweep's `identify:` settings with the command line's on top, checked by the
+    same parser as the YAML (`sweep.blocks.parse_identify`): an unknown --free name, a
+    --step <= 0 or a negative --noise is refused before anything runs or is written."""
+    base = config.identify or IdentifySpec()
+    d = {f.name: getattr(base, f.name) for f in fields(IdentifySpec)}
+    d["params"], d["motions"] = list(d["params"]), list(d["motions"])
+    if args.free:
+        d["params"] = list(names.PARAM_NAMES) if args.free == "all" else [
+            n.strip() for n in args.free.split(",") if n.strip()]
+    if args.motions:
+        d["motions"] = [m.strip() for m in args.motions.split(",")]
+    for key in ("jacobian", "sigma", "step", "recovery", "noise", "iterations", "seed",
+                "same_excitation", "excitation_draws"):
+        if getattr(args, key) is not None:
+            d[key] = getattr(args, key)
+    if d["excitation_draws"] is None:
+        d["excitation_draws"] = "auto"
+    calibration = d.pop("calibration")      # read once already: its scale travels as a number
+    spec = parse_identify(_Flags("mjx-shm identify", Path.cwd()), d)
+    return replace(spec, calibration=calibration)
 
 
 def _identify(args: argparse.Namespace) -> int:
     log_to_stderr()
     config = load_config(args.sweep)
-    spec = config.identify or IdentifySpec()
-    if args.free:
-        free = tuple(names.PARAM_NAMES) if args.free == "all" else tuple(
-            n.strip() for n in args.free.split(",") if n.strip())
-        spec = replace(spec, params=free)
-    if args.motions:
-        spec = replace(spec, motions=tuple(m.strip() for m in args.motions.split(",")))
-    for key in ("jacobian", "sigma", "step", "recovery", "noise", "iterations", "seed",
-                "same_excitation"):
-        if getattr(args, key) is not None:
-            spec = replace(spec, **{key: getattr(args, key)})
-    if args.excitation_draws is not None:
-        spec = replace(spec, excitation_draws=(None if args.excitation_draws == "auto"
-                                               else args.excitation_draws))
+    spec = identify_spec(config, args)
+    if args.chunk_size is not None and args.chunk_size < 1:
+        raise ValueError(f"--chunk-size: expected an integer >= 1, got {args.chunk_size}")
     # identify simulates long records (identify.study.identify_at): an override of the
     # duration then need not suit the sweep's ensemble
-    sim = dataclasses.asdict(config.simulation.long_record())
+    sim = asdict(config.simulation.long_record())
     for key in ("duration", "settle_time", "backend"):
         if getattr(args, key) is not None:
             sim[key] = getattr(args, key)
     config = replace(config, simulation=simulation_spec(sim, source="command line"))
     if args.chunk_size is not None:
         config = replace(config, simulation=replace(config.simulation, chunk_size=args.chunk_size))
-    theta, where = _theta(config, args.params)
+    theta, where = _theta(config, args.params, args.base)
+    stability.check_timestep(config.simulation.timestep, theta, where, key="simulation.timestep")
     out = Path(args.out) if args.out else Path(config.output) / "identify"
     logging.getLogger(__name__).info("identify: parameter set from %s", where)
     # a synthetic reference the sweep has already simulated is reused from its folder (never
@@ -318,7 +342,8 @@ def _identify(args: argparse.Namespace) -> int:
     cached = Path(config.output) / "reference_synthetic.parquet"
     folder = (config.output if cached.is_file() and args.duration is None
               and args.settle_time is None else out)
-    res = identify_after_search(config, theta, out, spec=spec, reference_folder=folder)
+    res = identify_after_search(config, theta, out, spec=spec, reference_folder=folder,
+                                label=where)
     labels = res["summary"]["label"].value_counts().to_dict()
     print(f"wrote {out / 'identify.parquet'} and {out / 'identify_report.md'}: "
           + ", ".join(f"{v} {k}" for k, v in labels.items()))

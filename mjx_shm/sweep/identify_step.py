@@ -13,8 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from mjx_shm.identify import recovery, study
+from mjx_shm.identify import jacobian, recovery, study
 from mjx_shm.search.evaluate import sweep_reference
+from mjx_shm.search.space import LogSpace
 from mjx_shm.sweep.config import IdentifySpec
 
 log = logging.getLogger(__name__)
@@ -22,7 +23,8 @@ log = logging.getLogger(__name__)
 
 def identify_after_search(config, theta, out: str | Path, reference=None,
                           spec: IdentifySpec | None = None,
-                          reference_folder: str | Path | None = None) -> dict:
+                          reference_folder: str | Path | None = None,
+                          label: str = "the sweep's result") -> dict:
     """The analysis at `theta` (32,) with `config`'s settings, written into `out`
     (identify.parquet, plots/identify_*.png, identify_report.md; `identify.study`).
 
@@ -33,12 +35,26 @@ def identify_after_search(config, theta, out: str | Path, reference=None,
       reference: the evaluator's reference (None: the sweep's, from its file or cached).
       spec: settings (default `config.identify`, or the defaults when it has none).
       reference_folder: where a synthetic reference is cached (default `out`).
+      label: how messages name `theta` (`identify.study.identify_at`).
     """
     spec = spec or config.identify or IdentifySpec()
     out = Path(out)
     settings = config.simulation
-    if reference is None:
-        reference = sweep_reference(config.reference, settings, out)
+    sim = jacobian.fixed_settle_simulation(settings.long_record())
+    try:
+        # a set that itself diverges is refused before a synthetic reference is simulated
+        # and cached in `out`
+        study.check_set(sim, theta, spec.motions, label,
+                        LogSpace.of(spec.free_params(config.pairs)))
+        if reference is None:
+            reference = sweep_reference(config.reference, settings, out)
+        return _analyse(config, theta, out, reference, spec, label, sim)
+    finally:
+        sim.close()
+
+
+def _analyse(config, theta, out: Path, reference, spec: IdentifySpec, label: str, sim) -> dict:
+    settings = config.simulation
     rs = (recovery.RecoverySettings(n=spec.recovery, noise=spec.noise, seed=spec.seed,
                                     iterations=spec.iterations, step=spec.step,
                                     same_excitation=spec.same_excitation,
@@ -47,10 +63,11 @@ def identify_after_search(config, theta, out: str | Path, reference=None,
     ids = study.IdentifySettings(params=spec.free_params(config.pairs), motions=spec.motions,
                                  criterion=config.criterion.name, g_ref=config.criterion.g_ref,
                                  jacobian=spec.jacobian, step=spec.step, sigma=spec.sigma,
-                                 excitation_draws=spec.excitation_draws, recovery=rs)
+                                 excitation_draws=spec.excitation_draws, recovery=rs,
+                                 interval_scale=spec.interval_scale)
     log.info("identify: %d parameters (%s), jacobian %s, excitation draws %s%s -> %s",
              len(ids.params), ", ".join(ids.params), ids.jacobian,
              "auto" if ids.excitation_draws is None else ids.excitation_draws,
              f", recovery study of {rs.n} hidden sets" if rs else "", out)
     return study.identify_at(settings, reference, np.asarray(theta, dtype=float), ids, out,
-                             base_recovery=config.start_theta())
+                             base_recovery=config.start_theta(), label=label, simulation=sim)
