@@ -45,8 +45,8 @@ from mjx_shm.response import linear, spectra
 from mjx_shm.search import evaluate, loop
 from mjx_shm.search import linear as linear_search
 from mjx_shm.search.settings import BAND
-from mjx_shm.simulate import native
-from mjx_shm.simulate.rollout import signal_record
+from mjx_shm.simulate.engines import native
+from mjx_shm.simulate.engines.rollout import signal_record
 from mjx_shm.simulate.settings import SimSettings
 from mjx_shm.sweep.config import load_config
 
@@ -311,7 +311,8 @@ def slip(args) -> dict:
     (MuJoCo C backend, thesis_grid): the share of samples at the Coulomb cap (slipping)."""
     import mujoco
 
-    from mjx_shm.simulate import mujoco_c, signal as signal_lib
+    from mjx_shm.simulate.engines import mujoco_c
+    from mjx_shm.simulate.physics import signal as signal_lib
 
     settings = SimSettings()
     csim = mujoco_c.CSimulator(settings.sim_config())

@@ -1,11 +1,11 @@
-"""The time step's stability limit (`simulate.stability`) against where MuJoCo C diverges.
+"""The time step's stability limit (`simulate.physics.stability`) against where MuJoCo C diverges.
 
 For each parameter set the computed limit 2 / sqrt(lambda_max(M^-1 K)) is printed beside the
 measured one: a bisection over the step, each run settled for up to 1 s and shaken by 2000
 steps of vertical random vibration (seed 0) on the MuJoCo C backend, the step between the
 longest stable run and the shortest diverged one. The sets: thesis_grid, and thesis_grid with
 Sp = 5e6 N/m (a stiff seat contact) or Snx = 1e6 N m/rad (a stiff neck, with its joint
-damping). The rows are those of `simulate/stability.py`'s docstring and docs/simulation.md.
+damping). The rows are those of `simulate/physics/stability.py`'s docstring and docs/simulation.md.
 
 Run:   .venv/bin/python bench/step_limit.py [--iterations 7]     (~1 minute per set, 2 cores)
 """
@@ -16,7 +16,8 @@ import argparse
 import logging
 
 from mjx_shm.model import names, params
-from mjx_shm.simulate import mujoco_c, rollout, signal, stability
+from mjx_shm.simulate.engines import mujoco_c, rollout
+from mjx_shm.simulate.physics import signal, stability
 
 
 def diverges(theta, dt: float, steps: int = 2000) -> bool:

@@ -7,11 +7,11 @@
 - one rule for partial parameter files in every command: refused, or completed from the
   bundled set given by --base and named in the output;
 - impossible inputs are refused before anything runs: body sizes <= 0, noise < 0, a time
-  step above the stability limit (`simulate.stability`), bad `identify` options;
+  step above the stability limit (`simulate.physics.stability`), bad `identify` options;
 - `identify` tells a diverging set from a diverged perturbation.
 
 Every refusal is exit 2 with one line on stderr and no file written. References: the
-simulations' own flags (`simulate.divergence`), the thesis's Table 2-4 names.
+simulations' own flags (`simulate.physics.divergence`), the thesis's Table 2-4 names.
 """
 
 import pandas as pd
@@ -224,7 +224,7 @@ def test_identify_tells_a_diverging_set_from_a_diverged_perturbation(tmp_path, c
     assert "fall.yaml itself diverges (lateral motion:" in err and "smaller step" not in err
     assert not out.exists()                       # not even the synthetic reference's cache
     # thesis_grid is stable; a step of 2 in log space multiplies Swy by e^2 = 7.4, which puts
-    # it above the 1 ms step's limit (simulate.stability)
+    # it above the 1 ms step's limit (simulate.physics.stability)
     assert cli.main(["identify", "--sweep", str(sweep), "--free", "Swy", "--step", "2",
                      "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()[-1]

@@ -1,4 +1,4 @@
-"""The fused backend's physics (simulate/tree.py, fused.py) against MuJoCo C, in float64.
+"""The fused backend's physics (simulate/physics/tree.py, fused.py) against MuJoCo C, in float64.
 
 The scalar code runs eagerly on NumPy floats here (no XLA compilation: a traced step of this
 model takes minutes to compile on XLA:CPU), the same code that the GPU kernel and the XLA
@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 from mjx_shm.model import builder, names, params
-from mjx_shm.simulate import contact, fused, mujoco_c, rollout, signal, tree
+from mjx_shm.simulate.engines import fused, mujoco_c, rollout
+from mjx_shm.simulate.physics import contact, signal, tree
 
 
 @pytest.fixture(scope="module")
@@ -203,7 +204,7 @@ def test_excite_kernel_gives_each_row_its_own_signal(monkeypatch):
     step, exactly the displacement and velocity that MJX's rollout reads for them
     (`rollout.platform_reader` of `stacked_translation`). The physics with per-row signals
     is the heavy test's above (minutes of compilation on a CPU)."""
-    from mjx_shm.simulate import kernel
+    from mjx_shm.simulate.engines import kernel
 
     monkeypatch.setattr(kernel, "_step", _platform_step)
     monkeypatch.setattr(kernel, "_response", _platform_response)
@@ -288,7 +289,7 @@ def test_pack_unpack_columns():
     (power-of-two splits) reads them back; width 1 and a zero-padded tail included."""
     import jax.numpy as jnp
 
-    from mjx_shm.simulate import kernel
+    from mjx_shm.simulate.engines import kernel
 
     rng = np.random.default_rng(0)
     for n_cols, width in ((1, 1), (5, 8), (27, 32), (120, 128)):
@@ -307,7 +308,7 @@ def test_packed_input_columns():
     (kernel.TH, Q, Z, POSE, SIG) and refuses a field that overruns the next one's columns."""
     import jax.numpy as jnp
 
-    from mjx_shm.simulate import kernel
+    from mjx_shm.simulate.engines import kernel
 
     sim = fused.FusedSimulator(rollout.SimConfig(chunk_size=32), kernel="pallas")
     runner = sim._runner
@@ -336,7 +337,7 @@ def test_kernel_reads_each_rows_signal_along_three_axes():
     along x, y, z: for one-axis signals the values of `signal.translation` (x e), for a
     combined (T, 3) signal its columns, whatever the neighbouring rows follow; 70 signals,
     more than one bucket of slots. Eager NumPy: the kernel's own indexing, no compile."""
-    from mjx_shm.simulate import kernel
+    from mjx_shm.simulate.engines import kernel
 
     one = signal.random_vibration(duration=0.2, fade_in=0.05, seed=2)
     rng = np.random.default_rng(5)
@@ -462,7 +463,7 @@ def test_kernel_path_compiles_one_shape_per_chunk():
 
 
 def test_ahead_of_time_runs_the_announced_shapes_and_falls_back_otherwise():
-    from mjx_shm.simulate import kernel
+    from mjx_shm.simulate.engines import kernel
 
     aot = kernel.AheadOfTime(lambda x, y, n: (x * n + y.sum(), y), static_argnames=("n",))
     spec = jax.ShapeDtypeStruct
@@ -481,7 +482,7 @@ def test_precompiled_kernels_are_the_ones_the_batches_run():
     """`FusedSimulator.precompile` must announce exactly the shapes and dtypes that settling
     and excitation then pass (else the background compilations are wasted): cheap stand-ins
     for the two kernels, the real call path around them."""
-    from mjx_shm.simulate import kernel
+    from mjx_shm.simulate.engines import kernel
 
     sim = fused.FusedSimulator(rollout.SimConfig(chunk_size=32, settle_time=0.01),
                                kernel="interpret")

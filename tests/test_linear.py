@@ -19,7 +19,8 @@ import scipy.signal
 
 from mjx_shm.model import names, params
 from mjx_shm.response import dual, linear, spectra
-from mjx_shm.simulate import contact, native, signal, tree
+from mjx_shm.simulate.engines import native
+from mjx_shm.simulate.physics import contact, signal, tree
 
 # Dual numbers against jax.jacfwd on the same float64 program (absolute, derivatives of O(1e4)).
 JACFWD_ATOL = 1e-9
@@ -57,7 +58,7 @@ def ss(lin, theta):
 
 
 def _pair_inputs(lin, ss, p):
-    """Pair p's kinematic inputs at the settled state (as `fused.contact_wrenches` forms them)."""
+    """Pair p's kinematic inputs at the settled state (as `contact.contact_wrenches` forms them)."""
     tm, geom = lin.tree, lin.geom
     q = tuple(float(x) for x in ss.settled[0, :tm.nq])
     kin = tree.kinematics(tm, q)

@@ -22,7 +22,7 @@ from mjx_shm.response import linear, spectra
 from mjx_shm.search import evaluate, loop
 from mjx_shm.search import linear as linear_search
 from mjx_shm.search.settings import BAND
-from mjx_shm.simulate import native
+from mjx_shm.simulate.engines import native
 from mjx_shm.simulate.settings import SimSettings
 from mjx_shm.sweep import runner
 from mjx_shm.sweep.config import ConfigError, parse_config, with_overrides

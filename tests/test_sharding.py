@@ -28,7 +28,8 @@ _SCRIPT = textwrap.dedent("""
     jax.config.update("jax_enable_x64", True)
     import numpy as np
     from mjx_shm.model import names, params
-    from mjx_shm.simulate import mujoco_c, rollout, signal
+    from mjx_shm.simulate.engines import mujoco_c, rollout
+    from mjx_shm.simulate.physics import signal
     assert len(jax.local_devices()) == 4, jax.local_devices()
 
     def as_three_columns(sig):

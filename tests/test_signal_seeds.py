@@ -27,7 +27,7 @@ from mjx_shm.identify import recovery, study
 from mjx_shm.model import params as params_lib
 from mjx_shm.search import evaluate
 from mjx_shm.search.space import LogSpace
-from mjx_shm.simulate import native
+from mjx_shm.simulate.engines import native
 from mjx_shm.simulate.settings import SimSettings
 from mjx_shm.simulate.simulation import Request, Simulation
 from mjx_shm.sweep.fitting import GainsProblem

@@ -11,7 +11,8 @@ import pytest
 
 from mjx_shm.model import builder, names, params
 from mjx_shm.response import spectra
-from mjx_shm.simulate import mujoco_c, rollout, signal
+from mjx_shm.simulate.engines import mujoco_c, rollout
+from mjx_shm.simulate.physics import signal
 
 GRID = params.get_set("thesis_grid").to_array()
 

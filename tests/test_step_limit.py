@@ -1,4 +1,4 @@
-"""The time step's stability limit (`simulate.stability`): computed from the springs and the
+"""The time step's stability limit (`simulate.physics.stability`): computed from the springs and the
 masses, checked against the simulation itself (MuJoCo C, the reference backend), and refused
 before anything runs.
 
@@ -12,7 +12,8 @@ import pytest
 
 from mjx_shm import cli
 from mjx_shm.model import names, params
-from mjx_shm.simulate import mujoco_c, rollout, signal, stability
+from mjx_shm.simulate.engines import mujoco_c, rollout
+from mjx_shm.simulate.physics import signal, stability
 
 LIMIT_RTOL = 0.03
 # test_limit_matches_where_mujoco_diverges takes ~6-8 s on the 2-core machine: two short MuJoCo

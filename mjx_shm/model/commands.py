@@ -7,7 +7,9 @@ import math
 import os
 import sys
 
-from mjx_shm.model import params as params_mod
+from mjx_shm import files
+from mjx_shm.console import gl_message
+from mjx_shm.model import anthropometry, builder, params as params_mod
 
 
 def register(subparsers) -> None:
@@ -85,8 +87,6 @@ def _params(args) -> int:
 
 
 def _load(args):
-    from mjx_shm.model import anthropometry, builder
-
     source = params_mod.load_params(args.params, args.base)
     return source, builder.load_model(
         height=anthropometry.DEFAULT_HEIGHT if args.subject_height is None else args.subject_height,
@@ -113,8 +113,6 @@ def _checked(args):
       ValueError, FileNotFoundError: one line naming the option.
     """
     import mujoco
-
-    from mjx_shm import files
 
     args.out = files.check_target(args.out, (".png",))
     source, m = _load(args)
@@ -161,8 +159,6 @@ def _render_here(args) -> int:
     import mujoco
     import matplotlib.image
 
-    from mjx_shm import files
-
     source, m = _checked(args)
     m.vis.global_.offwidth = max(m.vis.global_.offwidth, args.width)
     m.vis.global_.offheight = max(m.vis.global_.offheight, args.height)
@@ -171,8 +167,6 @@ def _render_here(args) -> int:
     try:
         renderer = mujoco.Renderer(m, height=args.height, width=args.width)
     except Exception as err:          # the GL backend loaded but gives no context
-        from mjx_shm.cli import gl_message
-
         print(f"mjx-shm render: error: {gl_message(os.environ['MUJOCO_GL'], err)}",
               file=sys.stderr)
         return 2

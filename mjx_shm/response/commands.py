@@ -12,7 +12,7 @@ from mjx_shm import files
 from mjx_shm.model import names
 from mjx_shm.response import spectra, table
 from mjx_shm.simulate import timeseries
-from mjx_shm.simulate.commands import diverged_refusal
+from mjx_shm.simulate.physics.divergence import diverged_refusal
 
 PLATFORM = "platform"
 _AXIS_MOTION = {names.motion_axis_letter(m): m for m in names.MOTIONS}  # x -> fore_aft

@@ -1,6 +1,6 @@
 """Forward-mode dual numbers for this model's scalar programs: exact Jacobians of the step.
 
-The fused step (`simulate.tree` for the body, `contact.pair_contact` for the seat) is written
+The fused step (`simulate.physics.tree` for the body, `contact.pair_contact` for the seat) is written
 on scalars and calls its few array functions through `tree.xp_of`, so it runs on whatever
 scalar type it is given: JAX arrays (the GPU kernel), `codegen.Expr` (the native C step) and,
 here, `Dual`: a value with a tangent, d(value)/d(seeds), carried through every operation by
@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mjx_shm.simulate import tree
+from mjx_shm.simulate.physics import tree
 
 
 def _value(x):

@@ -3,15 +3,15 @@ evaluate the frequency response on the gains' bins (issue 33).
 
 The simulated body is a discrete-time system: one physics step maps the state
 x = (qpos, qvel, friction deflections z) and the platform's displacement d and velocity v
-(`simulate.signal.translation`, along x, y, z) to the next state. About the settled state x*
-(`simulate.native.NativeSimulator.settle_rows`, the settling every CPU run uses; qvel = 0)
+(`simulate.physics.signal.translation`, along x, y, z) to the next state. About the settled state x*
+(`simulate.engines.native.NativeSimulator.settle_rows`, the settling every CPU run uses; qvel = 0)
 its first-order model is
 
     dx_{s+1} = A dx_s + B_d d_s + B_v v_s,      y_s = C dx_s,
 
 with A, B_d, B_v the exact Jacobians of the step (`response.dual`, forward-mode dual numbers
-through the very scalar program the native C step and the GPU kernel run: `simulate.tree`,
-`simulate.fused.contact_wrenches`, `simulate.contact.pair_contact`) and C that of the
+through the very scalar program the native C step and the GPU kernel run: `simulate.physics.tree`,
+`simulate.physics.contact.contact_wrenches`, `simulate.physics.contact.pair_contact`) and C that of the
 recorded responses (`rollout.Responses`: segment translations from the settled position, and
 the Cardan angles of R_settled^T R, whose derivative at R = R_settled is (S_21, -S_20, S_10) of
 S = R_settled^T dR). The state is recorded before the step that reads the same instant's
@@ -53,8 +53,9 @@ import numpy as np
 
 from mjx_shm.model import names
 from mjx_shm.response import dual, spectra
-from mjx_shm.simulate import fused, native, tree
-from mjx_shm.simulate.rollout import SimConfig
+from mjx_shm.simulate.engines import native
+from mjx_shm.simulate.physics import contact, tree
+from mjx_shm.simulate.engines.rollout import SimConfig
 
 N_OUTPUTS = len(names.RESPONSE_SEGMENTS) * len(names.DOFS)   # 18: segment-major, DOFS order
 # Names this version of the linearisation in evaluator fingerprints, so results of an
@@ -164,7 +165,7 @@ class Linearizer:
         tm = self.tree
         kin = tree.kinematics(tm, q)
         vel, acc = tree.velocities(tm, kin, v)
-        wrenches, zn = fused.contact_wrenches(self.geom, self._pairs, self.config.contact_law,
+        wrenches, zn = contact.contact_wrenches(self.geom, self._pairs, self.config.contact_law,
                                               self.config.timestep, kin, vel, k, c, px, pv, z)
         qn, vn = tree.euler_step(tm, q, v, stiff, damp, wrenches, kin=kin, vel_acc=(vel, acc))
         return qn, vn, tuple(x for zp in zn for x in zp), kin

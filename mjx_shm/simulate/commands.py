@@ -55,33 +55,12 @@ def add_keep_diverged_argument(p, what: str) -> None:
     p.add_argument("--keep-diverged", action="store_true", help=what)
 
 
-def diverged_refusal(what: str, reasons: dict) -> str:
-    """One line for a refused diverged run: `what` (e.g. "the lateral simulation of
-    'swx.yaml'"), the runs (name -> reason, e.g. {"sim 0": "non-finite response"}) and
-    the way to keep them."""
-    listed = "; ".join(f"{k}: {why}" if k else str(why) for k, why in list(reasons.items())[:3])
-    more = f" and {len(reasons) - 3} more" if len(reasons) > 3 else ""
-    return (f"{what} diverged ({listed}{more}): a diverged run is no response, so nothing "
-            f"was written; --keep-diverged writes its rows as NaN with diverged = true")
-
-
-def check_step(timestep: float, theta, label: str, keep_diverged: bool, key: str) -> None:
-    """`simulate.stability.check_timestep`, or with --keep-diverged its message as a warning
-    (the run is simulated, and written NaN where it diverges)."""
-    from mjx_shm.simulate import stability
-
-    try:
-        stability.check_timestep(timestep, theta, label, key=key)
-    except stability.StepError as err:
-        if not keep_diverged:
-            raise
-        print(f"warning: {err}; simulated anyway (--keep-diverged)")
-
-
 def _run(args: argparse.Namespace) -> int:
+    # at call time: this module stays free of JAX and MuJoCo until a simulation runs
     from mjx_shm import files
     from mjx_shm.model import params as params_lib
-    from mjx_shm.simulate import signal as signal_lib, timeseries
+    from mjx_shm.simulate import timeseries
+    from mjx_shm.simulate.physics import divergence, signal as signal_lib, stability
     from mjx_shm.simulate.settings import SimSettings
     from mjx_shm.simulate.simulation import Simulation
 
@@ -94,8 +73,11 @@ def _run(args: argparse.Namespace) -> int:
     settings = SimSettings(**{k: v for k, v in given.items() if v is not None}, chunk_size=1)
     # the step's stability limit first, before a simulator is built (issue 32); a run the
     # user keeps though it diverge is only warned of
-    check_step(settings.timestep, theta, repr(source.label()), args.keep_diverged,
-               key="--timestep" if args.timestep is not None else "the default timestep")
+    warning = stability.step_warning(
+        settings.timestep, theta, repr(source.label()), args.keep_diverged,
+        key="--timestep" if args.timestep is not None else "the default timestep")
+    if warning:
+        print(warning)
     axis = names.motion_axis_letter(args.motion)
     signals = {}
     if args.signal_csv is not None:
@@ -111,8 +93,8 @@ def _run(args: argparse.Namespace) -> int:
     diverged = bool(resp.diverged[0])
     why = (resp.reasons or (None,))[0] or "flagged by the simulation"
     if diverged and not args.keep_diverged:
-        raise ValueError(diverged_refusal(f"the {args.motion} simulation of {source.label()!r}",
-                                          {"": why}))
+        raise ValueError(divergence.diverged_refusal(
+            f"the {args.motion} simulation of {source.label()!r}", {"": why}))
     if diverged:
         print(f"warning: the simulation of {source.label()!r} diverged ({why}); its responses "
               f"are written as NaN (diverged = true)")

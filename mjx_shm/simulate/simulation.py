@@ -1,11 +1,11 @@
 """Running parameter vectors through a backend: `Simulation` batches (motion, thetas)
 requests for the backend `simulate.backend.make_backend` chose, serves rows it simulated
 ahead (`prefetch`) or recently (small requests) from memory, and judges divergence
-(`simulate.divergence`) the same way for every backend. A request may name its own signal
-seed (`Request.seed`): its rows are shaken by that seed's random vibration in the same batch as
-the others, on any backend (an identify analysis's excitation draws, a recovery study's
-references). With `SimSettings.ensemble` K > 1 each parameter set is shaken K times side by
-side in the same batch, one record each (docs/signal.md, "Ensembles")."""
+(`simulate.physics.divergence`) the same way for every backend. A request may name its own
+signal seed (`Request.seed`): its rows are shaken by that seed's random vibration in the same
+batch as the others, on any backend (an identify analysis's excitation draws, a recovery
+study's references). With `SimSettings.ensemble` K > 1 each parameter set is shaken K times
+side by side in the same batch, one record each (docs/signal.md, "Ensembles")."""
 
 from __future__ import annotations
 
@@ -18,9 +18,10 @@ from typing import NamedTuple
 import numpy as np
 
 from mjx_shm.model import names
-from mjx_shm.simulate import divergence, rollout
-from mjx_shm.simulate import signal as signal_lib
 from mjx_shm.simulate.backend import make_backend
+from mjx_shm.simulate.engines import rollout
+from mjx_shm.simulate.physics import divergence
+from mjx_shm.simulate.physics import signal as signal_lib
 from mjx_shm.simulate.settings import SimSettings, check_memory
 
 _log = logging.getLogger(__name__)

@@ -123,7 +123,7 @@ def diverged_sims(df: pd.DataFrame, meta: dict | None = None) -> dict:
     A simulation diverged where its `diverged` column is true on any row, where the file's
     metadata says `diverged: true` (files written before the column: one simulation per
     file, whose diverged rows were stored as zeros), or where any of its body values is
-    not finite (NaN is what a diverged run's responses are, `simulate.divergence.blank`).
+    not finite (NaN is what a diverged run's responses are, `simulate.physics.divergence.blank`).
     """
     sims = (df["sim"].to_numpy() if "sim" in df.columns
             else np.zeros(len(df), dtype=np.int64))

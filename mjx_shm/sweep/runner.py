@@ -8,7 +8,6 @@ run continues where it stopped and a finished one is replayed without evaluating
 from __future__ import annotations
 
 import logging
-import sys
 from dataclasses import replace
 from pathlib import Path
 from typing import Callable, Sequence
@@ -18,7 +17,12 @@ import numpy as np
 from mjx_shm.console import one_line
 from mjx_shm.interrupt import Terminated
 from mjx_shm.model import names
+from mjx_shm.response import table as table_lib
+from mjx_shm.search.evaluate import build_evaluator, check_reference
+from mjx_shm.search.linear import EVALUATORS
 from mjx_shm.search.loop import Evaluator, SearchResult, search
+from mjx_shm.simulate.engines import distributed
+from mjx_shm.simulate.physics import stability
 from mjx_shm.sweep.config import SweepConfig
 from mjx_shm.sweep.inputs import bundled_set
 from mjx_shm.sweep.fitting import fit_sweep
@@ -34,14 +38,6 @@ MAX_BIN_HZ = 0.5      # coarser Welch bins than this get a warning (`preflight`)
 
 def build_default_evaluator(config: SweepConfig) -> Evaluator:
     """The simulator-backed evaluator (`mjx_shm.search.evaluate.build_evaluator`)."""
-    try:
-        from mjx_shm.search.evaluate import build_evaluator   # lazy: heavy (JAX, MuJoCo)
-        from mjx_shm.search.linear import EVALUATORS
-    except ModuleNotFoundError as err:
-        if err.name not in ("mjx_shm.search.evaluate", "mjx_shm.search.linear"):
-            raise
-        raise ValueError("the simulator-backed evaluator (mjx_shm.search.evaluate) is not "
-                         "available in this installation") from err
     return build_evaluator(config.simulation, config.reference, config.criterion,
                            config.start_theta(), [g.size + 1 for g in config.pairs],
                            Path(config.output),
@@ -91,12 +87,6 @@ def preflight(config: SweepConfig, out: Path, restart: bool = False,
                     "%g Hz): the criterion sees few bins; the thesis analyses 40 s (0.1 Hz)",
                     config.simulation.duration, bin_hz, MAX_BIN_HZ)
     if config.reference.file is not None:
-        try:
-            from mjx_shm.search.evaluate import check_reference   # lazy: heavy (JAX)
-        except ModuleNotFoundError as err:
-            if err.name != "mjx_shm.search.evaluate":
-                raise
-            return                     # no simulator installed: the evaluator checks it
         where = f"{config.source}: " if config.source is not None else ""
         try:
             check_reference(config.reference.file, config.simulation,
@@ -106,7 +96,7 @@ def preflight(config: SweepConfig, out: Path, restart: bool = False,
 
 
 def check_step(config: SweepConfig) -> None:
-    """The time step's stability limit (`simulate.stability`) at the sets whose divergence
+    """The time step's stability limit (`simulate.physics.stability`) at the sets whose divergence
     would end the sweep, the start set and a synthetic reference's set, before the evaluator
     is built (issue 32); grid nodes above the limit only diverge, so they are named in the
     log (the stiffest node of each pair's stiffness axis, the other values the start's).
@@ -114,8 +104,6 @@ def check_step(config: SweepConfig) -> None:
     Raises:
       stability.StepError: one line naming the file, the key, the limit and the spring.
     """
-    from mjx_shm.simulate import stability      # lazy: MuJoCo
-
     where = f"{config.source}: " if config.source is not None else ""
     dt = config.simulation.timestep
     sets = [("the start set", config.start_theta())]
@@ -209,10 +197,7 @@ def run_sweep(config: SweepConfig, evaluator: Evaluator | None = None,
       SweepInterrupted: Ctrl-C or SIGTERM; the manifest says "interrupted".
     """
     out = Path(out) if out is not None else config.output
-    if "jax" in sys.modules:          # under jax.distributed, process i > 0 keeps a mirror
-        from mjx_shm.simulate import distributed
-
-        out = distributed.output_folder(out)
+    out = distributed.output_folder(out)   # under jax.distributed, process i > 0 keeps a mirror
     start = config.start_theta()      # fails early on an unknown start set
     preflight(config, out, restart, force)
     if evaluator is None:             # the real simulator: the step must be stable
@@ -324,8 +309,6 @@ def write_gains(evaluator: Evaluator, result: SearchResult, out: Path) -> Path |
     table = getattr(evaluator, "gains_table", None)
     if table is None:
         return None
-    from mjx_shm.response import table as table_lib
-
     thetas = np.stack([p.theta for p in result.passes])
     df = table(thetas, [p.pass_index for p in result.passes])
     synthetic = bool(getattr(getattr(evaluator, "reference", None), "synthetic", False))

@@ -31,6 +31,7 @@ import pandas as pd
 from mjx_shm.console import short
 from mjx_shm.files import TEMP_FILE, atomic_write
 from mjx_shm.model import names
+from mjx_shm.model.params import Params
 from mjx_shm.search.loop import NodeCache, NodeRecords, PassSummary, SearchResult, StepResult
 from mjx_shm.sweep.lock import LOCK_NAME
 
@@ -90,8 +91,6 @@ def cache_from_frame(nodes: pd.DataFrame) -> NodeCache:
 
 def params_yaml(theta: np.ndarray, header: Iterable[str] = ()) -> str:
     """``name: value  # unit`` lines (`Params.to_yaml`), loadable as a start set."""
-    from mjx_shm.model.params import Params   # lazy, like the rest of the model package
-
     return Params.from_array(np.asarray(theta, dtype=float)).to_yaml(header="\n".join(header))
 
 

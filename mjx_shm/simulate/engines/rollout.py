@@ -10,6 +10,9 @@ traced, so a new parameter grid never recompiles. The platform moves along x, y 
 once: each signal is a (T, 3) displacement and velocity (`signal.translation`; a one-axis
 signal has two zero columns), and the signals of a batch are one traced (S, T, 3) array, so
 the three motions, or several rides, share one compiled program.
+
+Layer: engine (`simulate.engines`): imports `mjx_shm.model`, `simulate.physics` and other
+engines only.
 """
 
 from __future__ import annotations
@@ -23,9 +26,10 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from mjx_shm.model import names, params as params_lib
-from mjx_shm.simulate import contact, distributed
-from mjx_shm.simulate.mjx_quiet import mjx
+from mjx_shm.model import builder, names, params as params_lib
+from mjx_shm.simulate.engines import distributed
+from mjx_shm.simulate.engines.mjx_quiet import mjx
+from mjx_shm.simulate.physics import contact, signal as signal_lib
 
 
 @dataclasses.dataclass(frozen=True)
@@ -157,8 +161,6 @@ class ModelSetup:
 
     def _setup(self, config: SimConfig, model: mujoco.MjModel | None,
                fixed: params_lib.FixedParams | None) -> mujoco.MjModel:
-        from mjx_shm.model import builder
-
         self.config = config
         self.fixed = fixed or params_lib.FixedParams()
         m = model if model is not None else builder.load_model()
@@ -362,7 +364,7 @@ class Simulator(ModelSetup):
                 np.concatenate(times))
 
     def excite(self, thetas, settled, settle_time, signal) -> Responses:
-        """Shakes settled bodies with `signal` (a `simulate.signal.PlatformSignal`, one-axis
+        """Shakes settled bodies with `signal` (a `physics.signal.PlatformSignal`, one-axis
         or (T, 3), or a `comfort.ride.RideSignal`)."""
         n = np.atleast_2d(np.asarray(thetas)).shape[0]
         segs, div = self.excite_rows(thetas, settled, [signal], np.zeros(n, dtype=int))
@@ -461,8 +463,6 @@ def signal_slots(n: int) -> int:
 def stacked_translation(signals, slots: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The signals' displacements and velocities as (S, T, 3) arrays (`signal.translation`);
     with `slots`, zeros after the real signals up to S = slots."""
-    from mjx_shm.simulate import signal as signal_lib
-
     pairs = [signal_lib.translation(s) for s in signals]
     pad = ((0, 0 if slots is None else slots - len(pairs)), (0, 0), (0, 0))
     return (np.pad(np.stack([d for d, _ in pairs]), pad),

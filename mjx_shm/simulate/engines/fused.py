@@ -1,5 +1,5 @@
 """The `fused` backend: the same settle/excite programs as `rollout.Simulator`, with MJX's step
-replaced by this model's dynamics unrolled into scalar arithmetic (`simulate.tree`).
+replaced by this model's dynamics unrolled into scalar arithmetic (`simulate.physics.tree`).
 
 Same physics, same contact law, same recording and divergence rules as the MJX backend (tests
 compare both with MuJoCo C); what changes is how XLA sees one step: a chain of elementwise
@@ -9,6 +9,9 @@ the gradient refinement keeps MJX.
 
 State between settle and excite: a dict of qpos (nq,), qvel (nv,) and the settled pose of the
 response bodies (xpos (3, 3), xmat (3, 3, 3)), batch axis first.
+
+Layer: engine (`simulate.engines`): imports `mjx_shm.model`, `simulate.physics` and other
+engines only.
 """
 
 from __future__ import annotations
@@ -20,7 +23,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjx_shm.model import names
-from mjx_shm.simulate import contact, rollout, tree
+from mjx_shm.simulate.engines import kernel as kernel_lib, rollout
+from mjx_shm.simulate.engines.protocol import Batched
+from mjx_shm.simulate.physics import contact, tree
 
 
 KERNELS = ("auto", "pallas", "interpret", "xla")
@@ -49,7 +54,7 @@ def default_fast_math() -> bool:
 class FusedSimulator(rollout.Simulator):
     """`rollout.Simulator` with the fused step (backend `fused`).
 
-    kernel: "pallas" runs each batch chunk as one GPU kernel (`simulate.kernel`); "xla" keeps
+    kernel: "pallas" runs each batch chunk as one GPU kernel (`engines.kernel`); "xla" keeps
     the vmapped scans of the base class with the fused step inside (any platform; on XLA:CPU
     its compilation takes minutes); "interpret" is the Pallas kernel run by Pallas's
     interpreter (CPU tests of the kernel's loops); "auto" is pallas on one GPU, else xla.
@@ -76,8 +81,6 @@ class FusedSimulator(rollout.Simulator):
         self.kernel = kernel
         self._runner = None
         if kernel in ("pallas", "interpret"):
-            from mjx_shm.simulate import kernel as kernel_lib
-
             self._runner = kernel_lib.KernelRunner(self, block=block, num_warps=num_warps,
                                                    interpret=kernel == "interpret")
             self._settled_jit = kernel_lib.AheadOfTime(jax.vmap(self._settled_state))
@@ -163,10 +166,11 @@ class FusedSimulator(rollout.Simulator):
 
     # ---- one step ---------------------------------------------------------------------
     def contact_wrenches(self, kin, vel, k, c, px, pv, bristle):
-        """`contact_wrenches` (the module function) with this simulator's pairs and law."""
+        """`contact.contact_wrenches` with this simulator's pairs and law."""
         cfg = self.config
-        return contact_wrenches(self.geom, self._pairs, cfg.contact_law, cfg.timestep, kin,
-                                vel, k, c, px, pv, bristle, fast=self.tree.fast_math)
+        return contact.contact_wrenches(self.geom, self._pairs, cfg.contact_law, cfg.timestep,
+                                        kin, vel, k, c, px, pv, bristle,
+                                        fast=self.tree.fast_math)
 
     def _fused_step(self, qpos, qvel, bristle, stiff, damp, k, c, px, pv):
         """One physics step from arrays qpos (nq,), qvel (nv,), bristle (P, 3). Returns the
@@ -252,24 +256,17 @@ class FusedSimulator(rollout.Simulator):
         return segs, plat, diverged
 
 
-def contact_wrenches(geom: contact.ContactGeometry, pairs, law: contact.ContactLaw, dt: float,
-                     kin, vel, k, c, px, pv, bristle, fast: bool = False):
-    """`contact.pair_contact` for every pair, in scalar form: spatial forces (torque about the
-    world origin, force) per body, and the next step's friction deflections (a tuple of
-    3-tuples per pair). pairs: `geom.pair(p)` for every pair; kin, vel: `tree.kinematics`
-    and `tree.velocities` of the state."""
-    wrenches, new_bristle = {}, []
-    origin = (0.0, 0.0, 0.0)
-    for p, pair in enumerate(pairs):
-        b = int(geom.body_id[p])
-        rmat = kin.xmat[b]
-        rot = tree.matmul(rmat, tree.const(geom.geom_mat[p]))
-        centre = tree.vadd(kin.xpos[b], tree.matvec(rmat, tree.const(geom.geom_pos[p])))
-        w, v0 = vel[b]   # spatial velocity: a point x moves at v0 + w x x
-        out = contact.pair_contact(pair, centre, rot, w, v0, origin, px, pv, k[p], c[p],
-                                   bristle[p], law, dt, fast=fast)
-        force, point = out["force"], out["point"]
-        wrench = (tree.cross(point, force), force)
-        wrenches[b] = wrench if b not in wrenches else tree.sum_spatial(wrenches[b], wrench)
-        new_bristle.append(out["bristle"])
-    return wrenches, tuple(new_bristle)
+class Fused(Batched):
+    """The `fused` backend (`FusedSimulator`): both kernels compile side by side while the
+    first batch waits for settling (`FusedSimulator.precompile`)."""
+
+    def __init__(self, config: rollout.SimConfig):
+        super().__init__("fused", lambda: FusedSimulator(config))
+
+    def start(self, signals) -> None:
+        super().start(signals)
+        self.simulator.precompile(signals)
+
+    def describe(self) -> str:
+        return (f"{super().describe()}, fast_math "
+                f"{'on' if default_fast_math() else 'off'}")

@@ -18,6 +18,8 @@ relative to settled reached 0.064 rad (bound 1 rad, 15x); translations exceeded 
 own peak displacement by 0.022 m (bound 0.25 m, 11x); sample-to-sample speeds reached
 0.23 m/s and 1.03 rad/s (bounds 5 m/s and 30 rad/s, 20-30x). A teleport by a reset moves a
 segment by 0.1-0.3 m within one 10 ms sample: 10-30 m/s.
+
+Layer: physics (`simulate.physics`): imports `mjx_shm.model` and other physics modules only.
 """
 
 from __future__ import annotations
@@ -183,3 +185,13 @@ def judge(diverged, segments, platform, sample_dt: float, warnings=None,
         if why is not None:
             flags[i], reasons[i] = True, why
     return flags, reasons
+
+
+def diverged_refusal(what: str, reasons: dict) -> str:
+    """One line for a refused diverged run: `what` (e.g. "the lateral simulation of
+    'swx.yaml'"), the runs (name -> reason, e.g. {"sim 0": "non-finite response"}) and
+    the way to keep them."""
+    listed = "; ".join(f"{k}: {why}" if k else str(why) for k, why in list(reasons.items())[:3])
+    more = f" and {len(reasons) - 3} more" if len(reasons) > 3 else ""
+    return (f"{what} diverged ({listed}{more}): a diverged run is no response, so nothing "
+            f"was written; --keep-diverged writes its rows as NaN with diverged = true")

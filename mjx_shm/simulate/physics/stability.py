@@ -43,6 +43,8 @@ where explicit contact damping counts, below it where joint damping does): a ste
 is refused, naming the spring that decides, before anything is built or simulated. The
 thesis's 1 ms (Sec 3.2, "the longest time step allowing the model to work") is below the limit
 of every node of its grids (the stiffest, Swy = 100000, gives 1.33 ms).
+
+Layer: physics (`simulate.physics`): imports `mjx_shm.model` and other physics modules only.
 """
 
 from __future__ import annotations
@@ -55,7 +57,7 @@ import numpy as np
 import scipy.linalg
 
 from mjx_shm.model import builder, names, params as params_lib
-from mjx_shm.simulate import contact
+from mjx_shm.simulate.physics import contact
 
 _HINGE_OR_SLIDE = (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE))
 
@@ -181,3 +183,16 @@ def check_timestep(timestep: float, theta, label: str, key: str = "timestep",
             f"Euler) springs; use a step <= {lim.limit:.3g} s or a softer set "
             f"(docs/simulation.md, \"Time step\")")
     return lim
+
+
+def step_warning(timestep: float, theta, label: str, keep_diverged: bool,
+                 key: str = "timestep") -> str | None:
+    """`check_timestep`, or with `keep_diverged` its message as a warning line (the run is
+    simulated, and written NaN where it diverges); None where the step is stable."""
+    try:
+        check_timestep(timestep, theta, label, key=key)
+    except StepError as err:
+        if not keep_diverged:
+            raise
+        return f"warning: {err}; simulated anyway (--keep-diverged)"
+    return None
