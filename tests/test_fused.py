@@ -2,8 +2,10 @@
 
 The scalar code runs eagerly on NumPy floats here (no XLA compilation: a traced step of this
 model takes minutes to compile on XLA:CPU), the same code that the GPU kernel and the XLA
-scans trace. The kernel's loops are checked by the opt-in heavy test at the end and, on a
-GPU, by bench/fused_bench.py against MJX.
+scans trace. The kernel's loops are checked by the opt-in heavy test (per-row signals,
+against MJX to 1e-10) and, on a GPU, by bench/fused_bench.py against MJX; how the excitation
+kernel reads each row's own signal, by a short run in Pallas's interpreter with a stand-in
+step (exact against MJX's reading).
 """
 
 from __future__ import annotations
