@@ -8,7 +8,7 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # a second of record: LLVM's expensive optimisation passes cost there more than they save. They
 # change no float semantics (XLA keeps fast-math off); subprocesses inherit the flag.
 XLA_TEST_FLAGS = "--xla_llvm_disable_expensive_passes=true"
-if XLA_TEST_FLAGS not in os.environ.get("XLA_FLAGS", ""):
+if "xla_llvm_disable_expensive_passes" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {XLA_TEST_FLAGS}".strip()
 
 import jax  # noqa: E402

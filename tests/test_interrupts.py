@@ -141,7 +141,8 @@ def test_sweep_signalled_during_its_start(sig, at, tmp_path, sigint_raises):
     out = tmp_path / "out"
     proc = subprocess.Popen(
         [sys.executable, "-m", "mjx_shm", "sweep", str(path), "--out", str(out),
-         "--no-progress"], cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+         "--no-progress"], cwd=tmp_path, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
         text=True, env=os.environ | {"PYTHONPATH": str(REPO)})   # SIGINT as at a terminal:
     # this process handles it (`sigint_raises`), so the child starts with the default
     t0 = time.monotonic()

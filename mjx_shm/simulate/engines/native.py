@@ -211,11 +211,8 @@ class NativeSimulator(ModelSetup):
     def settle(self, theta) -> tuple[np.ndarray, np.ndarray, float]:
         """One parameter set (32,) settled on the seat, as each row of `simulate_rows` is
         before its shaking: (qpos (nq,), friction deflections (P, 3), settle time in s)."""
-        m = self.row_model(theta)
-        k, c = self._coefficients(theta)
-        return self._settle_row(np.ascontiguousarray(m.jnt_stiffness, dtype=np.float64),
-                                np.ascontiguousarray(m.dof_damping, dtype=np.float64),
-                                np.ascontiguousarray(k[0]), np.ascontiguousarray(c[0]))
+        q, z, t, _ = (x[0] for x in self.settle_rows(np.asarray(theta)[None]))
+        return q, z, float(t)
 
     def pose(self, q) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(xpos (B, 3), xmat (B, 3, 3)) of the response bodies and the pelvis position (3,)
