@@ -4,12 +4,6 @@ frequency x channel x batch shapes can never broadcast silently."""
 import os
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
-# Most of the suite's time is XLA:CPU compiling MJX programs that then run for a few rows and
-# a second of record: LLVM's expensive optimisation passes cost there more than they save. They
-# change no float semantics (XLA keeps fast-math off); subprocesses inherit the flag.
-XLA_TEST_FLAGS = "--xla_llvm_disable_expensive_passes=true"
-if "xla_llvm_disable_expensive_passes" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {XLA_TEST_FLAGS}".strip()
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
