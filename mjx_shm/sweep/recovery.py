@@ -32,6 +32,7 @@ import numpy as np
 import pandas as pd
 
 from mjx_shm.criterion import reference as reference_lib
+from mjx_shm.identify import information
 from mjx_shm.model import names
 from mjx_shm.search import evaluate
 from mjx_shm.search.least_squares import LeastSquaresSettings
@@ -177,14 +178,12 @@ def recover(config: SweepConfig, spec: RecoverySpec, out: str | Path) -> dict:
                     c_found = float(result.passes[-1].total)
                     gap = c_start - c_truth
                     intervals = _intervals(run_out)
-                    widths = _half_widths(run_out)
                     rows = []
                     u_h = space.to_u(space.free_of(theta))
                     u_f = space.to_u(space.free_of(found))
                     for j, name in enumerate(space.names):
                         i = names.PARAM_INDEX[name]
-                        lo, hi = intervals.get(name, (np.nan, np.nan))
-                        half = widths.get(name, np.nan)
+                        lo, hi, half = intervals.get(name, (np.nan, np.nan, np.nan))
                         rows.append({
                             "set": k, "condition": condition, "strategy": strategy,
                             "param": name, "hidden": theta[i], "found": found[i],
@@ -246,23 +245,16 @@ def _fit_noise(run_out: Path) -> float:
     return float(fit.get("noise", np.nan)) if fit else np.nan
 
 
-def _intervals(run_out: Path) -> dict[str, tuple[float, float]]:
-    """The sweep's own identify intervals at its answer, where it ran."""
+def _intervals(run_out: Path) -> dict[str, tuple[float, float, float]]:
+    """The sweep's own identify intervals at its answer, where it ran: per parameter the
+    95 % interval in theta and its half width in u (quantile x se_u)."""
     path = run_out / "identify.parquet"
     if not path.is_file():
         return {}
     df = pd.read_parquet(path)
-    return {r.param: (float(r.ci95_lower), float(r.ci95_upper)) for r in df.itertuples()}
-
-
-def _half_widths(run_out: Path) -> dict[str, float]:
-    """The sweep's own 95 % half widths in u at its answer (quantile x se_u), where it ran."""
-    path = run_out / "identify.parquet"
-    if not path.is_file():
-        return {}
-    df = pd.read_parquet(path)
-    q = df["quantile"] if "quantile" in df else 1.959963984540054
-    return dict(zip(df["param"], (q * df["se_u"]).astype(float)))
+    half = (df["quantile"] if "quantile" in df else information.Z95) * df["se_u"]
+    return {r.param: (float(r.ci95_lower), float(r.ci95_upper), float(h))
+            for r, h in zip(df.itertuples(), half)}
 
 
 # --- Calibration of the intervals (information.py, "Calibration"). -------------------------
