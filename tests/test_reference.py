@@ -153,4 +153,8 @@ def test_impossible_references_are_refused_naming_the_row(tmp_path, change, matc
 def test_a_false_diverged_column_and_round_off_coherence_pass(tmp_path):
     df = _table().assign(diverged=False, coherence=1.0 + 1e-12)
     ref = reference.validate_reference(df)
+    # a float32 (GPU) synthetic reference's noise-free channel: 1 + 2^-26
+    reference.validate_reference(_table().assign(coherence=1.0000000149011612))
+    with pytest.raises(ValueError, match="coherence 1.0001 outside"):
+        reference.validate_reference(_table().assign(coherence=1.0001))
     assert "diverged" not in ref.columns and len(ref) == len(df)

@@ -322,3 +322,20 @@ def test_gains_cli_refuses_a_diverged_sim_or_keeps_it_flagged(tmp_path, capsys):
     assert not good.diverged.any()
     arr = table.table_to_arrays(good, "fore_aft")
     np.testing.assert_allclose(arr.gain[0, 0, 0], 1.5, rtol=1e-9)   # the valid sim's own gains
+
+
+def test_noise_free_float32_coherence_stays_within_one():
+    """A noise-free channel's coherence is 1 up to round-off; in float32 (the GPU's records)
+    round-off took it above 1, which made a written reference invalid. It is clipped at 1,
+    and the rest of the bins keep their value (SciPy's to _SCIPY_RTOL in float64)."""
+    rng = np.random.default_rng(0)
+    u = rng.standard_normal(2000)
+    y = np.stack([np.roll(u, k) * (0.3 + k) for k in range(6)])[None]       # (1, 6, T)
+    cfg = spectra.WelchConfig(fs=20.0, nperseg=128)
+    _, _, coh32 = spectra.frequency_response(u.astype(np.float32), y.astype(np.float32), cfg)
+    coh32 = np.asarray(coh32)
+    assert coh32.max() <= 1.0 and (coh32 == 1.0).sum() > 0 and coh32.min() > 0.9
+    _, _, coh64 = spectra.frequency_response(u, y, cfg)
+    _, c_ref = ss.coherence(u[None, None, :], y, fs=20.0, window="hann", nperseg=128)
+    np.testing.assert_allclose(np.asarray(coh64), np.minimum(c_ref[..., 1:], 1.0),
+                               rtol=_SCIPY_RTOL)

@@ -27,7 +27,9 @@ from mjx_shm.response.spectra import band_mask
 REQUIRED_COLUMNS: tuple[str, ...] = ("motion", "segment", "dof", "freq_hz", "gain")
 OPTIONAL_COLUMNS: tuple[str, ...] = ("phase_deg", "coherence")
 _RANGE_RTOL = 1e-9   # a model bin this close to the reference's end counts as inside
-_COHERENCE_TOL = 1e-9  # round-off of a computed coherence beyond [0, 1] that is accepted
+# Round-off of a computed coherence beyond [0, 1] that is accepted: a float32 simulation's
+# (GPU) coherence of a noise-free channel reaches 1 + 1.5e-8.
+_COHERENCE_TOL = 1e-6
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

@@ -166,7 +166,9 @@ def _h1(p_uy, p_uu, p_yy):
     den = p_uu * p_yy
     den_ok = den > 0
     coh = jnp.where(den_ok, jnp.abs(p_uy) ** 2 / jnp.where(den_ok, den, 1.0), 0.0)
-    return h, coh
+    # |P_uy|^2 <= P_uu P_yy (Cauchy-Schwarz); a noise-free channel's ratio exceeds 1 only by
+    # round-off (1 + 1.5e-8 in float32), which would make a written reference invalid
+    return h, jnp.minimum(coh, 1.0)
 
 
 @functools.partial(jax.jit, static_argnames="cfg")
