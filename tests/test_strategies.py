@@ -204,6 +204,7 @@ def test_an_interrupted_fit_resumes_on_the_same_path(tmp_path, monkeypatch):
     (["--conditions", "same,windy"], r"unknown condition\(s\) \['windy'\]"),
     (["--strategies", "grid"], r"unknown strategy\(ies\) \['grid'\]"),
     (["--noise", "-0.1"], "--noise: expected a relative noise level >= 0"),
+    (["--side-by-side", "0"], "--side-by-side must be >= 1, got 0"),
 ])
 def test_recover_refuses_bad_options_in_one_line(tmp_path, capsys, args, match):
     path = tmp_path / "s.yaml"

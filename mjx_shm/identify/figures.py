@@ -1,9 +1,13 @@
 """Figures of the identifiability analysis (matplotlib, Agg): sensitivity heat map, correlation
 matrix, 95 % interval bars on the Table 3-5 bounds, recovered against hidden values.
-Every title says SYNTHETIC when the reference is."""
+Every title says SYNTHETIC when the reference is. pyplot is not thread-safe, so one figure
+is drawn at a time (fits side by side, `mjx-shm recover --side-by-side`, analyse their
+answers in several threads)."""
 
 from __future__ import annotations
 
+import functools
+import threading
 from pathlib import Path
 
 import matplotlib
@@ -14,6 +18,17 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
 from mjx_shm import files  # noqa: E402
+
+
+_PYPLOT = threading.Lock()
+
+
+def _one_at_a_time(draw):
+    @functools.wraps(draw)
+    def drawn(*args, **kwargs):
+        with _PYPLOT:
+            return draw(*args, **kwargs)
+    return drawn
 
 
 def _tag(synthetic: bool) -> str:
@@ -28,6 +43,7 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
+@_one_at_a_time
 def sensitivity_map(sens: pd.DataFrame, path: Path, synthetic: bool) -> Path:
     """Heat map of rms |dr/du| over frequency, parameter (rows) x channel motion/segment/dof."""
     pivot = sens.pivot_table(index="param", columns="channel", values="rms_sensitivity",
@@ -43,6 +59,7 @@ def sensitivity_map(sens: pd.DataFrame, path: Path, synthetic: bool) -> Path:
     return _save(fig, path)
 
 
+@_one_at_a_time
 def correlation_matrix(names, corr: np.ndarray, path: Path, synthetic: bool) -> Path:
     """Correlation of the fitted log parameters (grey: not determined)."""
     fig, ax = plt.subplots(figsize=(1.5 + 0.35 * len(names), 1.2 + 0.35 * len(names)))
@@ -55,6 +72,7 @@ def correlation_matrix(names, corr: np.ndarray, path: Path, synthetic: bool) -> 
     return _save(fig, path)
 
 
+@_one_at_a_time
 def interval_bars(table: pd.DataFrame, lower, upper, path: Path, synthetic: bool) -> Path:
     """95 % intervals of each parameter as positions in its Table 3-5 range (0 = lower bound,
     1 = upper bound, linear in theta), coloured by label; the tick is the value."""
@@ -80,6 +98,7 @@ def interval_bars(table: pd.DataFrame, lower, upper, path: Path, synthetic: bool
     return _save(fig, path)
 
 
+@_one_at_a_time
 def recovery_scatter(table: pd.DataFrame, path: Path) -> Path:
     """Recovered against hidden values per parameter (recovery references are SYNTHETIC)."""
     table = table[~table["failed"].astype(bool)]

@@ -15,6 +15,8 @@ Two layers, then the stage's own modules on top (each imports only what lies bel
   backend.py     the choice among the engines (`make_backend`, `resolve_backend`);
   simulation.py  `Simulation`: requests batched for the chosen backend, rows cached,
                  divergence judged the same way for every backend;
+  coalesce.py    `Coalesced`: one `Simulation` shared by several threads, their calls merged
+                 into one batch (fits side by side);
   settings.py    `SimSettings`, what a run is asked to do (no JAX);
   timeseries.py  the long-format parquet of simulated responses;
   commands.py    the `mjx-shm simulate` command.

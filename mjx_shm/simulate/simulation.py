@@ -197,9 +197,13 @@ class Simulation:
         self._seeded.move_to_end(key)
         return self._seeded[key]
 
-    def _checked(self, requests) -> list[Request]:
+    def checked(self, requests) -> list[Request]:
         """`requests` as `Request`s with (N, 32) float thetas; a seed equal to the settings'
-        own (where no signal was given for the motion) is the simulation's own signal."""
+        own (where no signal was given for the motion) is the simulation's own signal.
+
+        Raises:
+          ValueError: an unknown motion or a seed that is no integer (one line).
+        """
         out = []
         for req in requests:
             m, t, seed = Request(*req)
@@ -221,7 +225,7 @@ class Simulation:
         reference (3 rows) and its start point (3 rows) then share one batch, saving a whole
         simulation round from a sweep's start; on a GPU a batch of 6 rows costs what one of
         3 does (bench/FINDINGS.md, "A sweep's start from empty caches")."""
-        for m, t, seed in self._checked(requests):
+        for m, t, seed in self.checked(requests):
             self._pending += [(m, row, seed) for row in t]
 
     def run_many(self, requests) -> list[rollout.Responses]:
@@ -229,7 +233,7 @@ class Simulation:
         simulated together in one backend batch, each row with its request's signal; rows
         kept by `prefetch` or remembered from a recent small request come from memory,
         pending ones join the batch."""
-        requests = self._checked(requests)
+        requests = self.checked(requests)
         known = lambda k: k in self._kept or k in self._recent               # noqa: E731
         if not self._pending and not any(known(_key(m, r, s)) for m, t, s in requests
                                          for r in t):

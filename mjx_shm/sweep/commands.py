@@ -86,6 +86,9 @@ def register(subparsers) -> None:
                    help="skip the identifiability analysis at each hidden set (its labels)")
     r.add_argument("--no-identify", action="store_true",
                    help="skip the analysis at each fit's answer (the intervals' coverage)")
+    r.add_argument("--side-by-side", type=int, metavar="W",
+                   help="fits run at once, their simulations in shared batches (default: all "
+                        "hidden sets of a condition and strategy on a GPU, 1 on CPU)")
     r.add_argument("--out", help="output folder (default: <the sweep's output>/recovery)")
     r.set_defaults(func=_recover)
 
@@ -164,7 +167,8 @@ def _recover(args: argparse.Namespace) -> int:
                         conditions=split(args.conditions),
                         strategies=split(args.strategies) if args.strategies
                         else (config.strategy,),
-                        labels=not args.no_labels, identify=not args.no_identify)
+                        labels=not args.no_labels, identify=not args.no_identify,
+                        side_by_side=args.side_by_side)
     out = Path(args.out) if args.out else config.output / "recovery"
     res = recover(config, spec, out)
     print((out / "recovery.md").read_text(), end="")

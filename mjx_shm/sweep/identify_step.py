@@ -21,10 +21,16 @@ from mjx_shm.sweep.config import IdentifySpec
 log = logging.getLogger(__name__)
 
 
+def analysis_simulation(config):
+    """The simulation of the analysis of `config`: its long record, fixed-length settle
+    (`jacobian.fixed_settle_simulation`)."""
+    return jacobian.fixed_settle_simulation(config.simulation.long_record())
+
+
 def identify_after_search(config, theta, out: str | Path, reference=None,
                           spec: IdentifySpec | None = None,
                           reference_folder: str | Path | None = None,
-                          label: str = "the sweep's result") -> dict:
+                          label: str = "the sweep's result", simulation=None) -> dict:
     """The analysis at `theta` (32,) with `config`'s settings, written into `out`
     (identify.parquet, plots/identify_*.png, identify_report.md; `identify.study`).
 
@@ -36,11 +42,13 @@ def identify_after_search(config, theta, out: str | Path, reference=None,
       spec: settings (default `config.identify`, or the defaults when it has none).
       reference_folder: where a synthetic reference is cached (default `out`).
       label: how messages name `theta` (`identify.study.identify_at`).
+      simulation: the `analysis_simulation` of `config` to use, kept open (e.g. shared by
+        several analyses side by side, `simulate.coalesce`); default: a new one.
     """
     spec = spec or config.identify or IdentifySpec()
     out = Path(out)
     settings = config.simulation
-    sim = jacobian.fixed_settle_simulation(settings.long_record())
+    sim = simulation if simulation is not None else analysis_simulation(config)
     try:
         # a set that itself diverges is refused before a synthetic reference is simulated
         # and cached in `out`
@@ -50,7 +58,8 @@ def identify_after_search(config, theta, out: str | Path, reference=None,
             reference = sweep_reference(config.reference, settings, out)
         return _analyse(config, theta, out, reference, spec, label, sim)
     finally:
-        sim.close()
+        if simulation is None:
+            sim.close()
 
 
 def _analyse(config, theta, out: Path, reference, spec: IdentifySpec, label: str, sim) -> dict:
