@@ -93,15 +93,16 @@ def test_adam_decreases_the_criterion(objective, tmp_path):
     start = TRUTH.copy()
     start[names.PARAM_INDEX["Sp"]] = 75000.0       # truth 95000
     start[names.PARAM_INDEX["Ds"]] = 1200.0        # truth 750
-    rs = refine_settings.RefineSettings(params=("Sp", "Ds"), motions=("vertical",), iterations=4,
+    rs = refine_settings.RefineSettings(params=("Sp", "Ds"), motions=("vertical",), iterations=2,
                                learning_rate=0.2)
     res = refine.refine(objective, start, rs,
                         on_history=lambda h: refine_step.write_history(tmp_path, h))
     h = res.history
     assert list(h.columns) == refine.history_columns(("vertical",))
-    assert len(h) == 5 and h["accepted"].all() and h["iteration"].tolist() == list(range(5))
+    assert len(h) == 3 and h["accepted"].all() and h["iteration"].tolist() == list(range(3))
     crit = h["criterion"].to_numpy()
-    # Measured: 0.096 -> 0.051 in 4 steps; require a 25 % cut.
+    # Measured: 0.0227 -> 0.0144 in 2 steps (-36 %); require a 25 % cut. Two steps, not
+    # more: each reverse-mode gradient of this 1.2 s record costs ~25 s on 2 CPU cores.
     assert crit[-1] < 0.75 * crit[0] and res.criterion == pytest.approx(crit.min())
     idx = [names.PARAM_INDEX["Sp"], names.PARAM_INDEX["Ds"]]
     err0 = np.abs(np.log(start[idx] / TRUTH[idx]))
@@ -213,7 +214,7 @@ def test_sweep_with_refine_section_end_to_end(objective, tmp_path):
                    "grid": {"Sp": {"values": [80000, 95000]}, "Ds": {"values": [750]}}}],
         "loop": {"strategy": "pairwise", "max_passes": 1},
         "identify": False,
-        "refine": {"motions": ["vertical"], "iterations": 2, "learning_rate": 0.1},
+        "refine": {"motions": ["vertical"], "iterations": 1, "learning_rate": 0.1},
         "output": str(tmp_path / "out"),
     }
     path = tmp_path / "s.yaml"
@@ -222,7 +223,7 @@ def test_sweep_with_refine_section_end_to_end(objective, tmp_path):
     result = run_sweep(config, progress=False, refine_objective=objective)
     out = tmp_path / "out"
     h = pd.read_parquet(out / store.REFINE_HISTORY)
-    assert len(h) == 3 and h["accepted"].all()
+    assert len(h) == 2 and h["accepted"].all()
     # It starts from the grid search's answer and only moves the pair's parameters.
     first = h.iloc[0]
     np.testing.assert_allclose([first[n] for n in names.PARAM_NAMES], result.theta, rtol=2e-3)

@@ -93,15 +93,17 @@ def test_hundredfold_stiffness_moves_body_almost_rigidly():
         for f in dataclasses.fields(base) if f.name.endswith("_stiffness")})
     # Knee and ankle stiffness live in the MJCF: rebuild the model with them.
     sim = mujoco_c.CSimulator(cfg, model=builder.load_model(fixed=fixed), fixed=fixed)
-    sig = signal.random_vibration(duration=6.0, dt=1e-4, seed=1, axis="z", f_lo=0.5)
+    sig = signal.random_vibration(duration=4.0, dt=1e-4, seed=1, axis="z", f_lo=0.5)
     soft = mujoco_c.CSimulator(cfg).simulate(GRID, sig)
     stiff = sim.simulate(_stiffened(GRID, 100.0), sig)
-    w = _welch(cfg.sample_rate, 3.0)
+    w = _welch(cfg.sample_rate, 2.0)
     f = np.asarray(spectra.gains_for_responses(stiff.platform, stiff.segments, w).freqs)
     band = (f >= 1.0) & (f <= 8.0)
     g_stiff = np.asarray(spectra.gains_for_responses(stiff.platform, stiff.segments, w).gain)
     g_soft = np.asarray(spectra.gains_for_responses(soft.platform, soft.segments, w).gain)
     z = names.DOFS.index("z")
     # Every segment's vertical gain is ~1 up to 8 Hz when stiff; the soft model resonates.
+    # Measured over 4 s (2 s segments): stiff within 0.014 of 1, soft 0.48 off (over 6 s with
+    # 3 s segments: 0.014 and 0.43).
     np.testing.assert_allclose(g_stiff[0, :, z, band], 1.0, atol=0.05)
     assert np.max(np.abs(g_soft[0, :, z, band] - 1.0)) > 0.3
