@@ -18,7 +18,12 @@
 #   recover   `mjx-shm recover` on sweeps/thesis.yaml (all 32 parameters, 40 s records): one
 #             hidden set (RECOVER_HIDDEN), noise-free with the fit's own excitation, the
 #             strategies of RECOVER_STRATEGIES (default least_squares), to RECOVER_TIMEOUT s
-#             (default 540; ~5 min a least-squares fit, ~4 min a pair-wise one on an H100)
+#             (default 540; ~5 min a least-squares fit, ~4 min a pair-wise one on an H100);
+#             RECOVER_HIDDEN > 1 sets run side by side (--side-by-side RECOVER_HIDDEN: their
+#             simulations in shared batches), RECOVER_FLAGS replaces the default
+#             "--no-labels --no-identify"
+#   recover8  the same with 8 hidden sets side by side, least squares: the study of the
+#             issue's target (one fit's time if the batches of 8 fits cost one fit's)
 #   cache     the fused kernels' first batch from an empty persistent compilation cache and
 #             in a second process reading it (~2 min)
 #   native    the native CPU backend on all the host's cores (JAX on the CPU) (~1.5 min)
@@ -87,15 +92,17 @@ recovery)
     python3 -c "import sys; print('{\"what\": \"recovery_32_all\", \"wall_s\": %.1f}' % (
         float(sys.argv[2]) - float(sys.argv[1])))" "$t0" "$t1" | tee -a "$out/recovery.jsonl"
     ;;
-recover)
+recover|recover8)
+    hidden=${RECOVER_HIDDEN:-1}
+    [ "$part" = recover8 ] && hidden=8
     timeout ${RECOVER_TIMEOUT:-540} python3 -m mjx_shm recover --sweep sweeps/thesis.yaml \
-        --hidden ${RECOVER_HIDDEN:-1} --conditions same --no-labels --no-identify \
-        --strategies ${RECOVER_STRATEGIES:-least_squares} --out "$out/recover" \
-        2>&1 | grep -v $F | grep -E "recover:|least squares: it|pass [0-9]+:|\|" | tail -60
-    cp "$out"/recover/recovery_*.parquet "$out"/recover/recovery.md "$out" 2>/dev/null
+        --hidden $hidden --side-by-side $hidden --conditions same ${RECOVER_FLAGS:---no-labels --no-identify} \
+        --strategies ${RECOVER_STRATEGIES:-least_squares} --out "$out/$part" \
+        2>&1 | grep -v $F | grep -E "recover:|least squares: it|pass [0-9]+:|\|" | tail -80
+    cp "$out/$part"/recovery_*.parquet "$out/$part"/recovery.md "$out" 2>/dev/null
     # a fit cut off by the time limit: its passes so far (the study's tables come at the end)
-    for f in "$out"/recover/set_0/*/passes.parquet; do
-        [ -f "$f" ] && cp "$f" "$out/recover_passes_$(basename "$(dirname "$f")").parquet"
+    for f in "$out/$part"/set_*/*/passes.parquet; do
+        [ -f "$f" ] && cp "$f" "$out/${part}_passes_$(basename "$(dirname "$(dirname "$f")")")_$(basename "$(dirname "$f")").parquet"
     done
     ;;
 cache)
@@ -139,7 +146,7 @@ converge)
         | tee -a "$out/converge.jsonl"
     ;;
 *)
-    echo "unknown part: $part (cold, kernels, passes, fastmath, recovery, recover, cache, native, warm, converge)" >&2
+    echo "unknown part: $part (cold, kernels, passes, fastmath, recovery, recover, recover8, cache, native, warm, converge)" >&2
     exit 2
     ;;
 esac
