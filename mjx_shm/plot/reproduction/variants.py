@@ -10,6 +10,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from mjx_shm import xla
 from mjx_shm.model import builder, names, params as params_lib
 from mjx_shm.plot.reproduction.spectra import segment_seconds, spectrum_from_records
 from mjx_shm.simulate.physics.signal import random_vibration
@@ -98,8 +99,7 @@ _SIMS: dict = {}     # per worker process: (model options, timestep) -> CSimulat
 
 def _worker_init() -> None:
     # One thread per process: two processes share the two cores.
-    os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false "
-                                       "intra_op_parallelism_threads=1")
+    xla.add_flags("--xla_cpu_multi_thread_eigen=false", "intra_op_parallelism_threads=1")
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
     os.environ.setdefault("JAX_PLATFORMS", "cpu")

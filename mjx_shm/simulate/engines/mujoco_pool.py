@@ -17,6 +17,7 @@ import time
 import jax
 import numpy as np
 
+from mjx_shm import xla
 from mjx_shm.simulate.engines import mujoco_c, rollout
 from mjx_shm.simulate.engines.protocol import Batch, CpuBackend
 
@@ -117,8 +118,7 @@ def _worker_init(config: rollout.SimConfig, parent: int | None = None):
     # MuJoCo C workers use JAX only for small host-side programs (the contact law, one call
     # per step): keep them off the GPU (each would otherwise preallocate most of its memory)
     # and on one thread each, since the pool already has one worker per core.
-    os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false "
-                                       "intra_op_parallelism_threads=1")
+    xla.add_flags("--xla_cpu_multi_thread_eigen=false", "intra_op_parallelism_threads=1")
     jax.config.update("jax_platforms", "cpu")
     import mujoco
 
