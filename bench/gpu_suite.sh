@@ -98,7 +98,8 @@ recover|recover8)
     timeout ${RECOVER_TIMEOUT:-540} python3 -m mjx_shm recover --sweep sweeps/thesis.yaml \
         --hidden $hidden --side-by-side $hidden --conditions same ${RECOVER_FLAGS:---no-labels --no-identify} \
         --strategies ${RECOVER_STRATEGIES:-least_squares} --out "$out/$part" \
-        2>&1 | grep -v $F | grep -E "recover:|least squares: it|pass [0-9]+:|\|" | tail -80
+        2>&1 | grep -v $F > "$out/$part.log"          # in OUTDIR as it runs: kept if cut off
+    grep -E "recover:|least squares:|native|pass [0-9]+:|\|" "$out/$part.log" | tail -80
     cp "$out/$part"/recovery_*.parquet "$out/$part"/recovery.md "$out" 2>/dev/null
     # a fit cut off by the time limit: its passes so far (the study's tables come at the end)
     for f in "$out/$part"/set_*/*/passes.parquet; do

@@ -151,3 +151,116 @@ def test_documented_defaults_are_the_code_s():
     assert set(documented) == set(defaults)
     for name, value in documented.items():
         assert float(value) == pytest.approx(defaults[name]), name
+
+
+# --- The pre-fit on a surrogate. ---------------------------------------------------------------
+# A damped oscillation fitted by its frequency: the sum of squares has a local minimum near
+# every frequency whose oscillation partly lines up with the data's, so Levenberg-Marquardt
+# from a start far below the truth stops in one of them (the multimodal surface of a
+# transmissibility peak fitted on the wrong side).
+OSC_TABLE = {"Sp": (1.0, 40.0, (1.0,)), "Ds": (0.0, 2.0, (0.1,))}
+OSC_T = np.linspace(0.0, 6.0, 200)
+
+
+class Oscillation:
+    """r = e^{-c t} sin(w t) - data, theta = (w, c) from (Sp, Ds); `bias` scales the model's
+    amplitude (a surrogate that is close to the problem but not it)."""
+
+    def __init__(self, truth, bias=1.0):
+        self.space = LogSpace.of(tuple(OSC_TABLE), OSC_TABLE)
+        self.bias = bias
+        self.data = Oscillation.model(np.asarray(truth, float)[None])[0]
+        self.rows = 0
+
+    @staticmethod
+    def model(theta):
+        w, c = theta[:, :1], theta[:, 1:2]
+        return np.exp(-c * OSC_T) * np.sin(w * OSC_T)
+
+    def evaluate(self, u, fit):
+        r = self.bias * self.model(self.space.to_theta(np.atleast_2d(u))) - self.data
+        self.rows += len(r)
+        return ls.Evaluation(r, np.sqrt(np.sum(r**2, axis=1)), np.zeros(len(r), bool))
+
+    def noise(self, u):
+        return np.zeros(len(np.atleast_2d(u)))
+
+
+OSC_TRUTH = np.array([17.0, 0.3])
+OSC_START = np.array([3.0, 0.3])
+PREFIT = ls.LeastSquaresSettings(noise_draws=0, iterations=20, prefit_starts=16,
+                                 prefit_iterations=15)
+
+
+def test_from_one_start_the_oscillation_stops_in_a_local_minimum():
+    """The premise of the pre-fit: without it, this start does not reach the truth."""
+    p = Oscillation(OSC_TRUTH)
+    res = ls.fit(p, p.space.to_u(OSC_START), PREFIT)
+    assert abs(p.space.to_theta(res.best_u)[0] - OSC_TRUTH[0]) > 1.0
+    assert res.started_from == ("start",) and res.prefit_rows == 0
+
+
+def test_the_prefit_finds_the_basin_and_the_problem_decides_the_answer():
+    """A surrogate with a 10 % amplitude error: its starts find the truth's basin, and the
+    iterations on the problem itself then reach the problem's exact answer (not the
+    surrogate's), from the pre-fit's best point."""
+    p, surrogate = Oscillation(OSC_TRUTH), Oscillation(OSC_TRUTH, bias=0.9)
+    res = ls.fit(p, p.space.to_u(OSC_START), PREFIT, surrogate=surrogate)
+    np.testing.assert_allclose(p.space.to_theta(res.best_u), OSC_TRUTH, rtol=1e-4)
+    assert res.started_from == ("pre-fit",)
+    assert surrogate.rows == res.prefit_rows > 0
+    # the surrogate's own optimum is not the truth: its criterion there is far from 0
+    assert res.prefit_criterion[0] > 0.1
+
+
+def test_the_start_wins_where_it_is_better_on_the_problem():
+    """A surrogate whose optimum is elsewhere (a wrong truth) and a start at the problem's
+    answer: the problem's criterion picks the given start over every pre-fit answer, and the
+    fit is then the one without a pre-fit."""
+    p = Oscillation(OSC_TRUTH)
+    misleading = Oscillation(np.array([35.0, 0.3]))
+    u_pre, _, _ = ls.prefit(misleading, p.space.to_u(OSC_TRUTH)[None], PREFIT)
+    assert p.evaluate(u_pre[0], np.zeros(4, int)).criterion.min() > 0.1
+    res = ls.fit(p, p.space.to_u(OSC_TRUTH), PREFIT, surrogate=misleading)
+    plain = ls.fit(p, p.space.to_u(OSC_TRUTH), PREFIT)
+    assert res.started_from == ("start",)
+    np.testing.assert_array_equal(res.best_u, plain.best_u)
+
+
+def test_the_prefit_keeps_the_gate_at_the_given_start_and_resumes_without_it():
+    p, surrogate = Oscillation(OSC_TRUTH), Oscillation(OSC_TRUTH, bias=0.9)
+    settings = ls.LeastSquaresSettings(noise_draws=0, iterations=8, ftol=0.0, starts=2,
+                                       prefit_starts=8, prefit_iterations=9)
+    states = []
+    full = ls.fit(p, p.space.to_u(OSC_START), settings, on_iteration=states.append,
+                  surrogate=surrogate)
+    assert full.u.shape == (2, 2)                     # the `starts` best of the candidates
+    rows = surrogate.rows
+    resumed = ls.fit(p, p.space.to_u(OSC_START), settings, state=states[3],
+                     surrogate=surrogate)
+    assert surrogate.rows == rows                     # a resumed fit runs no pre-fit
+    np.testing.assert_array_equal(resumed.u, full.u)
+    assert resumed.started_from == ("resumed", "resumed")
+
+
+def test_prefit_answers_are_sorted_and_one_row_set_per_fit():
+    """Two fits with their own references (a recovery study's N fits): each gets its own
+    pre-fit, its answers best first."""
+
+    class Two(Oscillation):
+        def __init__(self):
+            super().__init__(OSC_TRUTH)
+            self.datas = [self.data, Oscillation.model(np.array([[9.0, 0.5]]))[0]]
+
+        def evaluate(self, u, fit):
+            theta = self.space.to_theta(np.atleast_2d(u))
+            r = self.model(theta) - np.stack([self.datas[f] for f in np.asarray(fit)])
+            return ls.Evaluation(r, np.sqrt(np.sum(r**2, axis=1)), np.zeros(len(r), bool))
+
+    two = Two()
+    u0 = np.stack([two.space.to_u(OSC_START)] * 2)
+    u, crit, rows = ls.prefit(two, u0, PREFIT)
+    assert u.shape == (2, 4, 2) and rows > 0
+    assert np.all(np.diff(crit, axis=1) >= 0)
+    np.testing.assert_allclose(two.space.to_theta(u[0, 0]), OSC_TRUTH, rtol=1e-3)
+    np.testing.assert_allclose(two.space.to_theta(u[1, 0]), [9.0, 0.5], rtol=1e-3)

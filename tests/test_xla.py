@@ -22,11 +22,39 @@ def test_add_flags_appends_and_keeps_what_the_user_named():
 
 
 def test_package_flags_only_for_releases_checked():
-    assert xla.package_flags((0, 10)) == (FLAG,)
-    assert xla.package_flags((0, 12)) == (FLAG,)
-    assert xla.package_flags((0, 9)) == ()
-    assert xla.package_flags((0, 13)) == ()
-    assert xla.package_flags((1, 0)) == ()
+    cpu = {"JAX_PLATFORMS": "cpu"}
+    assert xla.package_flags((0, 10), cpu) == (FLAG,)
+    assert xla.package_flags((0, 12), cpu) == (FLAG,)
+    assert xla.package_flags((0, 9), cpu) == ()
+    assert xla.package_flags((0, 13), cpu) == ()
+    assert xla.package_flags((1, 0), cpu) == ()
+
+
+def test_no_cpu_flag_where_an_accelerator_plugin_starts():
+    """A GPU plugin's own XLA aborts on XLA:CPU's flags: with a plugin installed the flag is
+    set only when JAX_PLATFORMS names the CPU alone."""
+    assert xla.package_flags((0, 11), {}, plugins=True) == ()
+    assert xla.package_flags((0, 11), {"JAX_PLATFORMS": "cuda,cpu"}, plugins=True) == ()
+    assert xla.package_flags((0, 11), {"JAX_PLATFORMS": "cpu"}, plugins=True) == (FLAG,)
+    assert xla.package_flags((0, 11), {"JAX_PLATFORMS": " cpu "}, plugins=True) == (FLAG,)
+    assert xla.package_flags((0, 11), {}, plugins=False) == (FLAG,)
+
+
+def test_plugins_are_found_as_jax_finds_them(tmp_path, monkeypatch):
+    """A module in the `jax_plugins` namespace package counts as a plugin."""
+    monkeypatch.setattr(xla.metadata, "entry_points", lambda group: ())
+    monkeypatch.syspath_prepend(str(tmp_path))
+    assert not xla.accelerator_plugins() or _installed_plugin()
+    (tmp_path / "jax_plugins" / "fake_gpu").mkdir(parents=True)
+    (tmp_path / "jax_plugins" / "fake_gpu" / "__init__.py").write_text("")
+    import importlib
+    importlib.invalidate_caches()
+    assert xla.accelerator_plugins()
+
+
+def _installed_plugin() -> bool:
+    import importlib.util
+    return importlib.util.find_spec("jax_plugins") is not None
 
 
 def _run(code: str, xla_flags: str | None) -> subprocess.CompletedProcess:

@@ -34,6 +34,19 @@ noise is not determined by the data, and stays at its start; the rest are polish
 
 Multi-start: the given start and `starts - 1` points drawn uniformly in u (seeded), side by
 side in the same batches; the fit with the lowest criterion wins.
+
+Pre-fit on a surrogate (`fit`'s `surrogate`: in a sweep, the linearised model,
+`search.linear`). Levenberg-Marquardt from one start ends in the basin it starts in, and the
+criterion of these gains has several: on references of the linearised model at hidden grid
+nodes of sweeps/thesis.yaml (all 32 parameters, noise-free), 3 of 8 fits from
+thesis_initial stalled at 13-25 % of the criterion's gap and 100 iterations ended where 30
+did, while of 8 starts per fit one or more reached the truth (docs/search.md). So before the
+iterations on the problem, `prefit` runs `prefit_starts` starts on the surrogate, costing
+~1/50 of a simulated row each: the given start and random points (seeded), a third of
+`prefit_iterations` for all, the rest for the best quarter of each fit's starts. Each fit then
+starts from the better, on the problem itself, of its start and its pre-fit's best answer
+(with `starts` > 1, its `starts` best of those). The gate below still puts parameters back at
+the given start.
 """
 
 from __future__ import annotations
@@ -73,6 +86,10 @@ class LeastSquaresSettings:
       noise_draws: excitation draws for the criterion's noise per fit (0: no noise rule).
       noise_factor: a move must beat this many times the noise.
       polish: iterations after the gate over the parameters kept.
+      prefit_starts: starts of the pre-fit on the surrogate (module docstring): the start
+        and prefit_starts - 1 random points; 0: no pre-fit.
+      prefit_iterations: the pre-fit's iterations (a third of them for every start, the rest
+        for the best quarter).
     """
 
     iterations: int = 30
@@ -86,6 +103,8 @@ class LeastSquaresSettings:
     noise_draws: int = 4
     noise_factor: float = 1.0
     polish: int = 2
+    prefit_starts: int = 16
+    prefit_iterations: int = 30
 
     def __post_init__(self):
         checks = {"iterations": self.iterations >= 1, "step": self.step > 0,
@@ -93,12 +112,14 @@ class LeastSquaresSettings:
                   "patience": self.patience >= 1, "ftol": self.ftol >= 0,
                   "starts": self.starts >= 1,
                   "noise_draws": self.noise_draws >= 0, "noise_factor": self.noise_factor >= 0,
-                  "polish": self.polish >= 0}
+                  "polish": self.polish >= 0, "prefit_starts": self.prefit_starts >= 0,
+                  "prefit_iterations": self.prefit_iterations >= 1}
         bad = [k for k, ok in checks.items() if not ok]
         if bad:
             raise ValueError(f"least_squares: {', '.join(bad)} out of range "
-                             f"(iterations, patience, starts >= 1; step, lambda0, max_step > 0; "
-                             f"ftol, noise_draws, noise_factor, polish >= 0)")
+                             f"(iterations, patience, starts, prefit_iterations >= 1; step, lambda0, "
+                             f"max_step > 0; ftol, noise_draws, noise_factor, polish, "
+                             f"prefit_starts >= 0)")
 
 
 class Evaluation(NamedTuple):
@@ -156,7 +177,10 @@ class FitResult:
     best: index of the winning fit; noise: (N,) the criterion's noise at each answer;
     kept_at_start: per fit, the parameters put back at their start values by the gate;
     history: one `FitState` per iteration (iteration 0: the start);
-    n_rows: rows sent to the problem.
+    n_rows: rows sent to the problem;
+    started_from: per fit, "pre-fit" where it started from the pre-fit's answer, else "start";
+    prefit_criterion: per fit, the surrogate's criterion at the pre-fit's best answer (nan
+      without a pre-fit); prefit_rows: rows sent to the surrogate.
     """
 
     u: np.ndarray
@@ -167,6 +191,9 @@ class FitResult:
     kept_at_start: tuple[tuple[str, ...], ...]
     history: tuple[FitState, ...]
     n_rows: int
+    started_from: tuple[str, ...] = ()
+    prefit_criterion: np.ndarray | None = None
+    prefit_rows: int = 0
 
     @property
     def best_u(self) -> np.ndarray:
@@ -239,10 +266,20 @@ def _to_boundary(u: np.ndarray, du: np.ndarray, lo: np.ndarray, hi: np.ndarray) 
     return float(np.clip(np.min(room, initial=1.0), 0.0, 1.0))
 
 
+def start_state(u: np.ndarray, ev: Evaluation, settings: LeastSquaresSettings) -> FitState:
+    """The state before the first iteration of fits at `u` (N, P) evaluated as `ev`."""
+    n = u.shape[0]
+    crit = np.where(ev.diverged, np.inf, ev.criterion)
+    return FitState(u, _rss(ev.residuals), crit, np.full(n, settings.lambda0), np.zeros(n, int),
+                    tuple("diverged" if not np.isfinite(c) else "" for c in crit), u.copy(),
+                    crit.copy(), 0)
+
+
 def iterate(problem: Problem, u_start: np.ndarray, settings: LeastSquaresSettings,
             noise: np.ndarray, iterations: int, free: np.ndarray | None = None,
             on_iteration: Callable[[FitState], None] | None = None,
-            state: FitState | None = None) -> tuple[FitState, list[FitState], int]:
+            state: FitState | None = None, level: int = logging.INFO
+            ) -> tuple[FitState, list[FitState], int]:
     """Levenberg-Marquardt iterations of N fits side by side (module docstring, 1-3).
 
     Args:
@@ -254,6 +291,7 @@ def iterate(problem: Problem, u_start: np.ndarray, settings: LeastSquaresSetting
       free: (N, P) bool, the parameters each fit may move (default all).
       on_iteration: called with the state after every iteration (and the start's).
       state: resume from this state (`FitState`).
+      level: the logging level of the per-iteration line.
 
     Returns:
       (last state, history, rows sent).
@@ -262,14 +300,8 @@ def iterate(problem: Problem, u_start: np.ndarray, settings: LeastSquaresSetting
     n_rows = 0
     if state is None:
         u = space.clip_u(np.atleast_2d(np.asarray(u_start, float)))
-        n = u.shape[0]
-        ev0 = problem.evaluate(u, np.arange(n))
-        n_rows += n
-        rss0 = _rss(ev0.residuals)
-        crit0 = np.where(ev0.diverged, np.inf, ev0.criterion)
-        state = FitState(u, rss0, crit0, np.full(n, settings.lambda0), np.zeros(n, int),
-                         tuple("diverged" if not np.isfinite(c) else "" for c in crit0),
-                         u.copy(), crit0.copy(), 0)
+        state = start_state(u, problem.evaluate(u, np.arange(u.shape[0])), settings)
+        n_rows += u.shape[0]
         if on_iteration:
             on_iteration(state)
     n, p = state.u.shape
@@ -340,9 +372,9 @@ def iterate(problem: Problem, u_start: np.ndarray, settings: LeastSquaresSetting
         state = FitState(u, rss, crit, lam, refused, tuple(stop), best_u, best_c,
                          state.iteration + 1)
         history.append(state)
-        log.info("least squares: iteration %d, criterion %s, active %d of %d", state.iteration,
-                 " ".join(f"{c:.5g}" for c in state.best_criterion),
-                 sum(s == "" for s in state.stop), n)
+        log.log(level, "least squares: iteration %d, criterion %s, active %d of %d",
+                state.iteration, " ".join(f"{c:.5g}" for c in state.best_criterion),
+                sum(s == "" for s in state.stop), n)
         if on_iteration:
             on_iteration(state)
     if any(s == "" for s in state.stop):
@@ -381,20 +413,114 @@ def gate(problem: Problem, u: np.ndarray, u_start: np.ndarray, criterion: np.nda
     return keep, len(rows)
 
 
+class _StartsOf:
+    """`Problem` whose fit j is start j % S of fit j // S of `problem` (a pre-fit's rows)."""
+
+    def __init__(self, problem: Problem, starts: int):
+        self.problem, self.starts, self.space = problem, int(starts), problem.space
+
+    def evaluate(self, u: np.ndarray, fit: np.ndarray) -> Evaluation:
+        return self.problem.evaluate(u, np.asarray(fit, int) // self.starts)
+
+    def noise(self, u: np.ndarray) -> np.ndarray:
+        return np.zeros(len(u))
+
+
+def prefit(surrogate: Problem, u_start: np.ndarray, settings: LeastSquaresSettings
+           ) -> tuple[np.ndarray, np.ndarray, int]:
+    """The pre-fit of N fits on `surrogate` (module docstring).
+
+    Args:
+      surrogate: a cheap `Problem` of the same space and fits.
+      u_start: (N, P) each fit's start.
+      settings: `prefit_starts` S >= 1, `prefit_iterations`, `seed`, and the iterations' own.
+
+    Returns:
+      (u (N, K, P), criterion (N, K), rows sent): each fit's K = ceil(S / 4) best answers,
+      best first, and their surrogate criteria.
+    """
+    space = surrogate.space
+    u_start = space.clip_u(np.atleast_2d(np.asarray(u_start, float)))
+    n, p = u_start.shape
+    s = settings.prefit_starts
+    # the random starts are the same for every fit (seed + 1: not `starts_for`'s draws)
+    extra = space.draw(np.random.default_rng(settings.seed + 1), s - 1, margin=0.0)
+    u = np.concatenate([u_start[:, None], np.broadcast_to(extra, (n, s - 1, p))], axis=1)
+    first = max(1, settings.prefit_iterations // 3)
+    keep = -(-s // 4)
+    rows = 0
+    for iterations, width in ((first, keep), (settings.prefit_iterations - first, keep)):
+        if iterations < 1:
+            continue
+        last, _, sent = iterate(_StartsOf(surrogate, u.shape[1]), u.reshape(-1, p), settings,
+                                np.zeros(n * u.shape[1]), iterations, level=logging.DEBUG)
+        rows += sent
+        crit = np.where(np.isfinite(last.best_criterion), last.best_criterion,
+                        np.inf).reshape(n, -1)
+        order = np.argsort(crit, axis=1, kind="stable")[:, :width]
+        u = last.best_u.reshape(n, -1, p)[np.arange(n)[:, None], order]
+        crit = np.take_along_axis(crit, order, axis=1)
+        log.info("least squares: pre-fit, %d iteration(s) of %d start(s) per fit, the best %d "
+                 "kept; best surrogate criterion %s", iterations, last.u.shape[0] // n, width,
+                 " ".join(f"{c:.4g}" for c in crit[:, 0]))
+    return u[:, :keep], crit[:, :keep], rows
+
+
+def _prefit_starts(problem: Problem, surrogate: Problem, origin: np.ndarray, count: int,
+                   settings: LeastSquaresSettings):
+    """Each fit's `count` starts for the iterations on `problem`: of its start and its
+    pre-fit's answers, the lowest criteria on `problem` itself (one batch).
+
+    Returns: (FitState of the N * count starts, their labels, pre-fit criteria (N,), rows
+    sent to the problem, rows sent to the surrogate)."""
+    n, p = origin.shape
+    u_pre, c_pre, pre_rows = prefit(surrogate, origin, settings)
+    cand = np.concatenate([u_pre, origin[:, None]], axis=1)                 # (N, K + 1, P)
+    width = cand.shape[1]
+    ev = problem.evaluate(cand.reshape(-1, p), np.repeat(np.arange(n), width))
+    crit = np.where(ev.diverged, np.inf, ev.criterion).reshape(n, width)
+    pick = np.argsort(crit, axis=1, kind="stable")[:, :count]              # (N, count)
+    flat = (np.arange(n)[:, None] * width + pick).reshape(-1)
+    chosen = Evaluation(np.asarray(ev.residuals)[flat], np.asarray(ev.criterion)[flat],
+                        np.asarray(ev.diverged)[flat])
+    labels = tuple("start" if j == width - 1 else "pre-fit" for j in pick.reshape(-1))
+    state = start_state(cand.reshape(-1, p)[flat], chosen, settings)
+    return state, labels, c_pre[:, 0], n * width, pre_rows
+
+
 def fit(problem: Problem, u0: np.ndarray, settings: LeastSquaresSettings = LeastSquaresSettings(),
         on_iteration: Callable[[FitState], None] | None = None,
-        state: FitState | None = None) -> FitResult:
+        state: FitState | None = None, surrogate: Problem | None = None) -> FitResult:
     """The whole strategy (module docstring) from `u0`: (P,) one start (and the settings'
     random ones) or (N, P) one start per fit (a recovery study: fit i against reference i).
 
-    `on_iteration` sees every state of the main iterations; `state` resumes them."""
+    `on_iteration` sees every state of the main iterations; `state` resumes them (the pre-fit
+    is not run again). With a `surrogate` and `prefit_starts` >= 1 the iterations start from
+    the pre-fit's answers (`prefit`); a (P,) `u0` then gives `starts` fits, the best of the
+    pre-fit's answers and the start.
+    """
     space = problem.space
     u0 = np.asarray(u0, dtype=float)
-    u_start = starts_for(space, u0, settings) if u0.ndim == 1 else space.clip_u(u0)
+    started_from, c_pre, pre_rows, n_rows = (), None, 0, 0
+    if surrogate is not None and settings.prefit_starts >= 1:
+        origin = space.clip_u(np.atleast_2d(u0))                         # (N0, P)
+        count = settings.starts if u0.ndim == 1 else 1
+        count = min(count, -(-settings.prefit_starts // 4) + 1)
+        u_start = np.repeat(origin, count, axis=0)        # the gate's start: the given one
+        if state is None:                                 # (a resumed run's pre-fit is done)
+            state, started_from, c_pre, n_rows, pre_rows = _prefit_starts(
+                problem, surrogate, origin, count, settings)
+            if on_iteration:
+                on_iteration(state)
+        else:
+            started_from = ("resumed",) * len(u_start)
+    else:
+        u_start = starts_for(space, u0, settings) if u0.ndim == 1 else space.clip_u(u0)
     n = u_start.shape[0]
     zero = np.zeros(n)
-    last, history, n_rows = iterate(problem, u_start, settings, zero, settings.iterations,
-                                    on_iteration=on_iteration, state=state)
+    last, history, rows = iterate(problem, u_start, settings, zero, settings.iterations,
+                                  on_iteration=on_iteration, state=state)
+    n_rows += rows
     u, crit = last.best_u.copy(), last.best_criterion.copy()
     stop = list(last.stop)
     noise = np.asarray(problem.noise(u), float) if settings.noise_draws > 0 else np.zeros(n)
@@ -417,4 +543,8 @@ def fit(problem: Problem, u0: np.ndarray, settings: LeastSquaresSettings = Least
                     u[i], crit[i], kept[i] = polished.best_u[i], polished.best_criterion[i], names
     best = int(np.argmin(np.where(np.isfinite(crit), crit, np.inf)))
     return FitResult(u=u, criterion=crit, stop=tuple(stop), best=best, noise=noise,
-                     kept_at_start=tuple(kept), history=tuple(history), n_rows=n_rows)
+                     kept_at_start=tuple(kept), history=tuple(history), n_rows=n_rows,
+                     started_from=started_from or ("start",) * n,
+                     prefit_criterion=(np.repeat(c_pre, n // len(c_pre)) if c_pre is not None
+                                       else np.full(n, np.nan)),
+                     prefit_rows=pre_rows)

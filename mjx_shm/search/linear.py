@@ -32,6 +32,7 @@ import numpy as np
 
 from mjx_shm.model import names
 from mjx_shm.response import linear, spectra
+from mjx_shm.response.linear_pool import LinearPool, sets_gains
 from mjx_shm.search.evaluate import SimEvaluator, bucket_rows
 from mjx_shm.search.loop import EvalResult
 from mjx_shm.search.settings import BAND
@@ -46,12 +47,20 @@ class LinearEvaluator(SimEvaluator):
     """`SimEvaluator` whose `settings.linear_motions` come from the linearised model.
 
     linearizer: a `linear.Linearizer` to use (default: one for `settings`, a thread per core).
+    band_only: `gains_many` gives the linear motions' gains on the criterion's band only (nan
+      elsewhere: what a criterion or its residuals read, at a fraction of the frequency
+      response's cost; 78 of 500 bins for sweeps/thesis.yaml).
+    pool: a `linear_pool.LinearPool` that linearises the sets in worker processes (default:
+      this process, on the linearizer's threads).
     """
 
     def __init__(self, settings, reference, criterion: str = "new", g_ref: float | None = None,
-                 band=BAND, simulation=None, linearizer: linear.Linearizer | None = None):
+                 band=BAND, simulation=None, linearizer: linear.Linearizer | None = None,
+                 band_only: bool = False, pool: LinearPool | None = None):
         super().__init__(settings, reference, criterion=criterion, g_ref=g_ref, band=band,
                          simulation=simulation)
+        self.band_only = bool(band_only)
+        self.pool = pool
         self.linear_motions = tuple(settings.linear_motions)
         self.linearizer = linearizer or linear.Linearizer(settings.sim_config())
         self._band_mask = np.asarray(spectra.band_mask(self.freqs, *self.band))
@@ -70,15 +79,17 @@ class LinearEvaluator(SimEvaluator):
         rows = np.concatenate([t for _, t in requests])
         unique, inverse = np.unique(rows, axis=0, return_inverse=True)
         inverse = np.reshape(inverse, -1)
-        ss = self.linearizer.state_space(unique)
-        growth = ss.growth_rate() * self.settings.duration
-        bad = ~ss.finite() | ~(growth <= MAX_GROWTH) | ~ss.at_rest
+        motions = [m for m in names.MOTIONS if any(m == r for r, _ in requests)]
+        if self.pool is not None:
+            by_motion, bad = self.pool.gains(unique, self.freqs, motions, mask,
+                                             self.settings.duration, MAX_GROWTH)
+        else:
+            by_motion, bad = sets_gains(self.linearizer, unique, self.freqs, motions, mask,
+                                        self.settings.duration, MAX_GROWTH)
         if bad.any():
             _log.warning("linear model: %d of %d parameter sets not at rest after settling, "
                          "not finite, or unstable (a mode grows by more than e over %g s); "
                          "scored +inf", int(bad.sum()), len(unique), self.settings.duration)
-        motions = [m for m in names.MOTIONS if any(m == r for r, _ in requests)]
-        by_motion = self.linearizer.gains(ss, self.freqs, motions, mask)
         out, start = [], 0
         for motion, thetas in requests:
             idx = inverse[start:start + len(thetas)]
@@ -103,8 +114,10 @@ class LinearEvaluator(SimEvaluator):
 
     def gains_many(self, requests):
         """(gains, diverged) of several (motion, thetas) requests: linear motions from the
-        linearised model (every bin), the others simulated together."""
-        return self._routed(requests, self.linear_gains, super().gains_many)
+        linearised model (every bin, or the band's with `band_only`), the others simulated
+        together."""
+        mask = self._band_mask if self.band_only else None
+        return self._routed(requests, lambda r: self.linear_gains(r, mask), super().gains_many)
 
     def linear_criteria(self, requests) -> list[EvalResult]:
         """Criteria of (motion, thetas) requests from the linearised model (band bins only)."""

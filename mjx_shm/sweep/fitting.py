@@ -28,8 +28,11 @@ from mjx_shm.criterion import residuals as residuals_lib
 from mjx_shm.identify import excitation as excitation_lib
 from mjx_shm.search import evaluate, least_squares
 from mjx_shm.search.grid import PairGrid
+from mjx_shm.response import linear_pool
+from mjx_shm.search.linear import LinearEvaluator
 from mjx_shm.search.loop import NodeCache, SearchResult, node_key, pass_end
 from mjx_shm.search.space import LogSpace
+from mjx_shm.simulate.engines.native import NativeUnavailable
 
 log = logging.getLogger(__name__)
 
@@ -147,6 +150,36 @@ class GainsProblem:
                          for t, k in zip(total, ok)])
 
 
+def linear_surrogate(evaluator, problem: GainsProblem, criterion: str, g_ref=None):
+    """The pre-fit's surrogate of `problem` (`least_squares.prefit`): the same residuals with
+    every motion's gains from the linearised model (`search.linear.LinearEvaluator`, lateral
+    motion included: there it is the small-amplitude limit, and the iterations on the
+    simulated records that follow correct it), sharing the evaluator's settings, reference
+    and simulation, linearised in the process's worker pool (`linear_pool.shared`: one per
+    core, shared by fits side by side). None where the linearised model cannot be built (no
+    C compiler for its settling), with a warning: the fit then starts from the start set
+    alone.
+
+    Returns: (surrogate, close) with close() ending the linearised model's threads."""
+    if isinstance(evaluator, LinearEvaluator) and set(problem.motions) <= set(
+            evaluator.linear_motions):
+        return problem, lambda: None                # the problem is the linearised model
+    settings = dataclasses.replace(evaluator.settings, method="linear",
+                                   linear_motions=problem.motions)
+    try:
+        linear = LinearEvaluator(settings, evaluator.reference, criterion=criterion, g_ref=g_ref,
+                                 band=evaluator.band, simulation=evaluator.sim, band_only=True,
+                                 pool=linear_pool.shared(settings.sim_config()))
+    except NativeUnavailable as err:
+        log.warning("least squares: no pre-fit on the linearised model (%s); the fit starts "
+                    "from the start set alone", err)
+        return None, lambda: None
+    surrogate = GainsProblem(linear, problem.space, problem.base, problem.references,
+                             problem.fit_reference, problem.motions, criterion, g_ref,
+                             band=evaluator.band)
+    return surrogate, linear.linearizer.close
+
+
 def _snapped(space: LogSpace, theta: np.ndarray) -> np.ndarray:
     """`theta` (32,) with free values within round-off of a bound set to the bound (log and
     exp leave 50000.00000000001 for a stiffness held at its upper bound 50000)."""
@@ -236,13 +269,22 @@ def fit_sweep(config, evaluator, store, start: np.ndarray, cache: NodeCache,
         # the stored passes of the iterations done are replayed from the cache
         for it, theta in enumerate(stored[:resumed.iteration + 1]):
             record(theta, it)
-    log.info("least squares: %d free parameters (%s), %d start(s), %s", space.size,
+    log.info("least squares: %d free parameters (%s), %d start(s), %s%s", space.size,
              ", ".join(space.names), n_fits,
              f"{draws} excitation draws for the criterion's noise" if draws else
              "no noise draws (the reference shares the model's excitation)" if relation == "same"
-             else "no noise draws")
-    result = least_squares.fit(problem, u0, dataclasses.replace(settings, noise_draws=draws),
-                               on_iteration=on_iteration, state=resumed)
+             else "no noise draws",
+             f", after a pre-fit of {settings.prefit_starts} start(s) on the linearised model"
+             if settings.prefit_starts and resumed is None else "")
+    surrogate, close = (linear_surrogate(evaluator, problem, config.criterion.name,
+                                         config.criterion.g_ref)
+                        if settings.prefit_starts else (None, lambda: None))
+    try:
+        result = least_squares.fit(problem, u0, dataclasses.replace(settings, noise_draws=draws),
+                                   on_iteration=on_iteration, state=resumed,
+                                   surrogate=surrogate)
+    finally:
+        close()
     theta = _snapped(space, space.embed(result.best_u, start))
     if not np.array_equal(theta, passes[-1].theta):              # the gate's answer
         record(theta, len(passes))
@@ -253,7 +295,9 @@ def fit_sweep(config, evaluator, store, start: np.ndarray, cache: NodeCache,
     store.note_fit({"strategy": "least_squares", "stop_reason": result.stop[result.best],
                     "noise": float(result.noise[result.best]), "kept_at_start": list(kept),
                     "free": list(space.names), "starts": n_fits,
-                    "criterion_per_start": [float(c) for c in result.criterion]})
+                    "criterion_per_start": [float(c) for c in result.criterion],
+                    "prefit_starts": settings.prefit_starts if surrogate is not None else 0,
+                    "started_from": result.started_from[result.best]})
     (Path(store.out) / FIT_STATE).unlink(missing_ok=True)
     return SearchResult(theta=theta, passes=tuple(passes), steps=(),
                         stop_reason=result.stop[result.best], n_evaluated=problem.n_simulated,

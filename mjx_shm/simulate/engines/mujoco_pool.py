@@ -80,7 +80,7 @@ def _pool_processes(pool: cf.ProcessPoolExecutor) -> list:
     return list((getattr(pool, "_processes", None) or {}).values())
 
 
-def _die_with_parent(parent: int) -> None:
+def die_with_parent(parent: int) -> None:
     """A worker must not outlive the sweep: after a SIGKILL of the sweep its workers used to
     compute on for 20-30 s and then block forever, ~450 MB each (issue 25). Linux: the kernel
     sends SIGKILL when the parent dies (PR_SET_PDEATHSIG); everywhere: a thread polls the
@@ -114,7 +114,7 @@ def _worker_init(config: rollout.SimConfig, parent: int | None = None):
     # no worker prints its own KeyboardInterrupt traceback.
     signal_mod.signal(signal_mod.SIGINT, signal_mod.SIG_IGN)
     if parent is not None:
-        _die_with_parent(parent)
+        die_with_parent(parent)
     # MuJoCo C workers use JAX only for small host-side programs (the contact law, one call
     # per step): keep them off the GPU (each would otherwise preallocate most of its memory)
     # and on one thread each, since the pool already has one worker per core.
