@@ -170,7 +170,10 @@ def test_report_opens_with_what_the_data_determine(default_sweep):
 
 
 def test_an_interrupted_fit_resumes_on_the_same_path(tmp_path, monkeypatch):
-    d = VERTICAL | {"pairs": VERTICAL["pairs"][1:2], "identify": False}
+    # without the pre-fit this small fit takes the iterations the interruption needs (the
+    # pre-fit's own resume: tests/test_least_squares.py)
+    d = VERTICAL | {"pairs": VERTICAL["pairs"][1:2], "identify": False,
+                    "loop": {"max_passes": 2, "least_squares": {"prefit_starts": 0}}}
     whole = run_sweep(parse_config(d), out=tmp_path / "whole", progress=False)
     from mjx_shm.sweep import store as store_lib
 

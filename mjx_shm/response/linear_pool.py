@@ -58,20 +58,28 @@ class LinearPool:
         """`sets_gains` of `thetas`, their rows in chunks over the workers."""
         thetas = np.atleast_2d(np.asarray(thetas, dtype=np.float64))
         motions = list(motions)
+        size = max(1, min(linear.ROWS_PER_PASS, -(-len(thetas) // self.workers)))
+        jobs = [(thetas[i:i + size], freqs, motions, mask, duration, max_growth)
+                for i in range(0, len(thetas), size)]
+        try:
+            parts = list(self._executor().map(_worker_run, jobs))
+        except cf.process.BrokenProcessPool:
+            # a worker was killed (an interrupted run ends its process group's children):
+            # a shared pool outlives the run, so it starts again once
+            self.close()
+            parts = list(self._executor().map(_worker_run, jobs))
+        gains = {m: spectra.GainsArrays(parts[0][0][m].freqs, *(
+            np.concatenate([getattr(p[0][m], f) for p in parts])
+            for f in ("gain", "phase_deg", "coherence"))) for m in motions}
+        return gains, np.concatenate([p[1] for p in parts])
+
+    def _executor(self) -> cf.ProcessPoolExecutor:
         with self._lock:
             if self._pool is None:
                 self._pool = cf.ProcessPoolExecutor(
                     self.workers, mp_context=multiprocessing.get_context("spawn"),
                     initializer=_worker_init, initargs=(self.config, os.getpid()))
-            pool = self._pool
-        size = max(1, min(linear.ROWS_PER_PASS, -(-len(thetas) // self.workers)))
-        jobs = [(thetas[i:i + size], freqs, motions, mask, duration, max_growth)
-                for i in range(0, len(thetas), size)]
-        parts = list(pool.map(_worker_run, jobs))
-        gains = {m: spectra.GainsArrays(parts[0][0][m].freqs, *(
-            np.concatenate([getattr(p[0][m], f) for p in parts])
-            for f in ("gain", "phase_deg", "coherence"))) for m in motions}
-        return gains, np.concatenate([p[1] for p in parts])
+            return self._pool
 
     def close(self) -> None:
         with self._lock:
