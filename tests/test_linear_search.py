@@ -3,7 +3,8 @@ routing against the time-domain evaluator and the linearised gains computed dire
 screen's rows through the search's cache.
 
 Native backend at tiny settings (4 s records at 50 Hz: 2 s Welch segments); the reference is
-synthesised once from thesis_grid (noise 0).
+synthesised once from thesis_grid (noise 0). The linearised model in worker processes
+(`response.linear_pool`) equals this process's to POOL_RTOL / POOL_ATOL.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from mjx_shm.sweep import runner
 from mjx_shm.sweep.config import ConfigError, parse_config, with_overrides
 
 THETA = params.get_set("thesis_grid").to_array()
+POOL_RTOL, POOL_ATOL = 1e-10, 1e-12     # worker processes against this process (round-off)
 SETTINGS = SimSettings(duration=4.0, sample_rate=50.0, settle_time=1.0, backend="native")
 SWEEP = {
     "name": "lin",
@@ -153,6 +155,74 @@ def test_linear_evaluator_routes_motions(time_eval, linearizer):
     lin_rows = df[df["source"] == "model_linear"]
     assert np.all(lin_rows["coherence"] == 1.0)
     assert ev.fingerprint() != time_eval.fingerprint()
+
+
+@needs_cc
+def test_worker_processes_give_the_in_process_gains_and_band_only_its_bins(time_eval,
+                                                                            linearizer):
+    """The pool's linearisations (2 worker processes) are the same program as this process's:
+    equal gains to round-off (POOL_RTOL, POOL_ATOL: the batches' chunks differ, and with them
+    LAPACK's eigen-decompositions in the last bits); `band_only` leaves the band's bins and
+    nan elsewhere."""
+    from mjx_shm.response import linear_pool
+
+    settings = dataclasses.replace(SETTINGS, method="linear", linear_motions=names.MOTIONS)
+    here = linear_search.LinearEvaluator(settings, time_eval.reference,
+                                         simulation=time_eval.sim, linearizer=linearizer)
+    pool = linear_pool.LinearPool(settings.sim_config(), workers=2)
+    try:
+        there = linear_search.LinearEvaluator(settings, time_eval.reference,
+                                              simulation=time_eval.sim, linearizer=linearizer,
+                                              pool=pool, band_only=True)
+        requests = [(m, _thetas()) for m in names.MOTIONS]
+        for (g_here, d_here), (g_there, d_there) in zip(here.gains_many(requests),
+                                                        there.gains_many(requests)):
+            band = np.asarray(spectra.band_mask(g_here.freqs, *BAND))
+            np.testing.assert_allclose(g_there.gain[..., band], g_here.gain[..., band],
+                                       rtol=POOL_RTOL, atol=POOL_ATOL)
+            assert np.isnan(g_there.gain[..., ~band]).all()
+            np.testing.assert_array_equal(d_there, d_here)
+    finally:
+        pool.close()
+
+
+GUARDLESS_SCRIPT = """
+import dataclasses, logging, sys
+import numpy as np
+from mjx_shm.model import params
+from mjx_shm.response import linear_pool
+from mjx_shm.search.linear import LinearEvaluator
+from mjx_shm.simulate.settings import SimSettings
+logging.basicConfig(level=logging.WARNING, stream=sys.stderr)
+settings = SimSettings(duration=4.0, sample_rate=50.0, settle_time=1.0, backend="native",
+                       method="linear")
+ev = LinearEvaluator(settings, None, pool=linear_pool.LinearPool(settings.sim_config(), 2))
+theta = params.get_set("thesis_grid").to_array()[None]
+(g, bad), = ev.linear_gains([("vertical", theta)])
+print("gain", float(np.nanmax(g.gain)), bool(bad[0]))
+"""
+
+
+@needs_cc
+def test_a_script_without_a_main_guard_falls_back_to_this_process(tmp_path):
+    """Spawned workers import the main script again, which a script without
+    `if __name__ == "__main__":` forbids: the evaluator says so once and linearises in its
+    own process, with the same answer."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "guardless.py"
+    script.write_text(GUARDLESS_SCRIPT)
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                         timeout=300, stdin=subprocess.DEVNULL, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "__name__" in out.stderr and "linearising in this process" in out.stderr
+    value = float(out.stdout.split()[1])
+    settings = dataclasses.replace(SETTINGS, method="linear")
+    ev = linear_search.LinearEvaluator(settings, None)
+    (g, _), = ev.linear_gains([("vertical", THETA[None])])
+    assert value == pytest.approx(float(np.nanmax(g.gain)), rel=POOL_RTOL)
+    ev.linearizer.close()
 
 
 @needs_cc

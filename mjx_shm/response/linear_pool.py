@@ -30,6 +30,13 @@ from mjx_shm.simulate.engines.mujoco_pool import die_with_parent
 from mjx_shm.simulate.engines.rollout import SimConfig
 
 _WORKER: dict = {}
+START_HINT = ("a script that runs a sweep must start it under `if __name__ == \"__main__\":` "
+              "for worker processes to start")
+
+
+class PoolUnavailable(RuntimeError):
+    """The pool's workers could not start, or died twice in a row."""
+
 _SHARED: dict = {}
 _SHARED_LOCK = threading.Lock()
 
@@ -52,10 +59,13 @@ class LinearPool:
         self.workers = int(workers or os.cpu_count() or 1)
         self._pool: cf.ProcessPoolExecutor | None = None
         self._lock = threading.Lock()
+        self._unavailable: str | None = None     # why the workers cannot run here
 
     def gains(self, thetas, freqs, motions, mask, duration: float, max_growth: float
               ) -> tuple[dict[str, spectra.GainsArrays], np.ndarray]:
         """`sets_gains` of `thetas`, their rows in chunks over the workers."""
+        if self._unavailable:
+            raise PoolUnavailable(self._unavailable)
         thetas = np.atleast_2d(np.asarray(thetas, dtype=np.float64))
         motions = list(motions)
         size = max(1, min(linear.ROWS_PER_PASS, -(-len(thetas) // self.workers)))
@@ -67,7 +77,13 @@ class LinearPool:
             # a worker was killed (an interrupted run ends its process group's children):
             # a shared pool outlives the run, so it starts again once
             self.close()
-            parts = list(self._executor().map(_worker_run, jobs))
+            try:
+                parts = list(self._executor().map(_worker_run, jobs))
+            except cf.process.BrokenProcessPool as err:
+                self.close()
+                self._unavailable = (f"the linearised model's worker processes stopped twice "
+                                     f"({START_HINT})")
+                raise PoolUnavailable(self._unavailable) from err
         gains = {m: spectra.GainsArrays(parts[0][0][m].freqs, *(
             np.concatenate([getattr(p[0][m], f) for p in parts])
             for f in ("gain", "phase_deg", "coherence"))) for m in motions}

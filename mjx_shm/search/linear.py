@@ -32,7 +32,7 @@ import numpy as np
 
 from mjx_shm.model import names
 from mjx_shm.response import linear, spectra
-from mjx_shm.response.linear_pool import LinearPool, sets_gains
+from mjx_shm.response.linear_pool import LinearPool, PoolUnavailable, sets_gains
 from mjx_shm.search.evaluate import SimEvaluator, bucket_rows
 from mjx_shm.search.loop import EvalResult
 from mjx_shm.search.settings import BAND
@@ -80,10 +80,15 @@ class LinearEvaluator(SimEvaluator):
         unique, inverse = np.unique(rows, axis=0, return_inverse=True)
         inverse = np.reshape(inverse, -1)
         motions = [m for m in names.MOTIONS if any(m == r for r, _ in requests)]
+        by_motion = None
         if self.pool is not None:
-            by_motion, bad = self.pool.gains(unique, self.freqs, motions, mask,
-                                             self.settings.duration, MAX_GROWTH)
-        else:
+            try:
+                by_motion, bad = self.pool.gains(unique, self.freqs, motions, mask,
+                                                 self.settings.duration, MAX_GROWTH)
+            except PoolUnavailable as err:
+                _log.warning("linear model: %s; linearising in this process from now on", err)
+                self.pool = None
+        if by_motion is None:
             by_motion, bad = sets_gains(self.linearizer, unique, self.freqs, motions, mask,
                                         self.settings.duration, MAX_GROWTH)
         if bad.any():
