@@ -426,7 +426,8 @@ class _StartsOf:
         return np.zeros(len(u))
 
 
-def prefit(surrogate: Problem, u_start: np.ndarray, settings: LeastSquaresSettings
+def prefit(surrogate: Problem, u_start: np.ndarray, settings: LeastSquaresSettings,
+           free: np.ndarray | None = None, rest: Problem | None = None
            ) -> tuple[np.ndarray, np.ndarray, int]:
     """The pre-fit of N fits on `surrogate` (module docstring).
 
@@ -434,6 +435,12 @@ def prefit(surrogate: Problem, u_start: np.ndarray, settings: LeastSquaresSettin
       surrogate: a cheap `Problem` of the same space and fits.
       u_start: (N, P) each fit's start.
       settings: `prefit_starts` S >= 1, `prefit_iterations`, `seed`, and the iterations' own.
+      free: (P,) bool, the parameters the surrogate can tell (default all): only they are
+        drawn at random and moved; the others keep each fit's start values.
+      rest: a surrogate that also sees the other parameters (e.g. every motion's gains, where
+        `surrogate` has only those the linearised model serves well): after the starts, the
+        answers' other parameters are fitted on it, a third of `prefit_iterations`, the free
+        ones held (local: their basins are chosen already).
 
     Returns:
       (u (N, K, P), criterion (N, K), rows sent): each fit's K = ceil(S / 4) best answers,
@@ -444,16 +451,20 @@ def prefit(surrogate: Problem, u_start: np.ndarray, settings: LeastSquaresSettin
     n, p = u_start.shape
     s = settings.prefit_starts
     # the random starts are the same for every fit (seed + 1: not `starts_for`'s draws)
+    free = np.ones(p, bool) if free is None else np.asarray(free, bool)
     extra = space.draw(np.random.default_rng(settings.seed + 1), s - 1, margin=0.0)
-    u = np.concatenate([u_start[:, None], np.broadcast_to(extra, (n, s - 1, p))], axis=1)
+    extra = np.where(free, extra[None], u_start[:, None])                  # (N, S - 1, P)
+    u = np.concatenate([u_start[:, None], extra], axis=1)
     first = max(1, settings.prefit_iterations // 3)
     keep = -(-s // 4)
     rows = 0
     for iterations, width in ((first, keep), (settings.prefit_iterations - first, keep)):
         if iterations < 1:
             continue
+        rows_now = n * u.shape[1]
         last, _, sent = iterate(_StartsOf(surrogate, u.shape[1]), u.reshape(-1, p), settings,
-                                np.zeros(n * u.shape[1]), iterations, level=logging.DEBUG)
+                                np.zeros(rows_now), iterations,
+                                free=np.broadcast_to(free, (rows_now, p)), level=logging.DEBUG)
         rows += sent
         crit = np.where(np.isfinite(last.best_criterion), last.best_criterion,
                         np.inf).reshape(n, -1)
@@ -463,18 +474,28 @@ def prefit(surrogate: Problem, u_start: np.ndarray, settings: LeastSquaresSettin
         log.info("least squares: pre-fit, %d iteration(s) of %d start(s) per fit, the best %d "
                  "kept; best surrogate criterion %s", iterations, last.u.shape[0] // n, width,
                  " ".join(f"{c:.4g}" for c in crit[:, 0]))
-    return u[:, :keep], crit[:, :keep], rows
+    u, crit = u[:, :keep], crit[:, :keep]
+    if rest is not None and not free.all():
+        last, _, sent = iterate(_StartsOf(rest, keep), u.reshape(-1, p), settings,
+                                np.zeros(n * keep), first,
+                                free=np.broadcast_to(~free, (n * keep, p)), level=logging.DEBUG)
+        rows += sent
+        u = last.best_u.reshape(n, keep, p)
+        log.info("least squares: pre-fit, %d iteration(s) of the other %d parameter(s) on all "
+                 "the motions", first, int((~free).sum()))
+    return u, crit, rows
 
 
 def _prefit_starts(problem: Problem, surrogate: Problem, origin: np.ndarray, count: int,
-                   settings: LeastSquaresSettings):
+                   settings: LeastSquaresSettings, free: np.ndarray | None,
+                   rest: Problem | None):
     """Each fit's `count` starts for the iterations on `problem`: of its start and its
     pre-fit's answers, the lowest criteria on `problem` itself (one batch).
 
     Returns: (FitState of the N * count starts, their labels, pre-fit criteria (N,), rows
     sent to the problem, rows sent to the surrogate)."""
     n, p = origin.shape
-    u_pre, c_pre, pre_rows = prefit(surrogate, origin, settings)
+    u_pre, c_pre, pre_rows = prefit(surrogate, origin, settings, free, rest)
     cand = np.concatenate([u_pre, origin[:, None]], axis=1)                 # (N, K + 1, P)
     width = cand.shape[1]
     ev = problem.evaluate(cand.reshape(-1, p), np.repeat(np.arange(n), width))
@@ -490,14 +511,17 @@ def _prefit_starts(problem: Problem, surrogate: Problem, origin: np.ndarray, cou
 
 def fit(problem: Problem, u0: np.ndarray, settings: LeastSquaresSettings = LeastSquaresSettings(),
         on_iteration: Callable[[FitState], None] | None = None,
-        state: FitState | None = None, surrogate: Problem | None = None) -> FitResult:
+        state: FitState | None = None, surrogate: Problem | None = None,
+        surrogate_free: np.ndarray | None = None,
+        surrogate_rest: Problem | None = None) -> FitResult:
     """The whole strategy (module docstring) from `u0`: (P,) one start (and the settings'
     random ones) or (N, P) one start per fit (a recovery study: fit i against reference i).
 
     `on_iteration` sees every state of the main iterations; `state` resumes them (the pre-fit
     is not run again). With a `surrogate` and `prefit_starts` >= 1 the iterations start from
     the pre-fit's answers (`prefit`); a (P,) `u0` then gives `starts` fits, the best of the
-    pre-fit's answers and the start.
+    pre-fit's answers and the start. `surrogate_free` (P,) bool, `surrogate_rest`: `prefit`'s
+    `free` and `rest`.
     """
     space = problem.space
     u0 = np.asarray(u0, dtype=float)
@@ -509,7 +533,7 @@ def fit(problem: Problem, u0: np.ndarray, settings: LeastSquaresSettings = Least
         u_start = np.repeat(origin, count, axis=0)        # the gate's start: the given one
         if state is None:                                 # (a resumed run's pre-fit is done)
             state, started_from, c_pre, n_rows, pre_rows = _prefit_starts(
-                problem, surrogate, origin, count, settings)
+                problem, surrogate, origin, count, settings, surrogate_free, surrogate_rest)
             if on_iteration:
                 on_iteration(state)
         else:

@@ -150,20 +150,36 @@ class GainsProblem:
                          for t, k in zip(total, ok)])
 
 
-def linear_surrogate(evaluator, problem: GainsProblem, criterion: str, g_ref=None):
-    """The pre-fit's surrogate of `problem` (`least_squares.prefit`): the same residuals with
-    every motion's gains from the linearised model (`search.linear.LinearEvaluator`, lateral
-    motion included: there it is the small-amplitude limit, and the iterations on the
-    simulated records that follow correct it), sharing the evaluator's settings, reference
-    and simulation, linearised in the process's worker pool (`linear_pool.shared`: one per
-    core, shared by fits side by side). None where the linearised model cannot be built (no
-    C compiler for its settling), with a warning: the fit then starts from the start set
-    alone.
+def linear_surrogate(evaluator, problem: GainsProblem, criterion: str, g_ref, pairs):
+    """The pre-fit's surrogate of `problem` (`least_squares.prefit`): the residuals of the
+    motions the linearised model serves (`simulation.linear_motions`, by default fore-aft and
+    vertical; docs/linear.md) with their gains from it (`search.linear.LinearEvaluator`),
+    sharing the evaluator's settings, reference and simulation, linearised in the process's
+    worker pool (`linear_pool.shared`: one per core, shared by fits side by side).
 
-    Returns: (surrogate, close) with close() ending the linearised model's threads."""
-    if isinstance(evaluator, LinearEvaluator) and set(problem.motions) <= set(
-            evaluator.linear_motions):
-        return problem, lambda: None                # the problem is the linearised model
+    Lateral motion is left out by default because there the linearised model is not the
+    model at 0.3 m/s^2 (the backrest friction slips): on time-domain references of
+    sweeps/thesis.yaml a pre-fit of all three motions put fewer of the vertical and fore-aft
+    parameters in their truth's basin than one of those two motions alone (docs/search.md).
+    The parameters of pairs in other motions stay at the start in the pre-fit (`free`).
+
+    The other parameters are then fitted on every motion's linearised gains (`rest`: lateral
+    included, where it is the small-amplitude limit), their basins no longer in question.
+
+    Returns: (surrogate, free (P,) bool, rest, close) with close() ending what it started; the
+    surrogate None where no motion is served or the linearised model cannot be built (no C
+    compiler for its settling, with a warning): the fit then starts from the start set alone.
+    """
+    served = tuple(m for m in problem.motions if m in evaluator.settings.linear_motions)
+    by_motion = {n: g.motion for g in pairs for n in g.names}
+    free = np.array([by_motion.get(n) in served for n in problem.space.names])
+    if not served or not free.any():
+        log.info("least squares: no pre-fit (none of the motions %s is in "
+                 "simulation.linear_motions %s)", ", ".join(problem.motions),
+                 ", ".join(evaluator.settings.linear_motions))
+        return None, None, None, lambda: None
+    if isinstance(evaluator, LinearEvaluator) and served == problem.motions:
+        return problem, free, None, lambda: None    # the problem is the linearised model
     settings = dataclasses.replace(evaluator.settings, method="linear",
                                    linear_motions=problem.motions)
     try:
@@ -173,11 +189,11 @@ def linear_surrogate(evaluator, problem: GainsProblem, criterion: str, g_ref=Non
     except NativeUnavailable as err:
         log.warning("least squares: no pre-fit on the linearised model (%s); the fit starts "
                     "from the start set alone", err)
-        return None, lambda: None
-    surrogate = GainsProblem(linear, problem.space, problem.base, problem.references,
-                             problem.fit_reference, problem.motions, criterion, g_ref,
-                             band=evaluator.band)
-    return surrogate, linear.linearizer.close
+        return None, None, None, lambda: None
+    surrogate, rest = (GainsProblem(linear, problem.space, problem.base, problem.references,
+                                    problem.fit_reference, motions, criterion, g_ref,
+                                    band=evaluator.band) for motions in (served, problem.motions))
+    return surrogate, free, rest, linear.linearizer.close
 
 
 def _snapped(space: LogSpace, theta: np.ndarray) -> np.ndarray:
@@ -269,20 +285,24 @@ def fit_sweep(config, evaluator, store, start: np.ndarray, cache: NodeCache,
         # the stored passes of the iterations done are replayed from the cache
         for it, theta in enumerate(stored[:resumed.iteration + 1]):
             record(theta, it)
-    log.info("least squares: %d free parameters (%s), %d start(s), %s%s", space.size,
+    log.info("least squares: %d free parameters (%s), %d start(s), %s", space.size,
              ", ".join(space.names), n_fits,
              f"{draws} excitation draws for the criterion's noise" if draws else
              "no noise draws (the reference shares the model's excitation)" if relation == "same"
-             else "no noise draws",
-             f", after a pre-fit of {settings.prefit_starts} start(s) on the linearised model"
-             if settings.prefit_starts and resumed is None else "")
-    surrogate, close = (linear_surrogate(evaluator, problem, config.criterion.name,
-                                         config.criterion.g_ref)
-                        if settings.prefit_starts else (None, lambda: None))
+             else "no noise draws")
+    surrogate, free, rest, close = (
+        linear_surrogate(evaluator, problem, config.criterion.name, config.criterion.g_ref,
+                         config.pairs)
+        if settings.prefit_starts else (None, None, None, lambda: None))
+    if surrogate is not None and resumed is None:
+        log.info("least squares: pre-fit of %d start(s) on the linearised model's %s gains "
+                 "(%d of %d parameters)", settings.prefit_starts,
+                 " and ".join(surrogate.motions), int(free.sum()), space.size)
     try:
         result = least_squares.fit(problem, u0, dataclasses.replace(settings, noise_draws=draws),
                                    on_iteration=on_iteration, state=resumed,
-                                   surrogate=surrogate)
+                                   surrogate=surrogate, surrogate_free=free,
+                                   surrogate_rest=rest)
     finally:
         close()
     theta = _snapped(space, space.embed(result.best_u, start))
