@@ -230,7 +230,10 @@ STUDY = {
                    "backend": "native"},
     "criterion": "new",
     "pairs": [{"motion": "vertical", "params": ["Sp", "Ds"], "grid": "table"}],
-    "loop": {"least_squares": {"iterations": 2, "noise_draws": 2, "polish": 0}},
+    # no pre-fit: these fits are about merging batches and Ctrl-C; the pre-fit's own
+    # interplay with them is tests/test_least_squares.py's and test_linear_search.py's
+    "loop": {"least_squares": {"iterations": 2, "noise_draws": 2, "polish": 0,
+                               "prefit_starts": 0}},
     "identify": {"motions": ["vertical"], "excitation_draws": 0},   # the labels' analysis
 }
 
