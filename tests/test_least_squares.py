@@ -264,3 +264,17 @@ def test_prefit_answers_are_sorted_and_one_row_set_per_fit():
     assert np.all(np.diff(crit, axis=1) >= 0)
     np.testing.assert_allclose(two.space.to_theta(u[0, 0]), OSC_TRUTH, rtol=1e-3)
     np.testing.assert_allclose(two.space.to_theta(u[1, 0]), [9.0, 0.5], rtol=1e-3)
+
+
+def test_prefit_moves_only_what_the_surrogate_can_tell_then_the_rest():
+    """`free`: only the frequency is drawn and moved (the damping keeps the start's value);
+    `rest` then fits the damping with the frequency held."""
+    p = Oscillation(OSC_TRUTH)
+    u0 = p.space.to_u(np.array([3.0, 0.8]))[None]          # the damping off the truth too
+    free = np.array([True, False])
+    u, _, _ = ls.prefit(p, u0, PREFIT, free=free)
+    assert np.all(u[0, :, 1] == u0[0, 1])
+    assert np.abs(p.space.to_theta(u[0, 0])[0] - OSC_TRUTH[0]) < 0.5
+    u_rest, _, _ = ls.prefit(p, u0, PREFIT, free=free, rest=p)
+    np.testing.assert_array_equal(u_rest[:, :, 0], u[:, :, 0])
+    np.testing.assert_allclose(p.space.to_theta(u_rest[0, 0]), OSC_TRUTH, rtol=1e-3)

@@ -39,14 +39,15 @@ Pre-fit on a surrogate (`fit`'s `surrogate`: in a sweep, the linearised model,
 `search.linear`). Levenberg-Marquardt from one start ends in the basin it starts in, and the
 criterion of these gains has several: on references of the linearised model at hidden grid
 nodes of sweeps/thesis.yaml (all 32 parameters, noise-free), 3 of 8 fits from
-thesis_initial stalled at 13-25 % of the criterion's gap and 100 iterations ended where 30
+thesis_initial stalled at 2-25 % of the criterion's gap and 100 iterations ended where 30
 did, while of 8 starts per fit one or more reached the truth (docs/search.md). So before the
-iterations on the problem, `prefit` runs `prefit_starts` starts on the surrogate, costing
-~1/50 of a simulated row each: the given start and random points (seeded), a third of
-`prefit_iterations` for all, the rest for the best quarter of each fit's starts. Each fit then
-starts from the better, on the problem itself, of its start and its pre-fit's best answer
-(with `starts` > 1, its `starts` best of those). The gate below still puts parameters back at
-the given start.
+iterations on the problem, `prefit` runs `prefit_starts` starts on the surrogate (a row of it
+costs a few per cent of a simulated row or less): the given start and random points
+(seeded) of the parameters the surrogate can tell (`free`), a third of `prefit_iterations`
+for all, the rest for the best quarter of each fit's starts; then, where given, the other
+parameters on a second surrogate (`rest`) with the first held. Each fit then starts from the
+better, on the problem itself, of its start and its pre-fit's answers (with `starts` > 1,
+its `starts` best of those). The gate below still puts parameters back at the given start.
 """
 
 from __future__ import annotations
