@@ -284,7 +284,14 @@ def studies(tmp_path_factory):
         mp.setattr(recovery, "_run", cut)
         mp.setattr(Coalesced, "abort", abort)
         mp.setattr(Coalesced, "close", close)
-        interrupted = _recover(path, two, 2)
+        # as at a terminal: a background job of a non-interactive shell inherits SIGINT
+        # ignored, and the CLI rightly keeps it so (mjx_shm.interrupt), which would lose
+        # this test's Ctrl-C
+        previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+        try:
+            interrupted = _recover(path, two, 2)
+        finally:
+            signal.signal(signal.SIGINT, previous)
         partial = {t: pd.read_parquet(two / f"{t}.parquet")
                    for t in ("recovery_params", "recovery_sets")
                    if (two / f"{t}.parquet").is_file()}
