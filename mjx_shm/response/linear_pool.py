@@ -30,15 +30,14 @@ from mjx_shm.simulate.engines.mujoco_pool import die_with_parent
 from mjx_shm.simulate.engines.rollout import SimConfig
 
 _WORKER: dict = {}
+_SHARED: dict = {}
+_SHARED_LOCK = threading.Lock()
 START_HINT = ("a script that runs a sweep must start it under `if __name__ == \"__main__\":` "
               "for worker processes to start")
 
 
 class PoolUnavailable(RuntimeError):
     """The pool's workers could not start, or died twice in a row."""
-
-_SHARED: dict = {}
-_SHARED_LOCK = threading.Lock()
 
 
 def sets_gains(linearizer: linear.Linearizer, thetas, freqs, motions, mask, duration: float,

@@ -459,7 +459,7 @@ def prefit(surrogate: Problem, u_start: np.ndarray, settings: LeastSquaresSettin
     first = max(1, settings.prefit_iterations // 3)
     keep = -(-s // 4)
     rows = 0
-    for iterations, width in ((first, keep), (settings.prefit_iterations - first, keep)):
+    for iterations in (first, settings.prefit_iterations - first):    # all starts, the best
         if iterations < 1:
             continue
         rows_now = n * u.shape[1]
@@ -469,13 +469,12 @@ def prefit(surrogate: Problem, u_start: np.ndarray, settings: LeastSquaresSettin
         rows += sent
         crit = np.where(np.isfinite(last.best_criterion), last.best_criterion,
                         np.inf).reshape(n, -1)
-        order = np.argsort(crit, axis=1, kind="stable")[:, :width]
+        order = np.argsort(crit, axis=1, kind="stable")[:, :keep]
         u = last.best_u.reshape(n, -1, p)[np.arange(n)[:, None], order]
         crit = np.take_along_axis(crit, order, axis=1)
         log.info("least squares: pre-fit, %d iteration(s) of %d start(s) per fit, the best %d "
-                 "kept; best surrogate criterion %s", iterations, last.u.shape[0] // n, width,
+                 "kept; best surrogate criterion %s", iterations, last.u.shape[0] // n, keep,
                  " ".join(f"{c:.4g}" for c in crit[:, 0]))
-    u, crit = u[:, :keep], crit[:, :keep]
     if rest is not None and not free.all():
         last, _, sent = iterate(_StartsOf(rest, keep), u.reshape(-1, p), settings,
                                 np.zeros(n * keep), first,
