@@ -249,3 +249,34 @@ def test_interval_calibration_is_the_coverage_quantile():
     tight = df.assign(interval_ratio=df["interval_ratio"] * 1e-3)
     assert recovery.calibration(tight, "least_squares")["interval_scale"] == 1.0
     assert recovery.calibration(df.iloc[:0], "least_squares")["parameters"] == 0
+
+
+def test_labels_at_the_truth_are_read_back_only_for_the_same_inputs(tmp_path, monkeypatch):
+    """A study run again (another strategy, a resumed GPU job) reuses each set's analysis at
+    the truth where its inputs are the same, and makes it again where any differs."""
+    calls = []
+
+    def analysis(cfg, theta, where, reference, simulation):
+        calls.append(float(theta[0]))
+        return {"summary": pd.DataFrame({"param": ["Sp", "Ds"],
+                                         "label": ["determined", f"weakly {len(calls)}"]})}
+
+    monkeypatch.setattr(recovery, "identify_after_search", analysis)
+    monkeypatch.setattr(recovery.reference_lib, "load_reference", lambda path: None)
+    config = parse_config(VERTICAL)
+    noisy = tmp_path / "reference_noisy.parquet"
+    noisy.write_bytes(b"gains of set 0")
+    theta = params.get_set("thesis_initial").to_array()
+    first = recovery._labels(config, None, theta, tmp_path, noisy)
+    assert recovery._labels(config, None, theta, tmp_path, noisy) == first
+    assert len(calls) == 1
+    noisy.write_bytes(b"other gains")                       # another reference: made again
+    assert recovery._labels(config, None, theta, tmp_path, noisy)["Ds"] == "weakly 2"
+    other = parse_config(VERTICAL | {"criterion": "original"})   # another criterion: again
+    recovery._labels(other, None, theta, tmp_path, noisy)
+    moved = theta.copy()
+    moved[0] *= 2                                           # another hidden set: again
+    recovery._labels(other, None, moved, tmp_path, noisy)
+    assert len(calls) == 4
+    recovery._labels(other, None, moved, tmp_path, noisy)
+    assert len(calls) == 4

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 import json
 import logging
 import threading
@@ -200,13 +201,43 @@ def _references(study: _Study, k: int, theta, folder: Path) -> dict:
     return {"refs": refs, "totals": totals}
 
 
+LABELS_FILE = "labels.json"     # in identify_at_truth: the labels and what they were made of
+
+
+def _labels_key(config: SweepConfig, theta, noisy: Path) -> str:
+    """What the labels at the truth depend on: the hidden set, the noisy reference's bytes,
+    the simulation, criterion, free parameters and analysis settings (not the strategy, so a
+    study run again with another strategy or its settings reuses them)."""
+    parts = {"theta": [float(x) for x in np.asarray(theta, float)],
+             "reference": hashlib.sha256(Path(noisy).read_bytes()).hexdigest(),
+             "simulation": repr(config.simulation), "criterion": repr(config.criterion),
+             "params": list(dict.fromkeys(n for g in config.pairs for n in g.names)),
+             "identify": repr(config.identify)}
+    return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()
+
+
 def _labels(config: SweepConfig, sim, theta, folder: Path, noisy: Path) -> dict[str, str]:
     """The identify labels at the truth: the analysis of the noisy reference at the hidden
-    set, by `sim` (the analyses' own simulation, `identify_step.analysis_simulation`)."""
+    set, by `sim` (the analyses' own simulation, `identify_step.analysis_simulation`); read
+    back from the set's folder where a study run before made them of the same inputs
+    (`_labels_key`)."""
+    where = folder / "identify_at_truth"
+    key = _labels_key(config, theta, noisy)
+    try:
+        saved = json.loads((where / LABELS_FILE).read_text())
+        if saved.get("key") == key:
+            log.info("recover: labels at the truth read back from %s", where / LABELS_FILE)
+            return dict(saved["labels"])
+    except (OSError, ValueError, KeyError, TypeError):
+        pass                                    # none, or not readable: made again
     cfg = dataclasses.replace(config, reference=ReferenceSpec(file=noisy))
-    got = identify_after_search(cfg, theta, folder / "identify_at_truth",
+    got = identify_after_search(cfg, theta, where,
                                 reference=reference_lib.load_reference(noisy), simulation=sim)
-    return dict(zip(got["summary"]["param"], got["summary"]["label"]))
+    labels = dict(zip(got["summary"]["param"], got["summary"]["label"]))
+    where.mkdir(parents=True, exist_ok=True)
+    files.atomic_write(where / LABELS_FILE, lambda path: Path(path).write_text(
+        json.dumps({"key": key, "labels": labels}, indent=1) + "\n"))
+    return labels
 
 
 def _fit(study: _Study, k: int, theta, condition: str, strategy: str, ref_path: Path,
