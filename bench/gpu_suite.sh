@@ -23,7 +23,10 @@
 #             simulations in shared batches), RECOVER_FLAGS replaces the default
 #             "--no-labels --no-identify"
 #   recover8  the same with 8 hidden sets side by side, least squares: the study of the
-#             issue's target (one fit's time if the batches of 8 fits cost one fit's)
+#             issue's target (one fit's time if the batches of 8 fits cost one fit's).
+#             Both leave the whole study in OUTDIR/PART.tar.gz; RECOVER_FROM=that file resumes
+#             it in a later call; RECOVER_SWEEP, RECOVER_CONDITIONS replace sweeps/thesis.yaml
+#             and "same"
 #   cache     the fused kernels' first batch from an empty persistent compilation cache and
 #             in a second process reading it (~2 min)
 #   native    the native CPU backend on all the host's cores (JAX on the CPU) (~1.5 min)
@@ -93,18 +96,22 @@ recovery)
         float(sys.argv[2]) - float(sys.argv[1])))" "$t0" "$t1" | tee -a "$out/recovery.jsonl"
     ;;
 recover|recover8)
+    # the study runs in /tmp/$part (its folders are deeper than a device call brings back);
+    # OUTDIR gets its log, tables and the whole study as $part.tar.gz, which RECOVER_FROM=FILE
+    # unpacks before a later run: the study then resumes where it stopped (fits, labels)
     hidden=${RECOVER_HIDDEN:-1}
     [ "$part" = recover8 ] && hidden=8
-    timeout ${RECOVER_TIMEOUT:-540} python3 -m mjx_shm recover --sweep sweeps/thesis.yaml \
-        --hidden $hidden --side-by-side $hidden --conditions same ${RECOVER_FLAGS:---no-labels --no-identify} \
-        --strategies ${RECOVER_STRATEGIES:-least_squares} --out "$out/$part" \
+    study=/tmp/$part
+    mkdir -p "$study"
+    [ -n "${RECOVER_FROM:-}" ] && tar -xzf "$RECOVER_FROM" -C "$study"
+    timeout ${RECOVER_TIMEOUT:-540} python3 -m mjx_shm recover --sweep ${RECOVER_SWEEP:-sweeps/thesis.yaml} \
+        --hidden $hidden --side-by-side $hidden --conditions ${RECOVER_CONDITIONS:-same} \
+        ${RECOVER_FLAGS:---no-labels --no-identify} \
+        --strategies ${RECOVER_STRATEGIES:-least_squares} --out "$study" \
         2>&1 | grep -v $F > "$out/$part.log"          # in OUTDIR as it runs: kept if cut off
     grep -E "recover:|least squares:|native|pass [0-9]+:|\|" "$out/$part.log" | tail -80
-    cp "$out/$part"/recovery_*.parquet "$out/$part"/recovery.md "$out" 2>/dev/null
-    # a fit cut off by the time limit: its passes so far (the study's tables come at the end)
-    for f in "$out/$part"/set_*/*/passes.parquet; do
-        [ -f "$f" ] && cp "$f" "$out/${part}_passes_$(basename "$(dirname "$(dirname "$f")")")_$(basename "$(dirname "$f")").parquet"
-    done
+    cp "$study"/recovery_*.parquet "$study"/recovery.md "$out" 2>/dev/null
+    tar -czf "$out/$part.tar.gz" -C "$study" .
     ;;
 cache)
     # JAX's persistent compilation cache across processes: the fused kernels' first batch
