@@ -6,6 +6,8 @@ fit of the same smooth problem (both converge to the same minimum, to their stop
 JACOBIAN_RTOL between central differences (h = 1e-4) and the analytic Jacobian (O(h^2)).
 """
 
+import dataclasses
+
 import numpy as np
 import pytest
 from scipy.optimize import least_squares as scipy_least_squares
@@ -278,3 +280,79 @@ def test_prefit_moves_only_what_the_surrogate_can_tell_then_the_rest():
     u_rest, _, _ = ls.prefit(p, u0, PREFIT, free=free, rest=p)
     np.testing.assert_array_equal(u_rest[:, :, 0], u[:, :, 0])
     np.testing.assert_allclose(p.space.to_theta(u_rest[0, 0]), OSC_TRUTH, rtol=1e-3)
+
+
+# --- Steps along the corrected surrogate. ------------------------------------------------------
+# Four decay rates fitted from a sum of exponentials: the classic sloppy model, whose sum of
+# squares is a long curved valley that Levenberg-Marquardt descends a short step at a time.
+# The surrogate is the same model with 5 % amplitude and 3 % rate errors (the linearised
+# model's kind of error where it is valid); the answer must be the problem's, not the
+# surrogate's.
+SLOPPY_TABLE = {n: (0.05, 50.0, (0.05,)) for n in ("Sp", "Sth", "Sto", "Swt")}
+SLOPPY_T = np.linspace(0.0, 10.0, 120)
+SLOPPY_TRUTH = np.array([0.5, 0.8, 1.3, 2.0])
+SLOPPY_START = np.array([0.1, 0.2, 5.0, 20.0])
+SLOPPY_RTOL = 1e-6            # rates at the answer against the truth (an exact zero)
+SLOPPY = ls.LeastSquaresSettings(iterations=40, step=1e-4, ftol=0.0, patience=6,
+                                 noise_draws=0, prefit_starts=0)
+
+
+class Exponentials:
+    """r(u) = sum_k amp e^{-rate theta_k t} - data (data: the truth's with amp = rate = 1)."""
+
+    def __init__(self, amp=1.0, rate=1.0):
+        self.space = LogSpace.of(tuple(SLOPPY_TABLE), SLOPPY_TABLE)
+        self.amp, self.rate = amp, rate
+        self.data = np.exp(-SLOPPY_TRUTH[:, None] * SLOPPY_T).sum(0)
+        self.rows = 0
+
+    def evaluate(self, u, fit):
+        th = self.space.to_theta(np.atleast_2d(u))
+        r = (self.amp * np.exp(-(self.rate * th)[:, :, None] * SLOPPY_T)).sum(1) - self.data
+        self.rows += len(r)
+        return ls.Evaluation(r, np.sum(r**2, axis=1), np.zeros(len(r), bool))
+
+    def noise(self, u):
+        return np.zeros(len(np.atleast_2d(u)))
+
+
+def _first_below(history, level=1e-12):
+    return next(i for i, h in enumerate(history) if h.best_criterion[0] < level)
+
+
+def test_steps_along_the_surrogate_descend_the_valley_faster_to_the_problem_s_answer():
+    p, sur = Exponentials(), Exponentials(amp=1.05, rate=1.03)
+    u0 = p.space.to_u(SLOPPY_START)[None]
+    last0, hist0, _ = ls.iterate(p, u0, SLOPPY, np.zeros(1), 40)
+    steps = dataclasses.replace(SLOPPY, surrogate_steps=8)
+    last8, hist8, _ = ls.iterate(p, u0, steps, np.zeros(1), 40, surrogate=sur)
+    # the surrogate's own optimum is elsewhere (its rates are 3 % off): the answer is the
+    # problem's, to round-off
+    for last in (last0, last8):
+        np.testing.assert_allclose(np.sort(p.space.to_theta(last.best_u[0])), SLOPPY_TRUTH,
+                                   rtol=SLOPPY_RTOL)
+    assert _first_below(hist8) * 2 <= _first_below(hist0)          # 4 against 13 iterations
+
+
+def test_without_steps_the_surrogate_changes_nothing():
+    p, sur = Exponentials(), Exponentials(amp=1.05, rate=1.03)
+    u0 = p.space.to_u(SLOPPY_START)[None]
+    a, ha, rows_a = ls.iterate(p, u0, SLOPPY, np.zeros(1), 10)
+    b, hb, rows_b = ls.iterate(p, u0, SLOPPY, np.zeros(1), 10, surrogate=sur)
+    assert rows_a == rows_b
+    for x, y in zip(ha, hb):
+        np.testing.assert_array_equal(x.u, y.u)
+
+
+def test_the_corrected_surrogate_equals_the_problem_to_first_order_at_its_anchor():
+    p, sur = Exponentials(), Exponentials(amp=1.2, rate=0.9)
+    u = p.space.to_u(SLOPPY_START)[None]
+    centre, jac, _ = ls.central_difference(p.evaluate, u, 1e-5)
+    centre_s, jac_s, _ = ls.central_difference(sur.evaluate, u, 1e-5)
+    corrected = ls._Corrected(sur, [0], u, [(centre.residuals[0] - centre_s.residuals[0],
+                                            jac[0] - jac_s[0])])
+    c_centre, c_jac, _ = ls.central_difference(corrected.evaluate, u, 1e-5)
+    np.testing.assert_allclose(c_centre.residuals, centre.residuals, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(c_jac, jac, rtol=1e-6, atol=1e-9)
+    with pytest.raises(ValueError, match="layout"):
+        ls._Corrected(sur, [0], u, [(np.zeros(7), np.zeros((7, 4)))]).evaluate(u, [0])

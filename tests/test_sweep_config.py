@@ -8,6 +8,7 @@ import pytest
 import yaml
 
 from mjx_shm.model import names, params
+from mjx_shm.sweep import config as config_lib
 from mjx_shm.sweep.config import ConfigError, load_config, parse_config, with_overrides
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -245,3 +246,16 @@ def test_strategy_default_settings_and_hash():
 def test_strategy_errors_name_the_key(loop, match):
     with pytest.raises(ConfigError, match=match):
         parse_config(edit(loop=loop))
+
+
+def test_a_least_squares_key_added_later_keeps_old_hashes_at_its_off_value():
+    """`surrogate_steps` came after least-squares sweeps were stored: at 0 (off) their
+    definition hash, and so their resume, is unchanged; any other value is another sweep."""
+    plain = parse_config(edit(loop={"strategy": "least_squares"}))
+    off = parse_config(edit(loop={"strategy": "least_squares",
+                                  "least_squares": {"surrogate_steps": 0}}))
+    on = parse_config(edit(loop={"strategy": "least_squares",
+                                 "least_squares": {"surrogate_steps": 8}}))
+    assert off.definition_hash() == plain.definition_hash() != on.definition_hash()
+    assert "surrogate_steps" not in off.definition()["strategy"]
+    assert set(config_lib.LATER_OFF) <= set(vars(on.least_squares))

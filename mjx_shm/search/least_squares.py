@@ -91,6 +91,10 @@ class LeastSquaresSettings:
         and prefit_starts - 1 random points; 0: no pre-fit.
       prefit_iterations: the pre-fit's iterations (a third of them for every start, the rest
         for the best quarter).
+      surrogate_steps: per iteration, Levenberg-Marquardt iterations on the surrogate
+        corrected to the problem's residuals and Jacobian at the fit's point (module
+        docstring, "Steps along the surrogate"); each of their points is one more candidate of
+        the iteration. 0: none.
     """
 
     iterations: int = 30
@@ -106,6 +110,7 @@ class LeastSquaresSettings:
     polish: int = 2
     prefit_starts: int = 16
     prefit_iterations: int = 30
+    surrogate_steps: int = 0
 
     def __post_init__(self):
         checks = {"iterations": self.iterations >= 1, "step": self.step > 0,
@@ -114,13 +119,14 @@ class LeastSquaresSettings:
                   "starts": self.starts >= 1,
                   "noise_draws": self.noise_draws >= 0, "noise_factor": self.noise_factor >= 0,
                   "polish": self.polish >= 0, "prefit_starts": self.prefit_starts >= 0,
-                  "prefit_iterations": self.prefit_iterations >= 1}
+                  "prefit_iterations": self.prefit_iterations >= 1,
+                  "surrogate_steps": self.surrogate_steps >= 0}
         bad = [k for k, ok in checks.items() if not ok]
         if bad:
             raise ValueError(f"least_squares: {', '.join(bad)} out of range "
                              f"(iterations, patience, starts, prefit_iterations >= 1; step, lambda0, "
                              f"max_step > 0; ftol, noise_draws, noise_factor, polish, "
-                             f"prefit_starts >= 0)")
+                             f"prefit_starts, surrogate_steps >= 0)")
 
 
 class Evaluation(NamedTuple):
@@ -279,8 +285,8 @@ def start_state(u: np.ndarray, ev: Evaluation, settings: LeastSquaresSettings) -
 def iterate(problem: Problem, u_start: np.ndarray, settings: LeastSquaresSettings,
             noise: np.ndarray, iterations: int, free: np.ndarray | None = None,
             on_iteration: Callable[[FitState], None] | None = None,
-            state: FitState | None = None, level: int = logging.INFO
-            ) -> tuple[FitState, list[FitState], int]:
+            state: FitState | None = None, level: int = logging.INFO,
+            surrogate: Problem | None = None) -> tuple[FitState, list[FitState], int]:
     """Levenberg-Marquardt iterations of N fits side by side (module docstring, 1-3).
 
     Args:
@@ -293,6 +299,10 @@ def iterate(problem: Problem, u_start: np.ndarray, settings: LeastSquaresSetting
       on_iteration: called with the state after every iteration (and the start's).
       state: resume from this state (`FitState`).
       level: the logging level of the per-iteration line.
+      surrogate: a cheap `Problem` whose residuals are laid out as the problem's: with
+        `settings.surrogate_steps` > 0, each iteration's candidates include the points of
+        that many iterations on it, corrected to the problem at the fit's point
+        (`surrogate_path`).
 
     Returns:
       (last state, history, rows sent).
@@ -311,8 +321,14 @@ def iterate(problem: Problem, u_start: np.ndarray, settings: LeastSquaresSetting
     last = iterations                      # iterations done in all, a resumed state's included
     lo, hi = space.u_bounds()
     jacobians: dict[int, tuple] = {}       # fit -> (u, residuals, J, bad) while u is unchanged
+    slopes: dict[int, tuple] = {}          # fit -> problem minus surrogate there (r, J)
     trials = np.asarray(LAMBDA_TRIALS, float)
+    steps = settings.surrogate_steps if surrogate is not None else 0
+    # the damping factor a taken candidate leaves: its trial's, or the fit's own for a point
+    # along the surrogate (whose path was damped with it)
+    damping = np.concatenate([np.repeat(trials, 2), np.ones(steps)])
     while state.iteration < last and any(s == "" for s in state.stop):
+        along = 0
         idx = np.flatnonzero([s == "" for s in state.stop])
         todo = [i for i in idx if i not in jacobians
                 or not np.array_equal(jacobians[i][0], state.u[i])]
@@ -323,10 +339,25 @@ def iterate(problem: Problem, u_start: np.ndarray, settings: LeastSquaresSetting
             n_rows += len(todo) * (2 * p + 1)
             for k, i in enumerate(todo):
                 jacobians[i] = (state.u[i].copy(), centre.residuals[k], jac[k], bool(bad[k]))
+            if steps:
+                centre_s, jac_s, _ = central_difference(surrogate.evaluate, state.u[todo],
+                                                        settings.step, np.asarray(todo))
+                for k, i in enumerate(todo):
+                    slopes[i] = (jacobians[i][1] - np.nan_to_num(centre_s.residuals[k]),
+                                 jacobians[i][2] - np.nan_to_num(jac_s[k]))
+        path = np.zeros((len(idx), 0, p))
+        if steps:
+            good = [i for i in idx if not jacobians[i][3]]
+            if good:
+                path_good = surrogate_path(surrogate, state.u[good], np.asarray(good),
+                                           [slopes[i] for i in good], state.lam[good],
+                                           free[good], settings)
+                path = np.repeat(state.u[idx][:, None], steps, axis=1)
+                path[[k for k, i in enumerate(idx) if not jacobians[i][3]]] = path_good
         # per fit and damping trial two candidates, all in one batch: the step clipped to the
         # bounds, and the step shortened to where it meets the first bound (its direction
         # kept: in a valley that runs into a corner of the box, clipping bends the step out
-        # of the valley)
+        # of the valley); then the points along the corrected surrogate
         cand = np.repeat(state.u[idx][:, None], 2 * len(trials), axis=1)   # (A, 2L, P)
         for k, i in enumerate(idx):
             _, r_i, j_i, bad_i = jacobians[i]
@@ -344,10 +375,12 @@ def iterate(problem: Problem, u_start: np.ndarray, settings: LeastSquaresSetting
                 cand[k, 2 * t] = space.clip_u(state.u[i] + du)
                 cand[k, 2 * t + 1] = space.clip_u(state.u[i] + _to_boundary(state.u[i], du,
                                                                             lo, hi) * du)
-        ev = problem.evaluate(cand.reshape(-1, p), np.repeat(idx, 2 * len(trials)))
-        n_rows += cand.shape[0] * cand.shape[1]
-        rss_c = _rss(ev.residuals).reshape(len(idx), 2 * len(trials))
-        crit_c = np.where(ev.diverged, np.inf, ev.criterion).reshape(len(idx), 2 * len(trials))
+        cand = np.concatenate([cand, path], axis=1)                       # (A, 2L + K, P)
+        width = cand.shape[1]
+        ev = problem.evaluate(cand.reshape(-1, p), np.repeat(idx, width))
+        n_rows += cand.shape[0] * width
+        rss_c = _rss(ev.residuals).reshape(len(idx), width)
+        crit_c = np.where(ev.diverged, np.inf, ev.criterion).reshape(len(idx), width)
         u, rss, crit = state.u.copy(), state.rss.copy(), state.criterion.copy()
         lam, refused, stop = state.lam.copy(), state.refused.copy(), list(state.stop)
         best_u, best_c = state.best_u.copy(), state.best_criterion.copy()
@@ -361,7 +394,8 @@ def iterate(problem: Problem, u_start: np.ndarray, settings: LeastSquaresSetting
                 t = int(np.argmin(np.where(ok, rss_c[k], np.inf)))
                 gain = state.criterion[i] - crit_c[k, t]
                 u[i], rss[i], crit[i] = cand[k, t], rss_c[k, t], crit_c[k, t]
-                lam[i], refused[i] = state.lam[i] * trials[t // 2] / 3.0, 0
+                along += t >= 2 * len(trials)
+                lam[i], refused[i] = state.lam[i] * damping[t] / 3.0, 0
                 if crit_c[k, t] < best_c[i]:
                     best_u[i], best_c[i] = cand[k, t], crit_c[k, t]
                 if 0 <= gain < max(noise[i], settings.ftol * state.criterion[i]):
@@ -373,15 +407,69 @@ def iterate(problem: Problem, u_start: np.ndarray, settings: LeastSquaresSetting
         state = FitState(u, rss, crit, lam, refused, tuple(stop), best_u, best_c,
                          state.iteration + 1)
         history.append(state)
-        log.log(level, "least squares: iteration %d, criterion %s, active %d of %d",
+        log.log(level, "least squares: iteration %d, criterion %s, active %d of %d%s",
                 state.iteration, " ".join(f"{c:.5g}" for c in state.best_criterion),
-                sum(s == "" for s in state.stop), n)
+                sum(s == "" for s in state.stop), n,
+                f", {along} step(s) along the surrogate" if steps else "")
         if on_iteration:
             on_iteration(state)
     if any(s == "" for s in state.stop):
         state = state._replace(stop=tuple(s or "iterations" for s in state.stop))
         history[-1] = state
     return state, history, n_rows
+
+
+class _Corrected:
+    """`Problem` of a surrogate's residuals made first-order consistent with the problem at
+    each fit's anchor u_a: s(u) = r_s(u) + (r(u_a) - r_s(u_a)) + (J(u_a) - J_s(u_a)) (u - u_a),
+    so s and its Jacobian equal the problem's there, and s keeps the surrogate's curvature
+    (Alexandrov et al. 1998, first-order model management). Fit k is fit `owner[k]` of the
+    surrogate; its criterion is the sum of squares of s."""
+
+    def __init__(self, surrogate: Problem, owner, anchor, slopes):
+        self.surrogate, self.space = surrogate, surrogate.space
+        self.owner, self.anchor = np.asarray(owner, int), np.asarray(anchor, float)
+        self.offset = [r for r, _ in slopes]
+        self.slope = [j for _, j in slopes]
+
+    def evaluate(self, u: np.ndarray, fit: np.ndarray) -> Evaluation:
+        fit = np.asarray(fit, int)
+        ev = self.surrogate.evaluate(u, self.owner[fit])
+        r = np.array(ev.residuals, float)
+        if r.shape[1] != self.offset[0].shape[0]:
+            raise ValueError(f"surrogate residuals of {r.shape[1]} values against the "
+                             f"problem's {self.offset[0].shape[0]}: not the same layout")
+        for k in np.unique(fit):
+            rows = fit == k
+            r[rows] += self.offset[k] + (u[rows] - self.anchor[k]) @ self.slope[k].T
+        rss = _rss(r)
+        bad = np.asarray(ev.diverged, bool) | ~np.isfinite(rss)
+        return Evaluation(r, np.where(bad, np.inf, rss), bad)
+
+    def noise(self, u: np.ndarray) -> np.ndarray:
+        return np.zeros(len(u))
+
+
+def surrogate_path(surrogate: Problem, u: np.ndarray, owner: np.ndarray, slopes: list,
+                   lam: np.ndarray, free: np.ndarray, settings: LeastSquaresSettings
+                   ) -> np.ndarray:
+    """(A, K, P): for A fits at points `u` (A, P) (fits `owner` of the surrogate), the points
+    after each of K = `settings.surrogate_steps` Levenberg-Marquardt iterations on the
+    surrogate corrected to the problem there (`_Corrected`; `slopes` per fit: the problem's
+    residuals and Jacobian minus the surrogate's at u), from each fit's damping `lam`; a path
+    that stops early repeats its last point. Where the surrogate's curvature is the
+    problem's (a curved valley), these points follow the valley beyond the one step that the
+    problem's local linear model allows; the problem itself then judges them."""
+    steps = settings.surrogate_steps
+    corrected = _Corrected(surrogate, owner, u, slopes)
+    a = len(u)
+    ev = corrected.evaluate(u, np.arange(a))
+    state = start_state(u, ev, settings)._replace(lam=np.asarray(lam, float).copy())
+    _, history, _ = iterate(corrected, u, dataclasses.replace(settings, surrogate_steps=0),
+                            np.zeros(a), steps, free=free, state=state, level=logging.DEBUG)
+    points = [h.u for h in history[1:]]
+    points += [points[-1] if points else u] * (steps - len(points))
+    return np.stack(points, axis=1)
 
 
 def gate(problem: Problem, u: np.ndarray, u_start: np.ndarray, criterion: np.ndarray,
@@ -542,8 +630,12 @@ def fit(problem: Problem, u0: np.ndarray, settings: LeastSquaresSettings = Least
         u_start = starts_for(space, u0, settings) if u0.ndim == 1 else space.clip_u(u0)
     n = u_start.shape[0]
     zero = np.zeros(n)
+    # the steps along the surrogate need its residuals laid out as the problem's: every
+    # motion's (`surrogate_rest` where given), and not the problem itself
+    along = surrogate_rest if surrogate_rest is not None else surrogate
     last, history, rows = iterate(problem, u_start, settings, zero, settings.iterations,
-                                  on_iteration=on_iteration, state=state)
+                                  on_iteration=on_iteration, state=state,
+                                  surrogate=along if along is not problem else None)
     n_rows += rows
     u, crit = last.best_u.copy(), last.best_criterion.copy()
     stop = list(last.stop)

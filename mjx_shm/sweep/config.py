@@ -95,7 +95,10 @@ class SweepConfig:
         left out, as max_passes is."""
         if self.strategy == "pairwise":
             return {}
-        ls = {k: v for k, v in asdict(self.least_squares).items() if k != "iterations"}
+        # settings added later are left out at their off value, so the hashes of sweeps
+        # written before them are unchanged
+        ls = {k: v for k, v in asdict(self.least_squares).items()
+              if k != "iterations" and not (k in LATER_OFF and v == 0)}
         return {"strategy": {"name": self.strategy, **ls}}
 
     def definition_hash(self) -> str:
@@ -105,6 +108,9 @@ class SweepConfig:
 
 def _file_hash(path: Path | None) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest() if path else ""
+
+
+LATER_OFF = ("surrogate_steps",)     # least-squares settings hashed only where not 0
 
 
 TOP_KEYS = ("name", "reference", "start", "simulation", "criterion", "pairs", "loop", "batch",

@@ -293,8 +293,8 @@ def fit_sweep(config, evaluator, store, start: np.ndarray, cache: NodeCache,
     surrogate, free, rest, close = (
         linear_surrogate(evaluator, problem, config.criterion.name, config.criterion.g_ref,
                          config.pairs)
-        if settings.prefit_starts else (None, None, None, lambda: None))
-    if surrogate is not None and resumed is None:
+        if settings.prefit_starts or settings.surrogate_steps else (None, None, None, lambda: None))
+    if surrogate is not None and resumed is None and settings.prefit_starts:
         log.info("least squares: pre-fit of %d start(s) on the linearised model's %s gains "
                  "(%d of %d parameters)", settings.prefit_starts,
                  " and ".join(surrogate.motions), int(free.sum()), space.size)
