@@ -191,7 +191,7 @@ class Oscillation:
 OSC_TRUTH = np.array([17.0, 0.3])
 OSC_START = np.array([3.0, 0.3])
 PREFIT = ls.LeastSquaresSettings(noise_draws=0, iterations=20, prefit_starts=16,
-                                 prefit_iterations=15)
+                                 prefit_iterations=15, surrogate_steps=0)
 
 
 def test_from_one_start_the_oscillation_stops_in_a_local_minimum():
@@ -232,7 +232,7 @@ def test_the_start_wins_where_it_is_better_on_the_problem():
 def test_the_prefit_keeps_the_gate_at_the_given_start_and_resumes_without_it():
     p, surrogate = Oscillation(OSC_TRUTH), Oscillation(OSC_TRUTH, bias=0.9)
     settings = ls.LeastSquaresSettings(noise_draws=0, iterations=8, ftol=0.0, starts=2,
-                                       prefit_starts=8, prefit_iterations=9)
+                                       prefit_starts=8, prefit_iterations=9, surrogate_steps=0)
     states = []
     full = ls.fit(p, p.space.to_u(OSC_START), settings, on_iteration=states.append,
                   surrogate=surrogate)
@@ -243,6 +243,13 @@ def test_the_prefit_keeps_the_gate_at_the_given_start_and_resumes_without_it():
     assert surrogate.rows == rows                     # a resumed fit runs no pre-fit
     np.testing.assert_array_equal(resumed.u, full.u)
     assert resumed.started_from == ("resumed", "resumed")
+    # with steps along the surrogate the path is as deterministic
+    steps = dataclasses.replace(settings, surrogate_steps=4)
+    states = []
+    full = ls.fit(p, p.space.to_u(OSC_START), steps, on_iteration=states.append,
+                  surrogate=surrogate)
+    resumed = ls.fit(p, p.space.to_u(OSC_START), steps, state=states[3], surrogate=surrogate)
+    np.testing.assert_array_equal(resumed.u, full.u)
 
 
 def test_prefit_answers_are_sorted_and_one_row_set_per_fit():
@@ -294,7 +301,7 @@ SLOPPY_TRUTH = np.array([0.5, 0.8, 1.3, 2.0])
 SLOPPY_START = np.array([0.1, 0.2, 5.0, 20.0])
 SLOPPY_RTOL = 1e-6            # rates at the answer against the truth (an exact zero)
 SLOPPY = ls.LeastSquaresSettings(iterations=40, step=1e-4, ftol=0.0, patience=6,
-                                 noise_draws=0, prefit_starts=0)
+                                 noise_draws=0, prefit_starts=0, surrogate_steps=0)
 
 
 class Exponentials:
@@ -344,15 +351,74 @@ def test_without_steps_the_surrogate_changes_nothing():
         np.testing.assert_array_equal(x.u, y.u)
 
 
+def _anchor(p, sur, u, step=1e-5):
+    centre, jac, _ = ls.central_difference(p.evaluate, u, step)
+    centre_s, jac_s, _ = ls.central_difference(sur.evaluate, u, step)
+    return centre, jac, (centre.residuals[0], jac[0], centre_s.residuals[0], jac_s[0])
+
+
 def test_the_corrected_surrogate_equals_the_problem_to_first_order_at_its_anchor():
     p, sur = Exponentials(), Exponentials(amp=1.2, rate=0.9)
     u = p.space.to_u(SLOPPY_START)[None]
-    centre, jac, _ = ls.central_difference(p.evaluate, u, 1e-5)
-    centre_s, jac_s, _ = ls.central_difference(sur.evaluate, u, 1e-5)
-    corrected = ls._Corrected(sur, [0], u, [(centre.residuals[0] - centre_s.residuals[0],
-                                            jac[0] - jac_s[0])])
+    centre, jac, anchor = _anchor(p, sur, u)
+    corrected = ls._Corrected(sur, [0], u, [anchor])
     c_centre, c_jac, _ = ls.central_difference(corrected.evaluate, u, 1e-5)
     np.testing.assert_allclose(c_centre.residuals, centre.residuals, rtol=1e-12, atol=1e-14)
     np.testing.assert_allclose(c_jac, jac, rtol=1e-6, atol=1e-9)
+    # away from the anchor it is the surrogate shifted, not the problem's linear model
+    away = u + 0.3
+    r_far = corrected.evaluate(away, [0]).residuals[0]
+    want = (sur.evaluate(away, [0]).residuals[0] + anchor[0] - anchor[2]
+            + (anchor[1] - anchor[3]) @ (away - u)[0])
+    np.testing.assert_allclose(r_far, want, rtol=1e-12, atol=1e-14)
     with pytest.raises(ValueError, match="layout"):
-        ls._Corrected(sur, [0], u, [(np.zeros(7), np.zeros((7, 4)))]).evaluate(u, [0])
+        ls._Corrected(sur, [0], u, [(np.zeros(7), np.zeros((7, 4)), np.zeros(5),
+                                     np.zeros((5, 4)))])
+
+
+def test_residuals_the_surrogate_does_not_model_take_the_problem_s_linear_model():
+    """`curved` False rows (a motion where the linearised model is not the model), and rows
+    where the surrogate fails, are r(u_a) + J(u_a) (u - u_a) along the path."""
+    p, sur = Exponentials(), Exponentials(amp=1.2, rate=0.9)
+    u = p.space.to_u(SLOPPY_START)[None]
+    _, _, anchor = _anchor(p, sur, u)
+    curved = np.arange(len(SLOPPY_T)) < 60
+    corrected = ls._Corrected(sur, [0], u, [anchor], curved)
+    away = u + 0.3
+    r = corrected.evaluate(away, [0]).residuals[0]
+    linear = anchor[0] + anchor[1] @ (away - u)[0]
+    np.testing.assert_allclose(r[~curved], linear[~curved], rtol=1e-12, atol=1e-14)
+    assert not np.allclose(r[curved], linear[curved])
+
+
+class _Failing(Exponentials):
+    """The surrogate of a linearised model with a growing mode below a rate's lower bound
+    (a damping pushed negative): nan there, as `LinearEvaluator` scores such sets."""
+
+    def evaluate(self, u, fit):
+        ev = super().evaluate(u, fit)
+        out = np.atleast_2d(u)[:, 0] < self.space.u_bounds()[0][0]
+        return ls.Evaluation(np.where(out[:, None], np.nan, ev.residuals),
+                             np.where(out, np.inf, ev.criterion), out)
+
+
+def test_a_parameter_on_its_bound_keeps_the_steps_along_the_surrogate():
+    """Central differences of a parameter on its bound ask for a point outside; the
+    surrogate is evaluated in the box, so its path still runs and reaches the truth."""
+    truth_at_bound = SLOPPY_TRUTH.copy()
+    truth_at_bound[0] = SLOPPY_TABLE["Sp"][0]
+    p = Exponentials()
+    p.data = np.exp(-truth_at_bound[:, None] * SLOPPY_T).sum(0)
+    sur = _Failing(amp=1.05, rate=1.03)
+    sur.data = p.data
+    start = SLOPPY_START.copy()
+    start[0] = truth_at_bound[0]
+    steps = dataclasses.replace(SLOPPY, surrogate_steps=8)
+    last, hist, _ = ls.iterate(p, p.space.to_u(start)[None], steps, np.zeros(1), 40,
+                               surrogate=sur)
+    np.testing.assert_allclose(p.space.to_theta(last.best_u[0]), truth_at_bound,
+                               rtol=SLOPPY_RTOL)
+    path = ls.surrogate_path(sur, p.space.to_u(start)[None], np.zeros(1, int),
+                             [_anchor(p, sur, p.space.to_u(start)[None])[2]], np.array([1e-2]),
+                             np.ones((1, 4), bool), steps)
+    assert np.abs(path[0, -1] - p.space.to_u(start)).max() > 0.1       # it moved

@@ -250,12 +250,13 @@ def test_strategy_errors_name_the_key(loop, match):
 
 def test_a_least_squares_key_added_later_keeps_old_hashes_at_its_off_value():
     """`surrogate_steps` came after least-squares sweeps were stored: at 0 (off) their
-    definition hash, and so their resume, is unchanged; any other value is another sweep."""
-    plain = parse_config(edit(loop={"strategy": "least_squares"}))
-    off = parse_config(edit(loop={"strategy": "least_squares",
-                                  "least_squares": {"surrogate_steps": 0}}))
-    on = parse_config(edit(loop={"strategy": "least_squares",
-                                 "least_squares": {"surrogate_steps": 8}}))
-    assert off.definition_hash() == plain.definition_hash() != on.definition_hash()
+    definition hash, and so their resume, is what it was before the key existed; any other
+    value (the default 4 included) is another sweep."""
+    ls_def = {"strategy": "least_squares"}
+    off = parse_config(edit(loop=ls_def | {"least_squares": {"surrogate_steps": 0}}))
+    default = parse_config(edit(loop=ls_def))
+    four = parse_config(edit(loop=ls_def | {"least_squares": {"surrogate_steps": 4}}))
     assert "surrogate_steps" not in off.definition()["strategy"]
-    assert set(config_lib.LATER_OFF) <= set(vars(on.least_squares))
+    assert default.definition()["strategy"]["surrogate_steps"] == 4
+    assert default.definition_hash() == four.definition_hash() != off.definition_hash()
+    assert set(config_lib.LATER_OFF) <= set(vars(off.least_squares))

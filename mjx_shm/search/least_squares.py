@@ -110,7 +110,7 @@ class LeastSquaresSettings:
     polish: int = 2
     prefit_starts: int = 16
     prefit_iterations: int = 30
-    surrogate_steps: int = 0
+    surrogate_steps: int = 4
 
     def __post_init__(self):
         checks = {"iterations": self.iterations >= 1, "step": self.step > 0,
@@ -286,7 +286,8 @@ def iterate(problem: Problem, u_start: np.ndarray, settings: LeastSquaresSetting
             noise: np.ndarray, iterations: int, free: np.ndarray | None = None,
             on_iteration: Callable[[FitState], None] | None = None,
             state: FitState | None = None, level: int = logging.INFO,
-            surrogate: Problem | None = None) -> tuple[FitState, list[FitState], int]:
+            surrogate: Problem | None = None, surrogate_rows: np.ndarray | None = None
+            ) -> tuple[FitState, list[FitState], int]:
     """Levenberg-Marquardt iterations of N fits side by side (module docstring, 1-3).
 
     Args:
@@ -303,6 +304,8 @@ def iterate(problem: Problem, u_start: np.ndarray, settings: LeastSquaresSetting
         `settings.surrogate_steps` > 0, each iteration's candidates include the points of
         that many iterations on it, corrected to the problem at the fit's point
         (`surrogate_path`).
+      surrogate_rows: (R,) bool, the residuals whose curvature the surrogate has (default
+        all); the others take the problem's local linear model along the path.
 
     Returns:
       (last state, history, rows sent).
@@ -321,7 +324,7 @@ def iterate(problem: Problem, u_start: np.ndarray, settings: LeastSquaresSetting
     last = iterations                      # iterations done in all, a resumed state's included
     lo, hi = space.u_bounds()
     jacobians: dict[int, tuple] = {}       # fit -> (u, residuals, J, bad) while u is unchanged
-    slopes: dict[int, tuple] = {}          # fit -> problem minus surrogate there (r, J)
+    anchors: dict[int, tuple] = {}         # fit -> (r, J, r_s, J_s) at its point
     trials = np.asarray(LAMBDA_TRIALS, float)
     steps = settings.surrogate_steps if surrogate is not None else 0
     # the damping factor a taken candidate leaves: its trial's, or the fit's own for a point
@@ -340,20 +343,22 @@ def iterate(problem: Problem, u_start: np.ndarray, settings: LeastSquaresSetting
             for k, i in enumerate(todo):
                 jacobians[i] = (state.u[i].copy(), centre.residuals[k], jac[k], bool(bad[k]))
             if steps:
-                centre_s, jac_s, _ = central_difference(surrogate.evaluate, state.u[todo],
+                centre_s, jac_s, _ = central_difference(_in_box(surrogate), state.u[todo],
                                                         settings.step, np.asarray(todo))
                 for k, i in enumerate(todo):
-                    slopes[i] = (jacobians[i][1] - np.nan_to_num(centre_s.residuals[k]),
-                                 jacobians[i][2] - np.nan_to_num(jac_s[k]))
+                    anchors[i] = (jacobians[i][1], jacobians[i][2], centre_s.residuals[k],
+                                  jac_s[k])
         path = np.zeros((len(idx), 0, p))
         if steps:
-            good = [i for i in idx if not jacobians[i][3]]
-            if good:
-                path_good = surrogate_path(surrogate, state.u[good], np.asarray(good),
-                                           [slopes[i] for i in good], state.lam[good],
-                                           free[good], settings)
-                path = np.repeat(state.u[idx][:, None], steps, axis=1)
-                path[[k for k, i in enumerate(idx) if not jacobians[i][3]]] = path_good
+            # a fit whose records diverged, or whose surrogate fails at its point, has none
+            ok = [k for k, i in enumerate(idx) if not jacobians[i][3]
+                  and np.isfinite(anchors[i][2]).all()]
+            path = np.repeat(state.u[idx][:, None], steps, axis=1)
+            if ok:
+                good = idx[ok]
+                path[ok] = surrogate_path(surrogate, state.u[good], good,
+                                          [anchors[i] for i in good], state.lam[good],
+                                          free[good], settings, surrogate_rows)
         # per fit and damping trial two candidates, all in one batch: the step clipped to the
         # bounds, and the step shortened to where it meets the first bound (its direction
         # kept: in a valley that runs into a corner of the box, clipping bends the step out
@@ -419,49 +424,79 @@ def iterate(problem: Problem, u_start: np.ndarray, settings: LeastSquaresSetting
     return state, history, n_rows
 
 
+def _in_box(surrogate: Problem):
+    """`surrogate.evaluate` at rows clipped to the bounds: a central difference of a
+    parameter on its bound (a damping at 0) would otherwise ask for a point outside, where a
+    linearised model can have a growing mode (negative damping) though the records do not
+    notice. At a bound its column is then half the one-sided difference, for the anchor's
+    Jacobian and the path's alike, so the correction below stays consistent."""
+    return lambda u, fit: surrogate.evaluate(surrogate.space.clip_u(np.asarray(u, float)), fit)
+
+
 class _Corrected:
     """`Problem` of a surrogate's residuals made first-order consistent with the problem at
     each fit's anchor u_a: s(u) = r_s(u) + (r(u_a) - r_s(u_a)) + (J(u_a) - J_s(u_a)) (u - u_a),
     so s and its Jacobian equal the problem's there, and s keeps the surrogate's curvature
-    (Alexandrov et al. 1998, first-order model management). Fit k is fit `owner[k]` of the
-    surrogate; its criterion is the sum of squares of s."""
+    (Alexandrov et al. 1998, first-order model management). Residuals outside `curved` (R,)
+    bool (those the surrogate does not model well) and a row where the surrogate fails take
+    the problem's local linear model r(u_a) + J(u_a) (u - u_a) instead. Fit k is fit
+    `owner[k]` of the surrogate; its criterion is the sum of squares of s.
 
-    def __init__(self, surrogate: Problem, owner, anchor, slopes):
+    anchors: per fit (r(u_a), J(u_a), r_s(u_a), J_s(u_a)).
+    """
+
+    def __init__(self, surrogate: Problem, owner, anchor, anchors, curved=None):
         self.surrogate, self.space = surrogate, surrogate.space
         self.owner, self.anchor = np.asarray(owner, int), np.asarray(anchor, float)
-        self.offset = [r for r, _ in slopes]
-        self.slope = [j for _, j in slopes]
+        size = anchors[0][0].shape[0]
+        self.curved = np.ones(size, bool) if curved is None else np.asarray(curved, bool)
+        self.base = [(r, j) for r, j, _, _ in anchors]
+        self.offset, self.slope = [], []
+        for r, j, r_s, j_s in anchors:
+            if np.shape(r_s) != np.shape(r):
+                raise ValueError(f"surrogate residuals of {np.shape(r_s)[0]} values against "
+                                 f"the problem's {np.shape(r)[0]}: not the same layout")
+            # a column the surrogate could not difference (a growing mode at one side) is
+            # the problem's: its slope carries it all
+            j_s = np.where(np.isfinite(j_s).all(axis=0), j_s, 0.0)
+            self.offset.append(r - np.nan_to_num(r_s))
+            self.slope.append(j - j_s)
 
     def evaluate(self, u: np.ndarray, fit: np.ndarray) -> Evaluation:
         fit = np.asarray(fit, int)
-        ev = self.surrogate.evaluate(u, self.owner[fit])
-        r = np.array(ev.residuals, float)
-        if r.shape[1] != self.offset[0].shape[0]:
-            raise ValueError(f"surrogate residuals of {r.shape[1]} values against the "
-                             f"problem's {self.offset[0].shape[0]}: not the same layout")
+        u = np.asarray(u, float)
+        ev = _in_box(self.surrogate)(u, self.owner[fit])
+        r_s = np.array(ev.residuals, float)
+        if r_s.shape[1] != self.curved.shape[0]:
+            raise ValueError(f"surrogate residuals of {r_s.shape[1]} values against the "
+                             f"problem's {self.curved.shape[0]}: not the same layout")
+        r = np.empty_like(r_s)
         for k in np.unique(fit):
             rows = fit == k
-            r[rows] += self.offset[k] + (u[rows] - self.anchor[k]) @ self.slope[k].T
+            du = u[rows] - self.anchor[k]
+            linear = self.base[k][0] + du @ self.base[k][1].T
+            curved = r_s[rows] + self.offset[k] + du @ self.slope[k].T
+            ok = self.curved[None] & np.isfinite(curved).all(axis=1, keepdims=True)
+            r[rows] = np.where(ok, curved, linear)
         rss = _rss(r)
-        bad = np.asarray(ev.diverged, bool) | ~np.isfinite(rss)
-        return Evaluation(r, np.where(bad, np.inf, rss), bad)
+        return Evaluation(r, rss, ~np.isfinite(rss))
 
     def noise(self, u: np.ndarray) -> np.ndarray:
         return np.zeros(len(u))
 
 
-def surrogate_path(surrogate: Problem, u: np.ndarray, owner: np.ndarray, slopes: list,
-                   lam: np.ndarray, free: np.ndarray, settings: LeastSquaresSettings
-                   ) -> np.ndarray:
+def surrogate_path(surrogate: Problem, u: np.ndarray, owner: np.ndarray, anchors: list,
+                   lam: np.ndarray, free: np.ndarray, settings: LeastSquaresSettings,
+                   curved: np.ndarray | None = None) -> np.ndarray:
     """(A, K, P): for A fits at points `u` (A, P) (fits `owner` of the surrogate), the points
     after each of K = `settings.surrogate_steps` Levenberg-Marquardt iterations on the
-    surrogate corrected to the problem there (`_Corrected`; `slopes` per fit: the problem's
-    residuals and Jacobian minus the surrogate's at u), from each fit's damping `lam`; a path
-    that stops early repeats its last point. Where the surrogate's curvature is the
-    problem's (a curved valley), these points follow the valley beyond the one step that the
-    problem's local linear model allows; the problem itself then judges them."""
+    surrogate corrected to the problem there (`_Corrected`, with its `anchors` and `curved`),
+    from each fit's damping `lam`; a path that stops early repeats its last point. Where the
+    surrogate's curvature is the problem's (a curved valley), these points follow the valley
+    beyond the one step that the problem's local linear model allows; the problem itself
+    then judges them."""
     steps = settings.surrogate_steps
-    corrected = _Corrected(surrogate, owner, u, slopes)
+    corrected = _Corrected(surrogate, owner, u, anchors, curved)
     a = len(u)
     ev = corrected.evaluate(u, np.arange(a))
     state = start_state(u, ev, settings)._replace(lam=np.asarray(lam, float).copy())
@@ -601,7 +636,8 @@ def fit(problem: Problem, u0: np.ndarray, settings: LeastSquaresSettings = Least
         on_iteration: Callable[[FitState], None] | None = None,
         state: FitState | None = None, surrogate: Problem | None = None,
         surrogate_free: np.ndarray | None = None,
-        surrogate_rest: Problem | None = None) -> FitResult:
+        surrogate_rest: Problem | None = None,
+        surrogate_rows: np.ndarray | None = None) -> FitResult:
     """The whole strategy (module docstring) from `u0`: (P,) one start (and the settings'
     random ones) or (N, P) one start per fit (a recovery study: fit i against reference i).
 
@@ -609,7 +645,9 @@ def fit(problem: Problem, u0: np.ndarray, settings: LeastSquaresSettings = Least
     is not run again). With a `surrogate` and `prefit_starts` >= 1 the iterations start from
     the pre-fit's answers (`prefit`); a (P,) `u0` then gives `starts` fits, the best of the
     pre-fit's answers and the start. `surrogate_free` (P,) bool, `surrogate_rest`: `prefit`'s
-    `free` and `rest`.
+    `free` and `rest`. With `surrogate_steps` > 0 the iterations also step along
+    `surrogate_rest` (else `surrogate`), whose residuals must be laid out as the problem's,
+    its curvature used for the residuals `surrogate_rows` (`iterate`).
     """
     space = problem.space
     u0 = np.asarray(u0, dtype=float)
@@ -635,7 +673,8 @@ def fit(problem: Problem, u0: np.ndarray, settings: LeastSquaresSettings = Least
     along = surrogate_rest if surrogate_rest is not None else surrogate
     last, history, rows = iterate(problem, u_start, settings, zero, settings.iterations,
                                   on_iteration=on_iteration, state=state,
-                                  surrogate=along if along is not problem else None)
+                                  surrogate=along if along is not problem else None,
+                                  surrogate_rows=surrogate_rows)
     n_rows += rows
     u, crit = last.best_u.copy(), last.best_criterion.copy()
     stop = list(last.stop)

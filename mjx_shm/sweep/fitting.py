@@ -166,9 +166,11 @@ def linear_surrogate(evaluator, problem: GainsProblem, criterion: str, g_ref, pa
     The other parameters are then fitted on every motion's linearised gains (`rest`: lateral
     included, where it is the small-amplitude limit), their basins no longer in question.
 
-    Returns: (surrogate, free (P,) bool, rest, close) with close() ending what it started; the
-    surrogate None where no motion is served or the linearised model cannot be built (no C
-    compiler for its settling, with a warning): the fit then starts from the start set alone.
+    Returns: (surrogate, free (P,) bool, rest, rows, close): rows (R,) bool the problem's
+    residuals of the served motions (whose curvature the steps along `rest` use,
+    `least_squares.iterate`); close() ends what it started. The surrogate is None where no
+    motion is served or the linearised model cannot be built (no C compiler for its
+    settling, with a warning): the fit then starts from the start set alone.
     """
     served = tuple(m for m in problem.motions if m in evaluator.settings.linear_motions)
     by_motion = {n: g.motion for g in pairs for n in g.names}
@@ -177,9 +179,10 @@ def linear_surrogate(evaluator, problem: GainsProblem, criterion: str, g_ref, pa
         log.info("least squares: no pre-fit (none of the motions %s is in "
                  "simulation.linear_motions %s)", ", ".join(problem.motions),
                  ", ".join(evaluator.settings.linear_motions))
-        return None, None, None, lambda: None
+        return None, None, None, None, lambda: None
+    rows = problem.layouts[0].channels["motion"].isin(served).to_numpy()
     if isinstance(evaluator, LinearEvaluator) and served == problem.motions:
-        return problem, free, None, lambda: None    # the problem is the linearised model
+        return problem, free, None, rows, lambda: None   # the problem is the linearised model
     settings = dataclasses.replace(evaluator.settings, method="linear",
                                    linear_motions=problem.motions)
     try:
@@ -189,11 +192,11 @@ def linear_surrogate(evaluator, problem: GainsProblem, criterion: str, g_ref, pa
     except NativeUnavailable as err:
         log.warning("least squares: no pre-fit on the linearised model (%s); the fit starts "
                     "from the start set alone", err)
-        return None, None, None, lambda: None
+        return None, None, None, None, lambda: None
     surrogate, rest = (GainsProblem(linear, problem.space, problem.base, problem.references,
                                     problem.fit_reference, motions, criterion, g_ref,
                                     band=evaluator.band) for motions in (served, problem.motions))
-    return surrogate, free, rest, linear.linearizer.close
+    return surrogate, free, rest, rows, linear.linearizer.close
 
 
 def _snapped(space: LogSpace, theta: np.ndarray) -> np.ndarray:
@@ -290,10 +293,11 @@ def fit_sweep(config, evaluator, store, start: np.ndarray, cache: NodeCache,
              f"{draws} excitation draws for the criterion's noise" if draws else
              "no noise draws (the reference shares the model's excitation)" if relation == "same"
              else "no noise draws")
-    surrogate, free, rest, close = (
+    surrogate, free, rest, rows, close = (
         linear_surrogate(evaluator, problem, config.criterion.name, config.criterion.g_ref,
                          config.pairs)
-        if settings.prefit_starts or settings.surrogate_steps else (None, None, None, lambda: None))
+        if settings.prefit_starts or settings.surrogate_steps
+        else (None, None, None, None, lambda: None))
     if surrogate is not None and resumed is None and settings.prefit_starts:
         log.info("least squares: pre-fit of %d start(s) on the linearised model's %s gains "
                  "(%d of %d parameters)", settings.prefit_starts,
@@ -302,7 +306,7 @@ def fit_sweep(config, evaluator, store, start: np.ndarray, cache: NodeCache,
         result = least_squares.fit(problem, u0, dataclasses.replace(settings, noise_draws=draws),
                                    on_iteration=on_iteration, state=resumed,
                                    surrogate=surrogate, surrogate_free=free,
-                                   surrogate_rest=rest)
+                                   surrogate_rest=rest, surrogate_rows=rows)
     finally:
         close()
     theta = _snapped(space, space.embed(result.best_u, start))
