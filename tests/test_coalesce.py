@@ -230,10 +230,11 @@ STUDY = {
                    "backend": "native"},
     "criterion": "new",
     "pairs": [{"motion": "vertical", "params": ["Sp", "Ds"], "grid": "table"}],
-    # no pre-fit: these fits are about merging batches and Ctrl-C; the pre-fit's own
-    # interplay with them is tests/test_least_squares.py's and test_linear_search.py's
+    # no pre-fit, no steps along the linearised model: these fits are about merging batches
+    # and Ctrl-C; the linearised model's own interplay with them is
+    # tests/test_least_squares.py's and test_linear_search.py's
     "loop": {"least_squares": {"iterations": 2, "noise_draws": 2, "polish": 0,
-                               "prefit_starts": 0}},
+                               "prefit_starts": 0, "surrogate_steps": 0}},
     "identify": {"motions": ["vertical"], "excitation_draws": 0},   # the labels' analysis
 }
 
@@ -310,7 +311,9 @@ def test_side_by_side_gives_the_sequential_study(studies):
     # the analyses at the truth, then the fits, shared batches: fewer batches than calls,
     # in both runs
     assert len(studies["stats"]) == 4
-    assert all(batches < calls for batches, calls in studies["stats"]), studies["stats"]
+    # the run again reads its labels at the truth back: its analyses' simulation has no call
+    assert studies["stats"][2] == (0, 0), studies["stats"]
+    assert all(batches < calls for batches, calls in studies["stats"] if calls), studies["stats"]
     for table in ("recovery_params", "recovery_sets"):
         a = pd.read_parquet(one / f"{table}.parquet")
         b = pd.read_parquet(two / f"{table}.parquet")
