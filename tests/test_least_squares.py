@@ -13,6 +13,7 @@ import pytest
 from scipy.optimize import least_squares as scipy_least_squares
 
 from mjx_shm.search import least_squares as ls
+from mjx_shm.search import surrogate as surrogate_lib
 from mjx_shm.search.space import LogSpace
 
 SOLUTION_ATOL = 1e-4
@@ -332,7 +333,8 @@ def test_steps_along_the_surrogate_descend_the_valley_faster_to_the_problem_s_an
     u0 = p.space.to_u(SLOPPY_START)[None]
     last0, hist0, _ = ls.iterate(p, u0, SLOPPY, np.zeros(1), 40)
     steps = dataclasses.replace(SLOPPY, surrogate_steps=8)
-    last8, hist8, _ = ls.iterate(p, u0, steps, np.zeros(1), 40, surrogate=sur)
+    last8, hist8, _ = ls.iterate(p, u0, steps, np.zeros(1), 40,
+                                 along=surrogate_lib.CorrectedSteps(sur, steps))
     # the surrogate's own optimum is elsewhere (its rates are 3 % off): the answer is the
     # problem's, to round-off
     for last in (last0, last8):
@@ -345,7 +347,8 @@ def test_without_steps_the_surrogate_changes_nothing():
     p, sur = Exponentials(), Exponentials(amp=1.05, rate=1.03)
     u0 = p.space.to_u(SLOPPY_START)[None]
     a, ha, rows_a = ls.iterate(p, u0, SLOPPY, np.zeros(1), 10)
-    b, hb, rows_b = ls.iterate(p, u0, SLOPPY, np.zeros(1), 10, surrogate=sur)
+    b, hb, rows_b = ls.iterate(p, u0, SLOPPY, np.zeros(1), 10,
+                              along=surrogate_lib.CorrectedSteps(sur, SLOPPY))
     assert rows_a == rows_b
     for x, y in zip(ha, hb):
         np.testing.assert_array_equal(x.u, y.u)
@@ -361,7 +364,7 @@ def test_the_corrected_surrogate_equals_the_problem_to_first_order_at_its_anchor
     p, sur = Exponentials(), Exponentials(amp=1.2, rate=0.9)
     u = p.space.to_u(SLOPPY_START)[None]
     centre, jac, anchor = _anchor(p, sur, u)
-    corrected = ls._Corrected(sur, [0], u, [anchor])
+    corrected = surrogate_lib.Corrected(sur, [0], u, [anchor])
     c_centre, c_jac, _ = ls.central_difference(corrected.evaluate, u, 1e-5)
     np.testing.assert_allclose(c_centre.residuals, centre.residuals, rtol=1e-12, atol=1e-14)
     np.testing.assert_allclose(c_jac, jac, rtol=1e-6, atol=1e-9)
@@ -372,7 +375,7 @@ def test_the_corrected_surrogate_equals_the_problem_to_first_order_at_its_anchor
             + (anchor[1] - anchor[3]) @ (away - u)[0])
     np.testing.assert_allclose(r_far, want, rtol=1e-12, atol=1e-14)
     with pytest.raises(ValueError, match="layout"):
-        ls._Corrected(sur, [0], u, [(np.zeros(7), np.zeros((7, 4)), np.zeros(5),
+        surrogate_lib.Corrected(sur, [0], u, [(np.zeros(7), np.zeros((7, 4)), np.zeros(5),
                                      np.zeros((5, 4)))])
 
 
@@ -383,7 +386,7 @@ def test_residuals_the_surrogate_does_not_model_take_the_problem_s_linear_model(
     u = p.space.to_u(SLOPPY_START)[None]
     _, _, anchor = _anchor(p, sur, u)
     curved = np.arange(len(SLOPPY_T)) < 60
-    corrected = ls._Corrected(sur, [0], u, [anchor], curved)
+    corrected = surrogate_lib.Corrected(sur, [0], u, [anchor], curved)
     away = u + 0.3
     r = corrected.evaluate(away, [0]).residuals[0]
     linear = anchor[0] + anchor[1] @ (away - u)[0]
@@ -415,10 +418,10 @@ def test_a_parameter_on_its_bound_keeps_the_steps_along_the_surrogate():
     start[0] = truth_at_bound[0]
     steps = dataclasses.replace(SLOPPY, surrogate_steps=8)
     last, hist, _ = ls.iterate(p, p.space.to_u(start)[None], steps, np.zeros(1), 40,
-                               surrogate=sur)
+                               along=surrogate_lib.CorrectedSteps(sur, steps))
     np.testing.assert_allclose(p.space.to_theta(last.best_u[0]), truth_at_bound,
                                rtol=SLOPPY_RTOL)
-    path = ls.surrogate_path(sur, p.space.to_u(start)[None], np.zeros(1, int),
+    path = surrogate_lib.surrogate_path(sur, p.space.to_u(start)[None], np.zeros(1, int),
                              [_anchor(p, sur, p.space.to_u(start)[None])[2]], np.array([1e-2]),
                              np.ones((1, 4), bool), steps)
     assert np.abs(path[0, -1] - p.space.to_u(start)).max() > 0.1       # it moved

@@ -151,7 +151,7 @@ class GainsProblem:
 
 
 def linear_surrogate(evaluator, problem: GainsProblem, criterion: str, g_ref, pairs):
-    """The pre-fit's surrogate of `problem` (`least_squares.prefit`): the residuals of the
+    """The pre-fit's surrogate of `problem` (`search.surrogate.prefit`): the residuals of the
     motions the linearised model serves (`simulation.linear_motions`, by default fore-aft and
     vertical; docs/linear.md) with their gains from it (`search.linear.LinearEvaluator`),
     sharing the evaluator's settings, reference and simulation, linearised in the process's
@@ -168,8 +168,8 @@ def linear_surrogate(evaluator, problem: GainsProblem, criterion: str, g_ref, pa
 
     Returns: (surrogate, free (P,) bool, rest, rows, close): rows (R,) bool the problem's
     residuals of the served motions (whose curvature the steps along `rest` use,
-    `least_squares.iterate`); close() ends what it started. The surrogate is None where no
-    motion is served or the linearised model cannot be built (no C compiler for its
+    `search.surrogate.CorrectedSteps`); close() ends what it started. The surrogate is None
+    where no motion is served or the linearised model cannot be built (no C compiler for its
     settling, with a warning): the fit then starts from the start set alone.
     """
     served = tuple(m for m in problem.motions if m in evaluator.settings.linear_motions)
