@@ -425,3 +425,17 @@ def test_a_parameter_on_its_bound_keeps_the_steps_along_the_surrogate():
                              [_anchor(p, sur, p.space.to_u(start)[None])[2]], np.array([1e-2]),
                              np.ones((1, 4), bool), steps)
     assert np.abs(path[0, -1] - p.space.to_u(start)).max() > 0.1       # it moved
+
+
+def test_a_fit_at_round_off_stops_there():
+    """With ftol 0 a fit of an exact answer would chase round-off to its iteration limit; a
+    gain below `ROUND_OFF` ends it as converged."""
+    p = Decay(TRUTH)
+    settings = ls.LeastSquaresSettings(iterations=40, step=1e-4, noise_draws=0, ftol=0.0,
+                                       patience=40, prefit_starts=0, surrogate_steps=0)
+    last, history, _ = ls.iterate(p, p.space.to_u(START)[None], settings, np.zeros(1), 40)
+    assert last.stop == ("converged",)
+    assert last.iteration < 40
+    assert last.best_criterion[0] < 1e-9
+    gains = [a.criterion[0] - b.criterion[0] for a, b in zip(history, history[1:])]
+    assert 0 <= gains[-1] < ls.ROUND_OFF and all(g >= ls.ROUND_OFF for g in gains[:-1] if g > 0)

@@ -23,8 +23,8 @@ from typing import Callable
 
 import numpy as np
 
-from mjx_shm.search.levenberg import (DIAG_FLOOR, LAMBDA_TRIALS, STOP_REASONS, Evaluation,
-                                      FitState, LeastSquaresSettings, Problem,
+from mjx_shm.search.levenberg import (DIAG_FLOOR, LAMBDA_TRIALS, ROUND_OFF, STOP_REASONS,
+                                      Evaluation, FitState, LeastSquaresSettings, Problem,
                                       central_difference, gate, iterate, lm_step, start_state,
                                       starts_for, sum_of_squares)
 from mjx_shm.search.surrogate import CorrectedSteps, prefit, prefit_starts
@@ -33,7 +33,7 @@ log = logging.getLogger(__name__)
 
 # the strategy's whole interface in one place: its settings, problem and state types and its
 # iterations come from `levenberg`, the pre-fit from `surrogate`
-__all__ = ["DIAG_FLOOR", "LAMBDA_TRIALS", "STOP_REASONS", "Evaluation", "FitResult", "FitState",
+__all__ = ["DIAG_FLOOR", "LAMBDA_TRIALS", "ROUND_OFF", "STOP_REASONS", "Evaluation", "FitResult", "FitState",
            "LeastSquaresSettings", "Problem", "central_difference", "fit", "gate", "iterate",
            "lm_step", "prefit", "start_state", "starts_for", "sum_of_squares"]
 

@@ -16,7 +16,7 @@ One iteration, for every active fit at once:
   3. the candidate of lowest sum of squares is taken where that drops (lam: its trial's / 3),
      else all are refused (lam x 64), and the Jacobian is kept for the next try.
 A fit stops ("converged") when a taken step lowered its criterion by less than `ftol` of it
-(or, while polishing, by less than its noise), "stalled" after `patience` refused steps in a
+(or, while polishing, by less than its noise; or by less than `ROUND_OFF`), "stalled" after `patience` refused steps in a
 row, "diverged" when its Jacobian's simulations diverged, or at `iterations` ("iterations").
 Its answer is the point of lowest criterion it visited.
 
@@ -45,6 +45,10 @@ DIAG_FLOOR = 1e-6           # smallest Marquardt scale, relative to the largest 
 # Jacobian's simulation batch cost-free on a GPU and cost 3 rows against the Jacobian's 2P + 1
 # on a CPU, and save the iterations a refused step would take.
 LAMBDA_TRIALS = (1.0, 4.0, 16.0)
+# A taken step that improves the criterion by less than this has reached the round-off of
+# the simulated gains (the criteria are relative gain errors: a noise-free fit to the model's
+# own records ends near 1e-13), and ends the fit ("converged") whatever `ftol` says.
+ROUND_OFF = 1e-12
 
 
 @dataclasses.dataclass(frozen=True)
@@ -357,7 +361,7 @@ def iterate(problem: Problem, u_start: np.ndarray, settings: LeastSquaresSetting
                 lam[i], refused[i] = state.lam[i] * damping[t] / 3.0, 0
                 if crit_c[k, t] < best_c[i]:
                     best_u[i], best_c[i] = cand[k, t], crit_c[k, t]
-                if 0 <= gain < max(noise[i], settings.ftol * state.criterion[i]):
+                if 0 <= gain < max(noise[i], settings.ftol * state.criterion[i], ROUND_OFF):
                     stop[i] = "converged"
             else:
                 lam[i], refused[i] = state.lam[i] * trials[-1] * 4.0, refused[i] + 1
