@@ -280,3 +280,27 @@ def test_labels_at_the_truth_are_read_back_only_for_the_same_inputs(tmp_path, mo
     assert len(calls) == 4
     recovery._labels(other, None, moved, tmp_path, noisy)
     assert len(calls) == 4
+
+
+def test_a_study_run_again_keeps_references_made_of_the_same_inputs(tmp_path, monkeypatch):
+    """A resumed study fits the references its stored fits were made on (not a second
+    simulation of them, whose round-off may differ on a GPU); other inputs make them again."""
+    made = []
+    real = recovery.evaluate.synthesize_table
+
+    def counted(*args, **kwargs):
+        made.append(args[3])                                  # the noise level
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(recovery.evaluate, "synthesize_table", counted)
+    config = parse_config(VERTICAL | {"simulation": SIM | {"duration": 2.0, "settle_time": 0.5}})
+    theta = params.get_set("thesis_initial").to_array()
+    first = recovery._reference(config, None, theta, 0, "noisy", 0.05, 0, tmp_path)
+    data = first.read_bytes()
+    assert recovery._reference(config, None, theta, 0, "noisy", 0.05, 0, tmp_path) == first
+    assert len(made) == 1 and first.read_bytes() == data
+    recovery._reference(config, None, theta, 0, "noisy", 0.10, 0, tmp_path)    # other noise
+    moved = theta.copy()
+    moved[names.PARAM_INDEX["Sp"]] *= 1.5
+    recovery._reference(config, None, moved, 0, "noisy", 0.10, 0, tmp_path)    # other set
+    assert made == [0.05, 0.10, 0.10]

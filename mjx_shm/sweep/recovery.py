@@ -10,7 +10,9 @@ truth is reachable. Each hidden set becomes SYNTHETIC references in up to three 
            noisy_gains_table`), the condition of a measurement.
 
 and the sweep is run on each (`runner.run_sweep`, the whole search with its store, each in its
-own folder, all sharing one `Simulation`), once per strategy asked for. With `--side-by-side
+own folder, all sharing one `Simulation`), once per strategy asked for. A study run again in
+the same folder resumes: its references and labels at the truth are read back where made of
+the same inputs, and each fit resumes or replays from its store. With `--side-by-side
 W` (by default all N sets of a condition and strategy on a GPU) W fits run at once, each in
 its own thread, and their simulations are merged into shared batches (`simulate.coalesce`):
 on a GPU a batch of N fits' rows costs about what one fit's does. Per set and
@@ -58,6 +60,8 @@ from mjx_shm.sweep.store import SweepMismatch
 log = logging.getLogger(__name__)
 
 CONDITIONS = ("same", "other", "noisy")
+REFERENCE_KEY = "recovery_key"  # a reference's metadata: what it was made of (`_reference`)
+LABELS_FILE = "labels.json"     # in identify_at_truth: the labels and what they were made of
 SEED_STRIDE = 10            # set k's other excitation: signal_seed + SEED_STRIDE (k + 1)
 
 
@@ -130,14 +134,29 @@ def node_error(nodes: np.ndarray, hidden: float, found: float) -> int:
 
 def _reference(config: SweepConfig, sim, theta, k: int, condition: str, noise: float,
                seed: int, folder: Path) -> Path:
-    """Set k's SYNTHETIC reference in `condition`, written to `folder` (returns its path)."""
+    """Set k's SYNTHETIC reference in `condition`, written to `folder` (returns its path);
+    where a study run before wrote it of the same inputs, that file is kept: a resumed study
+    then fits the very references its stored fits were made on, whatever the backend's
+    round-off from one process to the next."""
     settings = config.simulation.long_record()
     level = noise if condition == "noisy" else 0.0
     signal_seed = None if condition == "same" else settings.signal_seed + SEED_STRIDE * (k + 1)
+    path = folder / f"reference_{condition}.parquet"
+    key = hashlib.sha256(json.dumps({
+        "theta": [float(x) for x in np.asarray(theta, float)], "settings": repr(settings),
+        "seed": seed + k, "noise": level, "signal_seed": signal_seed},
+        sort_keys=True).encode()).hexdigest()
+    if path.is_file():
+        try:
+            if reference_lib.load_reference(path).meta.get(REFERENCE_KEY) == key:
+                log.info("recover: set %d's %s reference read back from %s", k, condition, path)
+                return path
+        except (OSError, ValueError):
+            pass                                    # not readable: made again
     df, meta = evaluate.synthesize_table(theta, settings, seed + k, level, f"hidden set {k}",
                                          simulation=sim, signal_seed=signal_seed)
     meta["note"] = f"SYNTHETIC: recovery study, hidden set {k}, condition {condition}"
-    path = folder / f"reference_{condition}.parquet"
+    meta[REFERENCE_KEY] = key
     folder.mkdir(parents=True, exist_ok=True)
     reference_lib.write_reference(df, path, synthetic=True, meta=meta)
     return path
@@ -201,7 +220,6 @@ def _references(study: _Study, k: int, theta, folder: Path) -> dict:
     return {"refs": refs, "totals": totals}
 
 
-LABELS_FILE = "labels.json"     # in identify_at_truth: the labels and what they were made of
 
 
 def _labels_key(config: SweepConfig, theta, noisy: Path) -> str:
