@@ -33,9 +33,10 @@ log = logging.getLogger(__name__)
 
 # the strategy's whole interface in one place: its settings, problem and state types and its
 # iterations come from `levenberg`, the pre-fit from `surrogate`
-__all__ = ["DIAG_FLOOR", "LAMBDA_TRIALS", "ROUND_OFF", "STOP_REASONS", "Evaluation", "FitResult", "FitState",
-           "LeastSquaresSettings", "Problem", "central_difference", "fit", "gate", "iterate",
-           "lm_step", "prefit", "start_state", "starts_for", "sum_of_squares"]
+__all__ = ["DIAG_FLOOR", "LAMBDA_TRIALS", "ROUND_OFF", "STOP_REASONS", "Evaluation",
+           "FitResult", "FitState", "LeastSquaresSettings", "Problem", "central_difference",
+           "fit", "gate", "iterate", "lm_step", "prefit", "start_state", "starts_for",
+           "sum_of_squares"]
 
 
 @dataclasses.dataclass(frozen=True)

@@ -16,8 +16,9 @@ One iteration, for every active fit at once:
   3. the candidate of lowest sum of squares is taken where that drops (lam: its trial's / 3),
      else all are refused (lam x 64), and the Jacobian is kept for the next try.
 A fit stops ("converged") when a taken step lowered its criterion by less than `ftol` of it
-(or, while polishing, by less than its noise; or by less than `ROUND_OFF`), "stalled" after `patience` refused steps in a
-row, "diverged" when its Jacobian's simulations diverged, or at `iterations` ("iterations").
+(or, while polishing, by less than its noise; or by less than `ROUND_OFF`), "stalled" after
+`patience` refused steps in a row, "diverged" when its Jacobian's simulations diverged, or
+at `iterations` ("iterations").
 Its answer is the point of lowest criterion it visited.
 
 Moves must beat noise (`gate`). `Problem.noise` gives, per fit, the criterion's estimation
@@ -247,7 +248,8 @@ def start_state(u: np.ndarray, ev: Evaluation, settings: LeastSquaresSettings) -
     """The state before the first iteration of fits at `u` (N, P) evaluated as `ev`."""
     n = u.shape[0]
     crit = np.where(ev.diverged, np.inf, ev.criterion)
-    return FitState(u, sum_of_squares(ev.residuals), crit, np.full(n, settings.lambda0), np.zeros(n, int),
+    return FitState(u, sum_of_squares(ev.residuals), crit, np.full(n, settings.lambda0),
+                    np.zeros(n, int),
                     tuple("diverged" if not np.isfinite(c) else "" for c in crit), u.copy(),
                     crit.copy(), 0)
 

@@ -77,10 +77,7 @@ class Corrected:
         fit = np.asarray(fit, int)
         u = np.asarray(u, float)
         ev = in_box(self.surrogate)(u, self.owner[fit])
-        r_s = np.array(ev.residuals, float)
-        if r_s.shape[1] != self.curved.shape[0]:
-            raise ValueError(f"surrogate residuals of {r_s.shape[1]} values against the "
-                             f"problem's {self.curved.shape[0]}: not the same layout")
+        r_s = np.array(ev.residuals, float)       # its layout checked by __init__
         r = np.empty_like(r_s)
         for k in np.unique(fit):
             rows = fit == k

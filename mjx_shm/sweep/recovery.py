@@ -142,10 +142,8 @@ def _reference(config: SweepConfig, sim, theta, k: int, condition: str, noise: f
     level = noise if condition == "noisy" else 0.0
     signal_seed = None if condition == "same" else settings.signal_seed + SEED_STRIDE * (k + 1)
     path = folder / f"reference_{condition}.parquet"
-    key = hashlib.sha256(json.dumps({
-        "theta": [float(x) for x in np.asarray(theta, float)], "settings": repr(settings),
-        "seed": seed + k, "noise": level, "signal_seed": signal_seed},
-        sort_keys=True).encode()).hexdigest()
+    key = _inputs_key({"theta": theta, "settings": repr(settings), "seed": seed + k,
+                       "noise": level, "signal_seed": signal_seed})
     if path.is_file():
         try:
             if reference_lib.load_reference(path).meta.get(REFERENCE_KEY) == key:
@@ -220,18 +218,23 @@ def _references(study: _Study, k: int, theta, folder: Path) -> dict:
     return {"refs": refs, "totals": totals}
 
 
+def _inputs_key(parts: dict) -> str:
+    """A digest of what a stored reference or analysis was made of (`parts`: JSON values,
+    `theta` an array of the hidden set), to read it back only where they are the same."""
+    parts = parts | {"theta": [float(x) for x in np.asarray(parts["theta"], float)]}
+    return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()
 
 
 def _labels_key(config: SweepConfig, theta, noisy: Path) -> str:
     """What the labels at the truth depend on: the hidden set, the noisy reference's bytes,
     the simulation, criterion, free parameters and analysis settings (not the strategy, so a
     study run again with another strategy or its settings reuses them)."""
-    parts = {"theta": [float(x) for x in np.asarray(theta, float)],
-             "reference": hashlib.sha256(Path(noisy).read_bytes()).hexdigest(),
-             "simulation": repr(config.simulation), "criterion": repr(config.criterion),
-             "params": list(dict.fromkeys(n for g in config.pairs for n in g.names)),
-             "identify": repr(config.identify)}
-    return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()
+    return _inputs_key({"theta": theta,
+                        "reference": hashlib.sha256(Path(noisy).read_bytes()).hexdigest(),
+                        "simulation": repr(config.simulation),
+                        "criterion": repr(config.criterion),
+                        "params": list(dict.fromkeys(n for g in config.pairs for n in g.names)),
+                        "identify": repr(config.identify)})
 
 
 def _labels(config: SweepConfig, sim, theta, folder: Path, noisy: Path) -> dict[str, str]:
