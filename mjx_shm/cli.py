@@ -102,7 +102,13 @@ def main(argv: list[str] | None = None) -> int:
             if hasattr(args, "before_jax"):       # e.g. jax.distributed.initialize
                 args.before_jax(args)
             _float64_on_cpu()
-            return int(args.func(args) or 0)
+            code = int(args.func(args) or 0)
+            signum = interrupt.received()
+            if signum is not None:   # a library swallowed it in the last instants
+                interrupt.acknowledge()
+                _say(f"{prog}: interrupted")
+                return interrupt.exit_code(signum)
+            return code
         except BaseException as err:
             outcome = _outcome(err)
             if outcome is None:
@@ -117,6 +123,7 @@ def _outcome(err: BaseException) -> tuple[int, str] | None:
     SystemExit (argparse's own exits) and for errors that are bugs (their traceback)."""
     signum = interrupt.received()
     if isinstance(err, KeyboardInterrupt) or signum is not None:
+        interrupt.acknowledge()                   # taken: no more deliveries
         # Ctrl-C (130) or SIGTERM (143), whatever a library made of it: one line; a sweep's
         # message says where its saved results are
         text = one_line(err) if isinstance(err, KeyboardInterrupt) else ""

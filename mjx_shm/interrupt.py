@@ -16,6 +16,15 @@ Cython module then fails with an AttributeError, a nanobind one aborts the proce
 raises only outside such frames; inside one it asks for the signal again `RETRY_S` later
 (`signal.pthread_kill`), until it lands in an ordinary bytecode (the callback returned,
 the extension made).
+
+Even a raised one can be lost: a library may catch BaseException around an optional import
+and go on (trimesh, which `mujoco.mjx` imports, wraps scipy's that way), and the command
+then ran to its end with exit 0. So until the command has taken the interrupt
+(`acknowledge`, which the CLI calls where it reports it), a watchdog thread delivers the
+signal again every `RETRY_S`; each delivery raises again unless the interrupt is already
+being handled (an `Interrupted` in the exception being handled or its context: a cleanup
+in an `except` or `finally` block runs undisturbed). A second signal from outside still
+raises at once, as Ctrl-C twice does.
 """
 
 from __future__ import annotations
@@ -78,17 +87,90 @@ def _cannot_raise(frame) -> bool:
     return False
 
 
+class _Watchdog:
+    """Delivers the first signal again every `RETRY_S` until `stop` (the command took the
+    interrupt, or `handled` ended). Started with `handled`, before the heavy imports, so
+    that no thread is started inside a signal handler."""
+
+    def __init__(self) -> None:
+        self._armed = threading.Event()       # a signal was received
+        self._stopped = threading.Event()
+        self._lock = threading.Lock()
+        self.signum: int | None = None
+        self.pending = 0                      # deliveries of ours not yet handled
+        self._thread = threading.Thread(target=self._run, name="mjx-shm-interrupt",
+                                        daemon=True)
+        self._thread.start()
+
+    def arm(self, signum: int) -> None:
+        if self.signum is None:
+            self.signum = signum
+        self._armed.set()
+
+    def ours(self) -> bool:
+        """Whether the delivery being handled is one of the watchdog's (counted down)."""
+        with self._lock:
+            if self.pending:
+                self.pending -= 1
+                return True
+            return False
+
+    def stopped(self) -> bool:
+        return self._stopped.is_set()
+
+    def stop(self) -> None:
+        self._stopped.set()
+        self._armed.set()
+        if self._thread is not threading.current_thread():
+            self._thread.join()
+
+    def _run(self) -> None:
+        self._armed.wait()
+        main = threading.main_thread().ident
+        while not self._stopped.wait(RETRY_S):
+            with self._lock:
+                if self.pending:      # the last one not handled yet (a long C call)
+                    continue
+                self.pending = 1
+            signal.pthread_kill(main, self.signum)
+
+
+_watchdog: _Watchdog | None = None
+
+
+def _interrupt_in_flight() -> bool:
+    """Whether an `Interrupted` is being handled: the exception that an `except` or
+    `finally` block of the main thread is in, or one in its context chain (a library's
+    error or a `SweepInterrupted` made of it)."""
+    err, seen = sys.exc_info()[1], set()
+    while err is not None and id(err) not in seen:
+        if isinstance(err, Interrupted):
+            return True
+        seen.add(id(err))
+        err = err.__cause__ or err.__context__
+    return False
+
+
+def acknowledge() -> None:
+    """The command has taken the interrupt (it reports it now): no more deliveries."""
+    if _watchdog is not None:
+        _watchdog.stop()
+
+
 def handler(signum, frame) -> None:
-    """Raise `Interrupted`/`Terminated`, or, inside a frame that cannot take it, deliver the
-    signal again shortly."""
-    _received.append(signum)
-    if _cannot_raise(frame):
-        # a real signal to the main thread, so that a sleep or a lock wait it is in ends too
-        timer = threading.Timer(RETRY_S, signal.pthread_kill,
-                                (threading.main_thread().ident, signum))
-        timer.daemon = True
-        timer.start()
+    """Raise `Interrupted`/`Terminated`, or, inside a frame that cannot take it, leave it to
+    the watchdog's next delivery; a delivery of the watchdog's raises only where the
+    interrupt is not already being handled."""
+    watchdog = _watchdog
+    ours = watchdog is not None and watchdog.ours()
+    if not ours:
+        _received.append(signum)
+        if watchdog is not None:
+            watchdog.arm(signum)
+    elif watchdog.stopped() or _interrupt_in_flight():
         return
+    if _cannot_raise(frame):
+        return                      # the watchdog delivers it again
     raise _EXCEPTIONS.get(signum, Interrupted)()
 
 
@@ -123,11 +205,17 @@ def handled(restore: bool = True):
     """`handler` for SIGINT and SIGTERM while the block runs. After it, the previous handlers
     again (`restore`, for a host process: tests, a notebook), or, for the program itself, a
     handler that ends the process quietly during the interpreter's clean-up."""
+    global _watchdog
     _received.clear()
+    if threading.current_thread() is threading.main_thread():
+        _watchdog = _Watchdog()
     old = _install(handler)
     try:
         yield
     finally:
+        if _watchdog is not None:
+            _watchdog.stop()
+            _watchdog = None
         if restore:
             for signum, previous in old.items():
                 signal.signal(signum, previous)

@@ -116,6 +116,68 @@ def test_a_library_error_made_of_the_interrupt_is_reported_as_one(sigint_raises,
     assert capsys.readouterr().err == "mjx-shm sweep: interrupted\n"
 
 
+def test_an_interrupt_a_library_swallows_is_raised_again(sigint_raises):
+    """trimesh (imported by `mujoco.mjx`) catches BaseException around scipy's import and
+    goes on: the watchdog delivers the signal again, and it is raised after the swallow."""
+    with interrupt.handled():
+        t0 = time.monotonic()
+        with pytest.raises(interrupt.Interrupted):
+            try:
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(5)
+            except BaseException:       # as `except BaseException as E: wrapped = E`
+                pass
+            time.sleep(5)               # the delivery again ends this sleep
+        assert time.monotonic() - t0 < 2.5
+        interrupt.acknowledge()
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_a_cleanup_after_the_interrupt_runs_undisturbed(sigint_raises):
+    """While the interrupt is being handled (its `except` block, a `finally`, an error made
+    of it), the watchdog's deliveries raise nothing; a second signal from outside does."""
+    cleaned = []
+    with interrupt.handled():
+        try:
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(5)
+        except interrupt.Interrupted:
+            try:
+                raise ValueError("a library's error made of it")
+            except ValueError:
+                time.sleep(12 * interrupt.RETRY_S)      # a dozen deliveries
+            time.sleep(6 * interrupt.RETRY_S)
+            cleaned.append("done")
+            with pytest.raises(interrupt.Interrupted):
+                os.kill(os.getpid(), signal.SIGINT)        # Ctrl-C twice: now
+                time.sleep(5)
+        interrupt.acknowledge()
+        time.sleep(4 * interrupt.RETRY_S)                  # acknowledged: no more
+    assert cleaned == ["done"]
+
+
+def test_a_command_that_returned_after_a_swallowed_interrupt_reports_it(capsys,
+                                                                       monkeypatch,
+                                                                       sigint_raises):
+    """Where a library swallowed the signal and the command ended before the watchdog's
+    next delivery, the exit status is still 128 + the signal, with one line."""
+    def command(args):
+        try:
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(5)
+        except BaseException:
+            pass
+        return 0
+
+    class Parser:
+        def parse_args(self, argv):
+            return type("Args", (), {"command": "sweep", "func": staticmethod(command)})()
+
+    monkeypatch.setattr(cli, "build_parser", Parser)
+    assert cli.main(["sweep", "x.yaml"]) == 143
+    assert capsys.readouterr().err == "mjx-shm sweep: interrupted\n"
+
+
 # --- The entry point at several instants. ------------------------------------------------
 
 def _handler_installed(pid: int) -> bool:
