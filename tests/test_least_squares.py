@@ -286,8 +286,30 @@ def test_prefit_moves_only_what_the_surrogate_can_tell_then_the_rest():
     assert np.all(u[0, :, 1] == u0[0, 1])
     assert np.abs(p.space.to_theta(u[0, 0])[0] - OSC_TRUTH[0]) < 0.5
     u_rest, _, _ = ls.prefit(p, u0, PREFIT, free=free, rest=p)
-    np.testing.assert_array_equal(u_rest[:, :, 0], u[:, :, 0])
+    k0 = u.shape[1]                      # the starts' answers, then the rest starts' (4 + 4)
+    assert u_rest.shape == (1, k0 + surrogate_lib.rest_answers(PREFIT), 2)
+    np.testing.assert_array_equal(u_rest[:, :k0, 0], u[:, :, 0])
+    assert np.all(u_rest[:, k0:, 0] == u_rest[:, :1, 0])   # the best answer's, held
     np.testing.assert_allclose(p.space.to_theta(u_rest[0, 0]), OSC_TRUTH, rtol=1e-3)
+
+
+def test_the_other_parameters_starts_find_the_basin_the_local_fit_misses():
+    """The frequency is the parameter the pre-fit's surrogate does not tell (as lateral's
+    are): fitted locally from the start's 3 rad/s it stops in a local minimum; started from
+    random points on `rest` as well, the fit of that answer runs beside the local one and
+    wins. Without those starts (0) the answer stays in the local minimum (the control)."""
+    p = Oscillation(OSC_TRUTH)
+    u0 = p.space.to_u(np.array([3.0, 0.8]))
+    free = np.array([False, True])                        # the damping alone is "told"
+    off = dataclasses.replace(PREFIT, prefit_rest_starts=0)
+    control = ls.fit(p, u0, off, surrogate=p, surrogate_free=free, surrogate_rest=p)
+    assert len(control.u) == 1
+    assert abs(p.space.to_theta(control.best_u)[0] - OSC_TRUTH[0]) > 1.0
+    result = ls.fit(p, u0, PREFIT, surrogate=p, surrogate_free=free, surrogate_rest=p)
+    assert len(result.u) == 2                       # the local answer's fit and the starts'
+    assert "pre-fit, other parameters' starts" in result.started_from
+    np.testing.assert_allclose(p.space.to_theta(result.best_u), OSC_TRUTH, rtol=1e-4)
+    assert result.criterion[result.best] < control.criterion[control.best]
 
 
 # --- Steps along the corrected surrogate. ------------------------------------------------------

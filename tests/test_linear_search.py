@@ -157,6 +157,40 @@ def test_linear_evaluator_routes_motions(time_eval, linearizer):
     assert ev.fingerprint() != time_eval.fingerprint()
 
 
+# A fit's point (a 12 s twin of sweeps/thesis.yaml, hidden set 3 of the H100 study) where
+# five dampings sit at 0 and the linearised model has a mode growing ~1.4 e-folds per second
+GROWING = {"Swx": 274.626, "Dwx": 0.0, "Swy": 100000.0, "Dwy": 50.2071, "Swz": 1000.0,
+           "Dwz": 14.8676, "Strx": 1281.43, "Dtrx": 0.0, "Stry": 6968.76, "Dtry": 111.143,
+           "Strz": 76.564, "Dtrz": 98.457, "Shx": 1417.65, "Dhx": 0.0, "Shy": 9941.23,
+           "Dhy": 75.0, "Shz": 2250.43, "Dhz": 0.0, "Snx": 136.332, "Dnx": 0.0,
+           "Sny": 1583.62, "Dny": 9.87026, "Snz": 38.2013, "Dnz": 59.5696, "Swt": 34735.8,
+           "Dwt": 200.0, "Sp": 73212.4, "Ds": 56.9524, "Sto": 96165.1, "Dsb": 0.0,
+           "Sth": 76091.6, "Dss": 27.0478}
+
+
+@needs_cc
+def test_a_growing_linear_mode_is_refused_unless_the_surrogate_only_needs_its_shape(
+        time_eval, linearizer):
+    """`max_growth`: the evaluator of the linear method refuses a set whose linear mode grows
+    by more than e over the record; the steps' surrogate (infinite `max_growth`) keeps its
+    finite gains, those the same frequency response computed directly."""
+    theta = np.array([GROWING[n] for n in names.PARAM_NAMES])[None]
+    ss = linearizer.state_space(theta)
+    assert ss.at_rest[0] and ss.finite()[0]
+    assert ss.growth_rate()[0] * SETTINGS.duration > linear_search.MAX_GROWTH   # the premise
+    settings = dataclasses.replace(SETTINGS, method="linear")
+    strict, steady = (linear_search.LinearEvaluator(settings, time_eval.reference,
+                                                    simulation=time_eval.sim,
+                                                    linearizer=linearizer, max_growth=g)
+                      for g in (linear_search.MAX_GROWTH, float("inf")))
+    [(g_strict, bad_strict)] = strict.linear_gains([("vertical", theta)])
+    [(g_steady, bad_steady)] = steady.linear_gains([("vertical", theta)])
+    assert bad_strict.tolist() == [True] and np.isnan(g_strict.gain).all()
+    assert bad_steady.tolist() == [False]
+    want = linear.gains(ss, time_eval.freqs, ("vertical",))["vertical"]
+    np.testing.assert_allclose(g_steady.gain, want.gain, rtol=1e-12)
+
+
 @needs_cc
 def test_worker_processes_give_the_in_process_gains_and_band_only_its_bins(time_eval,
                                                                             linearizer):

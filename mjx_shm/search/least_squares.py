@@ -27,7 +27,7 @@ from mjx_shm.search.levenberg import (DIAG_FLOOR, LAMBDA_TRIALS, ROUND_OFF, STOP
                                       Evaluation, FitState, LeastSquaresSettings, Problem,
                                       central_difference, gate, iterate, lm_step, start_state,
                                       starts_for, sum_of_squares)
-from mjx_shm.search.surrogate import CorrectedSteps, prefit, prefit_starts
+from mjx_shm.search.surrogate import CorrectedSteps, prefit, prefit_starts, rest_answers
 
 log = logging.getLogger(__name__)
 
@@ -35,7 +35,8 @@ log = logging.getLogger(__name__)
 # iterations come from `levenberg`, the pre-fit from `surrogate`
 __all__ = ["DIAG_FLOOR", "LAMBDA_TRIALS", "ROUND_OFF", "STOP_REASONS", "Evaluation",
            "FitResult", "FitState", "LeastSquaresSettings", "Problem", "central_difference",
-           "fit", "gate", "iterate", "lm_step", "prefit", "start_state", "starts_for",
+           "fit", "gate", "iterate", "lm_step", "prefit", "rest_fits", "start_state",
+           "starts_for",
            "sum_of_squares"]
 
 
@@ -70,12 +71,20 @@ class FitResult:
         return self.u[self.best]
 
 
+def rest_fits(settings: LeastSquaresSettings, free, rest) -> int:
+    """Fits per start that the other parameters' starts of the pre-fit add (0 or 1): one where
+    there are such parameters, a surrogate of them (`rest`) and `prefit_rest_starts` > 1."""
+    return int(rest is not None and free is not None and not np.all(free)
+               and rest_answers(settings) > 0)
+
+
 def fit(problem: Problem, u0: np.ndarray, settings: LeastSquaresSettings = LeastSquaresSettings(),
         on_iteration: Callable[[FitState], None] | None = None,
         state: FitState | None = None, surrogate: Problem | None = None,
         surrogate_free: np.ndarray | None = None,
         surrogate_rest: Problem | None = None,
-        surrogate_rows: np.ndarray | None = None) -> FitResult:
+        surrogate_rows: np.ndarray | None = None,
+        surrogate_along: Problem | None = None) -> FitResult:
     """The whole strategy (module docstring) from `u0`: (P,) one start (and the settings'
     random ones) or (N, P) one start per fit (a recovery study: fit i against reference i).
 
@@ -85,7 +94,9 @@ def fit(problem: Problem, u0: np.ndarray, settings: LeastSquaresSettings = Least
     pre-fit's answers and the start. `surrogate_free` (P,) bool, `surrogate_rest`: `prefit`'s
     `free` and `rest`. With `surrogate_steps` > 0 the iterations also step along
     `surrogate_rest` (else `surrogate`), whose residuals must be laid out as the problem's,
-    its curvature used for the residuals `surrogate_rows` (`iterate`).
+    its curvature used for the residuals `surrogate_rows` (`iterate`); `surrogate_along`,
+    where given, is the model of those steps instead (the same residuals, e.g. with a
+    growing linear mode not refused).
     """
     space = problem.space
     u0 = np.asarray(u0, dtype=float)
@@ -93,7 +104,8 @@ def fit(problem: Problem, u0: np.ndarray, settings: LeastSquaresSettings = Least
     if surrogate is not None and settings.prefit_starts >= 1:
         origin = space.clip_u(np.atleast_2d(u0))                         # (N0, P)
         count = settings.starts if u0.ndim == 1 else 1
-        count = min(count, -(-settings.prefit_starts // 4) + 1)
+        count = min(count, -(-settings.prefit_starts // 4) + 1) + rest_fits(
+            settings, surrogate_free, surrogate_rest)
         u_start = np.repeat(origin, count, axis=0)        # the gate's start: the given one
         if state is None:                                 # (a resumed run's pre-fit is done)
             state, started_from, c_pre, n_rows, pre_rows = prefit_starts(
@@ -108,7 +120,8 @@ def fit(problem: Problem, u0: np.ndarray, settings: LeastSquaresSettings = Least
     zero = np.zeros(n)
     # the steps along the surrogate need its residuals laid out as the problem's: every
     # motion's (`surrogate_rest` where given), and not the problem itself
-    model = surrogate_rest if surrogate_rest is not None else surrogate
+    model = next((m for m in (surrogate_along, surrogate_rest, surrogate) if m is not None),
+                 None)
     along = (CorrectedSteps(model, settings, surrogate_rows)
              if settings.surrogate_steps and model is not None and model is not problem
              else None)

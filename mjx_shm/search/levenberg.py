@@ -73,6 +73,11 @@ class LeastSquaresSettings:
         and prefit_starts - 1 random points; 0: no pre-fit.
       prefit_iterations: the pre-fit's iterations (a third of them for every start, the rest
         for the best quarter).
+      prefit_rest_starts: starts of the other parameters (those the pre-fit's surrogate does
+        not tell, e.g. lateral) on every motion's linearised model, around the pre-fit's best
+        answer; with > 1, each start also gives a fit from their best answer, side by side
+        with the fit from the local one, the better wins (`search.surrogate`). 0 or 1: the
+        local fit of them alone.
       surrogate_steps: per iteration, Levenberg-Marquardt iterations on the surrogate
         corrected to the problem's residuals and Jacobian at the fit's point
         (`search.surrogate`); each of their points is one more candidate of the iteration.
@@ -92,6 +97,7 @@ class LeastSquaresSettings:
     polish: int = 2
     prefit_starts: int = 16
     prefit_iterations: int = 30
+    prefit_rest_starts: int = 16
     surrogate_steps: int = 4
 
     def __post_init__(self):
@@ -102,13 +108,14 @@ class LeastSquaresSettings:
                   "noise_draws": self.noise_draws >= 0, "noise_factor": self.noise_factor >= 0,
                   "polish": self.polish >= 0, "prefit_starts": self.prefit_starts >= 0,
                   "prefit_iterations": self.prefit_iterations >= 1,
+                  "prefit_rest_starts": self.prefit_rest_starts >= 0,
                   "surrogate_steps": self.surrogate_steps >= 0}
         bad = [k for k, ok in checks.items() if not ok]
         if bad:
             raise ValueError(f"least_squares: {', '.join(bad)} out of range "
                              f"(iterations, patience, starts, prefit_iterations >= 1; step, lambda0, "
                              f"max_step > 0; ftol, noise_draws, noise_factor, polish, "
-                             f"prefit_starts, surrogate_steps >= 0)")
+                             f"prefit_starts, prefit_rest_starts, surrogate_steps >= 0)")
 
 
 class Evaluation(NamedTuple):

@@ -52,15 +52,21 @@ class LinearEvaluator(SimEvaluator):
       response's cost; 78 of 500 bins for sweeps/thesis.yaml).
     pool: a `linear_pool.LinearPool` that linearises the sets in worker processes (default:
       this process, on the linearizer's threads).
+    max_growth: e-folds over the record above which a linear mode counts as diverged
+      (`MAX_GROWTH`). Infinite for a surrogate whose values are corrected to the records
+      (`search.surrogate.Corrected`): there the frequency response of a slowly growing mode
+      is still a smooth function of the parameters, and only its curvature is used.
     """
 
     def __init__(self, settings, reference, criterion: str = "new", g_ref: float | None = None,
                  band=BAND, simulation=None, linearizer: linear.Linearizer | None = None,
-                 band_only: bool = False, pool: LinearPool | None = None):
+                 band_only: bool = False, pool: LinearPool | None = None,
+                 max_growth: float = MAX_GROWTH):
         super().__init__(settings, reference, criterion=criterion, g_ref=g_ref, band=band,
                          simulation=simulation)
         self.band_only = bool(band_only)
         self.pool = pool
+        self.max_growth = float(max_growth)
         self.linear_motions = tuple(settings.linear_motions)
         self.linearizer = linearizer or linear.Linearizer(settings.sim_config())
         self._band_mask = np.asarray(spectra.band_mask(self.freqs, *self.band))
@@ -84,13 +90,13 @@ class LinearEvaluator(SimEvaluator):
         if self.pool is not None:
             try:
                 by_motion, bad = self.pool.gains(unique, self.freqs, motions, mask,
-                                                 self.settings.duration, MAX_GROWTH)
+                                                 self.settings.duration, self.max_growth)
             except PoolUnavailable as err:
                 _log.warning("linear model: %s; linearising in this process from now on", err)
                 self.pool = None
         if by_motion is None:
             by_motion, bad = sets_gains(self.linearizer, unique, self.freqs, motions, mask,
-                                        self.settings.duration, MAX_GROWTH)
+                                        self.settings.duration, self.max_growth)
         if bad.any():
             _log.warning("linear model: %d of %d parameter sets not at rest after settling, "
                          "not finite, or unstable (a mode grows by more than e over %g s); "

@@ -162,39 +162,15 @@ class StartsOf:
         return np.zeros(len(u))
 
 
-def prefit(surrogate: Problem, u_start: np.ndarray, settings: LeastSquaresSettings,
-           free: np.ndarray | None = None, rest: Problem | None = None
-           ) -> tuple[np.ndarray, np.ndarray, int]:
-    """The pre-fit of N fits on `surrogate` (module docstring).
-
-    Args:
-      surrogate: a cheap `Problem` of the same space and fits.
-      u_start: (N, P) each fit's start.
-      settings: `prefit_starts` S >= 1, `prefit_iterations`, `seed`, and the iterations' own.
-      free: (P,) bool, the parameters the surrogate can tell (default all): only they are
-        drawn at random and moved; the others keep each fit's start values.
-      rest: a surrogate that also sees the other parameters (e.g. every motion's gains, where
-        `surrogate` has only those the linearised model serves well): after the starts, the
-        answers' other parameters are fitted on it, a third of `prefit_iterations`, the free
-        ones held (local: their basins are chosen already).
-
-    Returns:
-      (u (N, K, P), criterion (N, K), rows sent): each fit's K = ceil(S / 4) best answers,
-      best first, and their surrogate criteria.
-    """
-    space = surrogate.space
-    u_start = space.clip_u(np.atleast_2d(np.asarray(u_start, float)))
-    n, p = u_start.shape
-    s = settings.prefit_starts
-    # the random starts are the same for every fit (seed + 1: not `starts_for`'s draws)
-    free = np.ones(p, bool) if free is None else np.asarray(free, bool)
-    extra = space.draw(np.random.default_rng(settings.seed + 1), s - 1, margin=0.0)
-    extra = np.where(free, extra[None], u_start[:, None])                  # (N, S - 1, P)
-    u = np.concatenate([u_start[:, None], extra], axis=1)
+def _halving(surrogate: Problem, u: np.ndarray, settings: LeastSquaresSettings,
+             free: np.ndarray, keep: int) -> tuple[np.ndarray, np.ndarray, int, int]:
+    """Starts u (N, S, P) of N fits on `surrogate`, the parameters `free` (P,) moved: a third
+    of `prefit_iterations` for all, the rest for each fit's best `keep`. Returns (u (N, keep,
+    P) best first, criterion (N, keep), rows sent, iterations of the last round)."""
+    n, _, p = u.shape
     first = max(1, settings.prefit_iterations // 3)
-    keep = -(-s // 4)
-    rows = 0
-    for iterations in (first, settings.prefit_iterations - first):    # all starts, the best
+    rows, crit, ran = 0, None, 0
+    for iterations in (first, settings.prefit_iterations - first):
         if iterations < 1:
             continue
         rows_now = n * u.shape[1]
@@ -207,38 +183,114 @@ def prefit(surrogate: Problem, u_start: np.ndarray, settings: LeastSquaresSettin
         order = np.argsort(crit, axis=1, kind="stable")[:, :keep]
         u = last.best_u.reshape(n, -1, p)[np.arange(n)[:, None], order]
         crit = np.take_along_axis(crit, order, axis=1)
+        ran = iterations
         log.info("least squares: pre-fit, %d iteration(s) of %d start(s) per fit, the best %d "
                  "kept; best surrogate criterion %s", iterations, last.u.shape[0] // n, keep,
                  " ".join(f"{c:.4g}" for c in crit[:, 0]))
-    if rest is not None and not free.all():
-        last, _, sent = iterate(StartsOf(rest, keep), u.reshape(-1, p), settings,
-                                np.zeros(n * keep), first,
-                                free=np.broadcast_to(~free, (n * keep, p)), level=logging.DEBUG)
+    return u, crit, rows, ran
+
+
+def prefit(surrogate: Problem, u_start: np.ndarray, settings: LeastSquaresSettings,
+           free: np.ndarray | None = None, rest: Problem | None = None
+           ) -> tuple[np.ndarray, np.ndarray, int]:
+    """The pre-fit of N fits on `surrogate` (module docstring).
+
+    Args:
+      surrogate: a cheap `Problem` of the same space and fits.
+      u_start: (N, P) each fit's start.
+      settings: `prefit_starts` S >= 1, `prefit_iterations`, `prefit_rest_starts`, `seed`,
+        and the iterations' own.
+      free: (P,) bool, the parameters the surrogate can tell (default all): only they are
+        drawn at random and moved; the others keep each fit's start values.
+      rest: a surrogate that also sees the other parameters (e.g. every motion's gains, where
+        `surrogate` has only those the linearised model serves well): after the starts, the
+        answers' other parameters are fitted on it, a third of `prefit_iterations`, the free
+        ones held, from the start's values (local). With `prefit_rest_starts` R > 1, the best
+        answer's other parameters are also fitted from R - 1 random points and that local
+        answer, the best quarter kept (`_halving`): the basin of the other parameters is
+        then chosen on `rest` too, where the local fit may stay in the start's.
+
+    Returns:
+      (u (N, K, P), criterion (N, K), rows sent): each fit's answers, best first: the
+      K0 = ceil(S / 4) answers of the starts, then, with R > 1, the ceil(R / 4) answers of the
+      other parameters' starts (`rest_answers` tells how many); and the surrogate criteria
+      of the K0 (the others repeat the best's).
+    """
+    space = surrogate.space
+    u_start = space.clip_u(np.atleast_2d(np.asarray(u_start, float)))
+    n, p = u_start.shape
+    s = settings.prefit_starts
+    # the random starts are the same for every fit (seed + 1: not `starts_for`'s draws)
+    free = np.ones(p, bool) if free is None else np.asarray(free, bool)
+    extra = space.draw(np.random.default_rng(settings.seed + 1), s - 1, margin=0.0)
+    extra = np.where(free, extra[None], u_start[:, None])                  # (N, S - 1, P)
+    u = np.concatenate([u_start[:, None], extra], axis=1)
+    keep = -(-s // 4)
+    u, crit, rows, _ = _halving(surrogate, u, settings, free, keep)
+    if rest is None or free.all():
+        return u, crit, rows
+    first = max(1, settings.prefit_iterations // 3)
+    last, _, sent = iterate(StartsOf(rest, keep), u.reshape(-1, p), settings,
+                            np.zeros(n * keep), first,
+                            free=np.broadcast_to(~free, (n * keep, p)), level=logging.DEBUG)
+    rows += sent
+    u = last.best_u.reshape(n, keep, p)
+    log.info("least squares: pre-fit, %d iteration(s) of the other %d parameter(s) on all "
+             "the motions", first, int((~free).sum()))
+    r = settings.prefit_rest_starts
+    if r > 1:
+        # the other parameters' starts around the best answer (seed + 2: not the draws above)
+        draws = space.draw(np.random.default_rng(settings.seed + 2), r - 1, margin=0.0)
+        around = np.where(~free, draws[None], u[:, :1])                    # (N, R - 1, P)
+        u_rest, _, sent, _ = _halving(rest, np.concatenate([u[:, :1], around], axis=1),
+                                      settings, ~free, rest_answers(settings))
         rows += sent
-        u = last.best_u.reshape(n, keep, p)
-        log.info("least squares: pre-fit, %d iteration(s) of the other %d parameter(s) on all "
-                 "the motions", first, int((~free).sum()))
+        u = np.concatenate([u, u_rest], axis=1)
+        crit = np.concatenate([crit, np.repeat(crit[:, :1], u_rest.shape[1], axis=1)], axis=1)
     return u, crit, rows
 
 
+def rest_answers(settings: LeastSquaresSettings) -> int:
+    """How many answers of the other parameters' starts `prefit` adds (0 without them)."""
+    r = settings.prefit_rest_starts
+    return -(-r // 4) if r > 1 else 0
+
+
 def prefit_starts(problem: Problem, surrogate: Problem, origin: np.ndarray, count: int,
-                   settings: LeastSquaresSettings, free: np.ndarray | None,
-                   rest: Problem | None):
+                  settings: LeastSquaresSettings, free: np.ndarray | None,
+                  rest: Problem | None):
     """Each fit's `count` starts for the iterations on `problem`: of its start and its
-    pre-fit's answers, the lowest criteria on `problem` itself (one batch).
+    pre-fit's answers, the lowest criteria on `problem` itself (one batch). Where the pre-fit
+    also started the other parameters from random points (`prefit_rest_starts`) and `count`
+    >= 2, the best of those answers and the best of the others are both among them: a
+    criterion at a start does not tell which basin leads lower (on the linearised lateral
+    gains either choice alone misled in some hidden sets, docs/search.md), the iterations on
+    the problem do, and the better fit wins.
 
     Returns: (FitState of the N * count starts, their labels, pre-fit criteria (N,), rows
     sent to the problem, rows sent to the surrogate)."""
     n, p = origin.shape
     u_pre, c_pre, pre_rows = prefit(surrogate, origin, settings, free, rest)
+    others = (rest_answers(settings) if rest is not None and free is not None
+              and not np.all(free) else 0)
     cand = np.concatenate([u_pre, origin[:, None]], axis=1)                 # (N, K + 1, P)
     width = cand.shape[1]
+    group = np.zeros(width, int)               # 0: the starts' answers and the start itself
+    group[width - 1 - others:width - 1] = 1    # 1: the other parameters' starts
     ev = problem.evaluate(cand.reshape(-1, p), np.repeat(np.arange(n), width))
     crit = np.where(ev.diverged, np.inf, ev.criterion).reshape(n, width)
-    pick = np.argsort(crit, axis=1, kind="stable")[:, :count]              # (N, count)
+    pick = np.empty((n, count), int)
+    for i in range(n):
+        order = list(np.argsort(crit[i], kind="stable"))
+        first = ([next(j for j in order if group[j] == g) for g in (0, 1)]
+                 if others and count >= 2 else [])
+        first = sorted(first, key=order.index)
+        pick[i] = (first + [j for j in order if j not in first])[:count]
     flat = (np.arange(n)[:, None] * width + pick).reshape(-1)
     chosen = Evaluation(np.asarray(ev.residuals)[flat], np.asarray(ev.criterion)[flat],
                         np.asarray(ev.diverged)[flat])
-    labels = tuple("start" if j == width - 1 else "pre-fit" for j in pick.reshape(-1))
+    labels = tuple("start" if j == width - 1 else
+                   "pre-fit, other parameters' starts" if group[j] else "pre-fit"
+                   for j in pick.reshape(-1))
     state = start_state(cand.reshape(-1, p)[flat], chosen, settings)
     return state, labels, c_pre[:, 0], n * width, pre_rows

@@ -110,7 +110,8 @@ def _file_hash(path: Path | None) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest() if path else ""
 
 
-LATER_OFF = ("surrogate_steps",)     # least-squares settings hashed only where not 0
+LATER_OFF = ("surrogate_steps", "prefit_rest_starts")   # least-squares settings hashed
+# only where not 0
 
 
 TOP_KEYS = ("name", "reference", "start", "simulation", "criterion", "pairs", "loop", "batch",

@@ -19,7 +19,7 @@ import dataclasses
 import json
 import logging
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, NamedTuple, Sequence
 
 import numpy as np
 
@@ -150,7 +150,29 @@ class GainsProblem:
                          for t, k in zip(total, ok)])
 
 
-def linear_surrogate(evaluator, problem: GainsProblem, criterion: str, g_ref, pairs):
+class LinearSurrogate(NamedTuple):
+    """The linearised model's problems for a least-squares fit (`linear_surrogate`).
+
+    surrogate: the served motions' residuals (None: no pre-fit); free: (P,) bool, the
+    parameters of the served motions' pairs; rest: every motion's residuals (None where the
+    served motions are all); along: every motion's residuals for the steps along the
+    linearised model, a growing linear mode not refused (`LinearEvaluator.max_growth`); rows:
+    (R,) bool, the problem's residuals of the served motions; close: ends what it started.
+    """
+
+    surrogate: GainsProblem | None
+    free: np.ndarray | None
+    rest: GainsProblem | None
+    along: GainsProblem | None
+    rows: np.ndarray | None
+    close: Callable[[], None]
+
+
+NO_SURROGATE = LinearSurrogate(None, None, None, None, None, lambda: None)
+
+
+def linear_surrogate(evaluator, problem: GainsProblem, criterion: str, g_ref,
+                     pairs) -> LinearSurrogate:
     """The pre-fit's surrogate of `problem` (`search.surrogate.prefit`): the residuals of the
     motions the linearised model serves (`simulation.linear_motions`, by default fore-aft and
     vertical; docs/linear.md) with their gains from it (`search.linear.LinearEvaluator`),
@@ -166,11 +188,14 @@ def linear_surrogate(evaluator, problem: GainsProblem, criterion: str, g_ref, pa
     The other parameters are then fitted on every motion's linearised gains (`rest`: lateral
     included, where it is the small-amplitude limit), their basins no longer in question.
 
-    Returns: (surrogate, free (P,) bool, rest, rows, close): rows (R,) bool the problem's
-    residuals of the served motions (whose curvature the steps along `rest` use,
-    `search.surrogate.CorrectedSteps`); close() ends what it started. The surrogate is None
-    where no motion is served or the linearised model cannot be built (no C compiler for its
-    settling, with a warning): the fit then starts from the start set alone.
+    The steps along the linearised model (`along`) take its curvature only, its values being
+    corrected to the records at the fit's point: there a slowly growing linear mode (a set
+    with several dampings at 0 has one where the records still have a steady state) does not
+    make its gains useless, so it is not refused as in the pre-fit.
+
+    Returns `NO_SURROGATE` where no motion is served or the linearised model cannot be built
+    (no C compiler for its settling, with a warning): the fit then starts from the start set
+    alone.
     """
     served = tuple(m for m in problem.motions if m in evaluator.settings.linear_motions)
     by_motion = {n: g.motion for g in pairs for n in g.names}
@@ -179,10 +204,11 @@ def linear_surrogate(evaluator, problem: GainsProblem, criterion: str, g_ref, pa
         log.info("least squares: no pre-fit (none of the motions %s is in "
                  "simulation.linear_motions %s)", ", ".join(problem.motions),
                  ", ".join(evaluator.settings.linear_motions))
-        return None, None, None, None, lambda: None
+        return NO_SURROGATE
     rows = problem.layouts[0].channels["motion"].isin(served).to_numpy()
     if isinstance(evaluator, LinearEvaluator) and served == problem.motions:
-        return problem, free, None, rows, lambda: None   # the problem is the linearised model
+        # the problem is the linearised model
+        return LinearSurrogate(problem, free, None, None, rows, lambda: None)
     settings = dataclasses.replace(evaluator.settings, method="linear",
                                    linear_motions=problem.motions)
     try:
@@ -192,11 +218,17 @@ def linear_surrogate(evaluator, problem: GainsProblem, criterion: str, g_ref, pa
     except NativeUnavailable as err:
         log.warning("least squares: no pre-fit on the linearised model (%s); the fit starts "
                     "from the start set alone", err)
-        return None, None, None, None, lambda: None
-    surrogate, rest = (GainsProblem(linear, problem.space, problem.base, problem.references,
-                                    problem.fit_reference, motions, criterion, g_ref,
-                                    band=evaluator.band) for motions in (served, problem.motions))
-    return surrogate, free, rest, rows, linear.linearizer.close
+        return NO_SURROGATE
+    steady = LinearEvaluator(settings, evaluator.reference, criterion=criterion, g_ref=g_ref,
+                             band=evaluator.band, simulation=evaluator.sim, band_only=True,
+                             pool=linear.pool, linearizer=linear.linearizer,
+                             max_growth=float("inf"))
+    surrogate, rest, along = (GainsProblem(ev, problem.space, problem.base, problem.references,
+                                           problem.fit_reference, motions, criterion, g_ref,
+                                           band=evaluator.band)
+                              for ev, motions in ((linear, served), (linear, problem.motions),
+                                                  (steady, problem.motions)))
+    return LinearSurrogate(surrogate, free, rest, along, rows, linear.linearizer.close)
 
 
 def _snapped(space: LogSpace, theta: np.ndarray) -> np.ndarray:
@@ -252,7 +284,10 @@ def fit_sweep(config, evaluator, store, start: np.ndarray, cache: NodeCache,
     # the identifiability analysis then say which values that noise leaves undetermined).
     relation = excitation_lib.reference_relation(evaluator.reference, evaluator.settings)
     draws = settings.noise_draws if relation != "same" else 0
-    problem = GainsProblem(evaluator, space, start, [evaluator.reference], np.zeros(n_fits, int),
+    # every fit fits the one reference (the pre-fit's other parameters' starts may add a fit
+    # per start, `least_squares.rest_fits`)
+    problem = GainsProblem(evaluator, space, start, [evaluator.reference],
+                           np.zeros(n_fits + 1, int),
                            motions, config.criterion.name, config.criterion.g_ref,
                            noise_draws=draws, cache=cache, fingerprint=fp)
     key = f"{config.definition_hash()}|{fp}"
@@ -293,22 +328,22 @@ def fit_sweep(config, evaluator, store, start: np.ndarray, cache: NodeCache,
              f"{draws} excitation draws for the criterion's noise" if draws else
              "no noise draws (the reference shares the model's excitation)" if relation == "same"
              else "no noise draws")
-    surrogate, free, rest, rows, close = (
-        linear_surrogate(evaluator, problem, config.criterion.name, config.criterion.g_ref,
-                         config.pairs)
-        if settings.prefit_starts or settings.surrogate_steps
-        else (None, None, None, None, lambda: None))
+    linear = (linear_surrogate(evaluator, problem, config.criterion.name,
+                               config.criterion.g_ref, config.pairs)
+              if settings.prefit_starts or settings.surrogate_steps else NO_SURROGATE)
+    surrogate = linear.surrogate
     if surrogate is not None and resumed is None and settings.prefit_starts:
         log.info("least squares: pre-fit of %d start(s) on the linearised model's %s gains "
                  "(%d of %d parameters)", settings.prefit_starts,
-                 " and ".join(surrogate.motions), int(free.sum()), space.size)
+                 " and ".join(surrogate.motions), int(linear.free.sum()), space.size)
     try:
         result = least_squares.fit(problem, u0, dataclasses.replace(settings, noise_draws=draws),
                                    on_iteration=on_iteration, state=resumed,
-                                   surrogate=surrogate, surrogate_free=free,
-                                   surrogate_rest=rest, surrogate_rows=rows)
+                                   surrogate=surrogate, surrogate_free=linear.free,
+                                   surrogate_rest=linear.rest, surrogate_rows=linear.rows,
+                                   surrogate_along=linear.along)
     finally:
-        close()
+        linear.close()
     theta = _snapped(space, space.embed(result.best_u, start))
     if not np.array_equal(theta, passes[-1].theta):              # the gate's answer
         record(theta, len(passes))
