@@ -287,7 +287,7 @@ def test_prefit_moves_only_what_the_surrogate_can_tell_then_the_rest():
     assert np.abs(p.space.to_theta(u[0, 0])[0] - OSC_TRUTH[0]) < 0.5
     u_rest, _, _ = ls.prefit(p, u0, PREFIT, free=free, rest=p)
     k0 = u.shape[1]                      # the starts' answers, then the rest starts' (4 + 4)
-    assert u_rest.shape == (1, k0 + surrogate_lib.rest_answers(PREFIT), 2)
+    assert u_rest.shape == (1, k0 + surrogate_lib.rest_answers(PREFIT, free, p), 2)
     np.testing.assert_array_equal(u_rest[:, :k0, 0], u[:, :, 0])
     assert np.all(u_rest[:, k0:, 0] == u_rest[:, :1, 0])   # the best answer's, held
     np.testing.assert_allclose(p.space.to_theta(u_rest[0, 0]), OSC_TRUTH, rtol=1e-3)

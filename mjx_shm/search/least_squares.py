@@ -74,8 +74,7 @@ class FitResult:
 def rest_fits(settings: LeastSquaresSettings, free, rest) -> int:
     """Fits per start that the other parameters' starts of the pre-fit add (0 or 1): one where
     there are such parameters, a surrogate of them (`rest`) and `prefit_rest_starts` > 1."""
-    return int(rest is not None and free is not None and not np.all(free)
-               and rest_answers(settings) > 0)
+    return int(rest_answers(settings, free, rest) > 0)
 
 
 def fit(problem: Problem, u0: np.ndarray, settings: LeastSquaresSettings = LeastSquaresSettings(),

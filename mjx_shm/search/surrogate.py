@@ -163,13 +163,13 @@ class StartsOf:
 
 
 def _halving(surrogate: Problem, u: np.ndarray, settings: LeastSquaresSettings,
-             free: np.ndarray, keep: int) -> tuple[np.ndarray, np.ndarray, int, int]:
+             free: np.ndarray, keep: int) -> tuple[np.ndarray, np.ndarray, int]:
     """Starts u (N, S, P) of N fits on `surrogate`, the parameters `free` (P,) moved: a third
     of `prefit_iterations` for all, the rest for each fit's best `keep`. Returns (u (N, keep,
-    P) best first, criterion (N, keep), rows sent, iterations of the last round)."""
+    P) best first, criterion (N, keep), rows sent)."""
     n, _, p = u.shape
     first = max(1, settings.prefit_iterations // 3)
-    rows, crit, ran = 0, None, 0
+    rows, crit = 0, None
     for iterations in (first, settings.prefit_iterations - first):
         if iterations < 1:
             continue
@@ -183,11 +183,10 @@ def _halving(surrogate: Problem, u: np.ndarray, settings: LeastSquaresSettings,
         order = np.argsort(crit, axis=1, kind="stable")[:, :keep]
         u = last.best_u.reshape(n, -1, p)[np.arange(n)[:, None], order]
         crit = np.take_along_axis(crit, order, axis=1)
-        ran = iterations
         log.info("least squares: pre-fit, %d iteration(s) of %d start(s) per fit, the best %d "
                  "kept; best surrogate criterion %s", iterations, last.u.shape[0] // n, keep,
                  " ".join(f"{c:.4g}" for c in crit[:, 0]))
-    return u, crit, rows, ran
+    return u, crit, rows
 
 
 def prefit(surrogate: Problem, u_start: np.ndarray, settings: LeastSquaresSettings,
@@ -226,7 +225,7 @@ def prefit(surrogate: Problem, u_start: np.ndarray, settings: LeastSquaresSettin
     extra = np.where(free, extra[None], u_start[:, None])                  # (N, S - 1, P)
     u = np.concatenate([u_start[:, None], extra], axis=1)
     keep = -(-s // 4)
-    u, crit, rows, _ = _halving(surrogate, u, settings, free, keep)
+    u, crit, rows = _halving(surrogate, u, settings, free, keep)
     if rest is None or free.all():
         return u, crit, rows
     first = max(1, settings.prefit_iterations // 3)
@@ -237,23 +236,29 @@ def prefit(surrogate: Problem, u_start: np.ndarray, settings: LeastSquaresSettin
     u = last.best_u.reshape(n, keep, p)
     log.info("least squares: pre-fit, %d iteration(s) of the other %d parameter(s) on all "
              "the motions", first, int((~free).sum()))
-    r = settings.prefit_rest_starts
-    if r > 1:
+    answers = rest_answers(settings, free, rest)
+    if answers:
         # the other parameters' starts around the best answer (seed + 2: not the draws above)
-        draws = space.draw(np.random.default_rng(settings.seed + 2), r - 1, margin=0.0)
+        draws = space.draw(np.random.default_rng(settings.seed + 2),
+                           settings.prefit_rest_starts - 1, margin=0.0)
         around = np.where(~free, draws[None], u[:, :1])                    # (N, R - 1, P)
-        u_rest, _, sent, _ = _halving(rest, np.concatenate([u[:, :1], around], axis=1),
-                                      settings, ~free, rest_answers(settings))
+        u_rest, _, sent = _halving(rest, np.concatenate([u[:, :1], around], axis=1),
+                                   settings, ~free, answers)
         rows += sent
         u = np.concatenate([u, u_rest], axis=1)
         crit = np.concatenate([crit, np.repeat(crit[:, :1], u_rest.shape[1], axis=1)], axis=1)
     return u, crit, rows
 
 
-def rest_answers(settings: LeastSquaresSettings) -> int:
-    """How many answers of the other parameters' starts `prefit` adds (0 without them)."""
+def rest_answers(settings: LeastSquaresSettings, free: np.ndarray | None,
+                 rest: Problem | None) -> int:
+    """How many answers of the other parameters' starts `prefit` adds: ceil(R / 4) for
+    `prefit_rest_starts` R > 1 where there are other parameters (`free` (P,) not all True)
+    and a surrogate of them (`rest`), else 0."""
     r = settings.prefit_rest_starts
-    return -(-r // 4) if r > 1 else 0
+    if rest is None or free is None or np.all(free) or r <= 1:
+        return 0
+    return -(-r // 4)
 
 
 def prefit_starts(problem: Problem, surrogate: Problem, origin: np.ndarray, count: int,
@@ -271,8 +276,7 @@ def prefit_starts(problem: Problem, surrogate: Problem, origin: np.ndarray, coun
     sent to the problem, rows sent to the surrogate)."""
     n, p = origin.shape
     u_pre, c_pre, pre_rows = prefit(surrogate, origin, settings, free, rest)
-    others = (rest_answers(settings) if rest is not None and free is not None
-              and not np.all(free) else 0)
+    others = rest_answers(settings, free, rest)
     cand = np.concatenate([u_pre, origin[:, None]], axis=1)                 # (N, K + 1, P)
     width = cand.shape[1]
     group = np.zeros(width, int)               # 0: the starts' answers and the start itself
