@@ -18,7 +18,7 @@
 #   recover   `mjx-shm recover` on sweeps/thesis.yaml (all 32 parameters, 40 s records): one
 #             hidden set (RECOVER_HIDDEN), noise-free with the fit's own excitation, the
 #             strategies of RECOVER_STRATEGIES (default least_squares), to RECOVER_TIMEOUT s
-#             (default 540; ~5 min a least-squares fit, ~4 min a pair-wise one on an H100);
+#             (default 500; ~5 min a least-squares fit, ~4 min a pair-wise one on an H100);
 #             RECOVER_HIDDEN > 1 sets run side by side (--side-by-side RECOVER_HIDDEN: their
 #             simulations in shared batches), RECOVER_FLAGS replaces the default
 #             "--no-labels --no-identify"
@@ -98,20 +98,24 @@ recovery)
 recover|recover8)
     # the study runs in /tmp/$part (its folders are deeper than a device call brings back);
     # OUTDIR gets its log, tables and the whole study as $part.tar.gz, which RECOVER_FROM=FILE
-    # unpacks before a later run: the study then resumes where it stopped (fits, labels)
+    # unpacks before a later run: the study then resumes where it stopped (fits, labels).
+    # The fits' gains.parquet (the pass-end gains for plots, ~10 MB a fit of 40 s records;
+    # a resumed fit writes its own again) stay out of it, or 8 fits overrun what a device
+    # call brings back (16 MiB a file). RECOVER_TIMEOUT leaves the call's last minute for
+    # the stopped study's cleanup and the tarball.
     hidden=${RECOVER_HIDDEN:-1}
     [ "$part" = recover8 ] && hidden=8
     study=/tmp/$part
     mkdir -p "$study"
     [ -n "${RECOVER_FROM:-}" ] && tar -xzf "$RECOVER_FROM" -C "$study"
-    timeout ${RECOVER_TIMEOUT:-540} python3 -m mjx_shm recover --sweep ${RECOVER_SWEEP:-sweeps/thesis.yaml} \
+    timeout ${RECOVER_TIMEOUT:-500} python3 -m mjx_shm recover --sweep ${RECOVER_SWEEP:-sweeps/thesis.yaml} \
         --hidden $hidden --side-by-side $hidden --conditions ${RECOVER_CONDITIONS:-same} \
         ${RECOVER_FLAGS:---no-labels --no-identify} \
         --strategies ${RECOVER_STRATEGIES:-least_squares} --out "$study" \
         2>&1 | grep -v $F > "$out/$part.log"          # in OUTDIR as it runs: kept if cut off
     grep -E "recover:|least squares:|native|pass [0-9]+:|\|" "$out/$part.log" | tail -80
     cp "$study"/recovery_*.parquet "$study"/recovery.md "$out" 2>/dev/null
-    tar -czf "$out/$part.tar.gz" -C "$study" .
+    tar -czf "$out/$part.tar.gz" --exclude=gains.parquet -C "$study" .
     ;;
 cache)
     # JAX's persistent compilation cache across processes: the fused kernels' first batch

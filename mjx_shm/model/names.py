@@ -85,6 +85,21 @@ JOINT_PARAMS: dict[str, tuple[str, ...]] = {
     "Swt": ("waist_tz",), "Dwt": ("waist_tz",),
 }
 
+
+# --- Left-right symmetry. -------------------------------------------------------------------
+# The body and the seat are mirror images about the x-z plane (one value per hip pair, the
+# same anthropometry left and right), and the body settles symmetric. Fore-aft and vertical
+# seat motion lie in that plane, so they leave every antisymmetric coordinate at rest: the
+# roll and yaw of the midline joints (waist, spine, neck), whose springs and dampers then do
+# no work. Measured: doubling any of those 12 parameters changes the fore-aft and vertical
+# gains by <= 2e-14 of their size (round-off; tests/test_symmetry.py). The hips' roll and
+# yaw are not among them: the two thighs move as mirror images, not at rest, and Shx, Dhx,
+# Shz, Dhz move those gains by ~2e-4. The fit's Jacobian uses this (`search.levenberg.Blocks`).
+SYMMETRIC_MOTIONS: tuple[str, ...] = ("fore_aft", "vertical")
+ANTISYMMETRIC_PARAMS: tuple[str, ...] = tuple(
+    p for p, joints in JOINT_PARAMS.items()
+    if all(not j.endswith(("_r_rx", "_l_rx", "_r_rz", "_l_rz")) and j.endswith(("_rx", "_rz"))
+           for j in joints))
 # --- Contacts (Sec 2.6) between body segments and platform surfaces. --------
 # (pair name, body segment, platform surface, stiffness param, damping param).
 # None for a parameter means the fixed Table 2-5 value (feet-floor).

@@ -24,7 +24,7 @@ from typing import Callable
 import numpy as np
 
 from mjx_shm.search.levenberg import (DIAG_FLOOR, LAMBDA_TRIALS, ROUND_OFF, STOP_REASONS,
-                                      Evaluation, FitState, LeastSquaresSettings, Problem,
+                                      Blocks, Evaluation, FitState, LeastSquaresSettings, Problem,
                                       central_difference, gate, iterate, lm_step, start_state,
                                       starts_for, sum_of_squares)
 from mjx_shm.search.surrogate import CorrectedSteps, prefit, prefit_starts, rest_answers
@@ -33,7 +33,7 @@ log = logging.getLogger(__name__)
 
 # the strategy's whole interface in one place: its settings, problem and state types and its
 # iterations come from `levenberg`, the pre-fit from `surrogate`
-__all__ = ["DIAG_FLOOR", "LAMBDA_TRIALS", "ROUND_OFF", "STOP_REASONS", "Evaluation",
+__all__ = ["DIAG_FLOOR", "LAMBDA_TRIALS", "ROUND_OFF", "STOP_REASONS", "Blocks", "Evaluation",
            "FitResult", "FitState", "LeastSquaresSettings", "Problem", "central_difference",
            "fit", "gate", "iterate", "lm_step", "prefit", "rest_fits", "start_state",
            "starts_for",

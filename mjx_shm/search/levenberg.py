@@ -8,7 +8,9 @@ the sweep's own criterion and a divergence flag, every row of every fit in one s
 batch. Nothing here simulates or writes files, and every fit says why it stopped.
 
 One iteration, for every active fit at once:
-  1. residuals r and their Jacobian J at u, by central differences (2P + 1 rows per fit);
+  1. residuals r and their Jacobian J at u, by central differences (2P + 1 rows per fit,
+     fewer where a fit moves only some parameters or a parameter cannot move some of the
+     residuals: `Blocks`);
   2. Levenberg-Marquardt steps du = -(J^T J + lam diag(J^T J))^-1 J^T r for the damping lam
      times each of `LAMBDA_TRIALS`, each coordinate capped at `max_step`, a parameter on a
      bound that its step pushes outward held there, clipped to the bounds; with an `Along`,
@@ -132,7 +134,10 @@ class Evaluation(NamedTuple):
 
 
 class Problem(Protocol):
-    """What the strategy fits: N fits of the same free parameters (`space`)."""
+    """What the strategy fits: N fits of the same free parameters (`space`).
+
+    A problem may also have `blocks` (`Blocks`, or None): then `evaluate` takes a third
+    argument, need (M, B) bool, the blocks each row must give (`central_difference`)."""
 
     space: LogSpace
 
@@ -191,29 +196,77 @@ def starts_for(space: LogSpace, u0: np.ndarray, settings: LeastSquaresSettings) 
     return np.concatenate([space.clip_u(np.asarray(u0, float))[None], extra], axis=0)
 
 
-def central_difference(fn: Callable, u0, step: float, fit=None):
+class Blocks(NamedTuple):
+    """Residual blocks of a problem (in a sweep: one per seat motion) and the parameters that
+    can move each. A central difference of parameter j then evaluates its rows only in the
+    blocks that j moves, and the Jacobian's other entries are exactly 0 (`central_difference`;
+    in a sweep, the midline joints' roll and yaw in fore-aft and vertical motion,
+    `names.ANTISYMMETRIC_PARAMS`).
+
+    rows: (B, R) bool, each block's residuals (each residual in one block).
+    moves: (B, P) bool, the parameters that can change each block's residuals.
+    """
+
+    rows: np.ndarray
+    moves: np.ndarray
+
+
+def central_difference(fn: Callable, u0, step: float, fit=None, free=None,
+                       blocks: Blocks | None = None):
     """Residuals, criterion and central-difference Jacobians of N points in one call of `fn`.
 
     Args:
-      fn: (u rows (M, P), fit (M,)) -> `Evaluation`.
+      fn: (u rows (M, P), fit (M,)) -> `Evaluation`; with `blocks`, (u rows, fit, need (M, B)
+        bool: the blocks each row must give; the others' residuals are not read).
       u0: (N, P) points.
       step: h in u.
       fit: (N,) the fit of each point (default 0..N-1).
+      free: (N, P) or (P,) bool, the columns wanted (default all): the rows of the others are
+        not evaluated and their columns are 0 (an iteration moves only its free parameters).
+      blocks: see `Blocks`.
 
     Returns:
-      (Evaluation of the N centres, J (N, R, P), diverged (N,): any of a point's 2P + 1 rows
+      (Evaluation of the N centres, J (N, R, P), diverged (N,): any of a point's rows
       diverged).
     """
     u0 = np.atleast_2d(np.asarray(u0, dtype=float))                   # (N, P)
     n, p = u0.shape
     fit = np.arange(n) if fit is None else np.asarray(fit)
+    free = np.broadcast_to(np.ones(p, bool) if free is None else np.asarray(free, bool), (n, p))
     eye = np.eye(p) * step
     rows = np.concatenate([u0[:, None], u0[:, None] + eye[None], u0[:, None] - eye[None]],
                           axis=1)                                     # (N, 2P + 1, P)
-    ev = fn(rows.reshape(n * (2 * p + 1), p), np.repeat(fit, 2 * p + 1))
-    r = np.asarray(ev.residuals, float).reshape(n, 2 * p + 1, -1)     # (N, 2P + 1, R)
-    div = np.asarray(ev.diverged, bool).reshape(n, 2 * p + 1)
-    crit = np.asarray(ev.criterion, float).reshape(n, 2 * p + 1)
+    wanted = np.concatenate([np.ones((n, 1), bool), free, free], axis=1)     # (N, 2P + 1)
+    owner = np.repeat(fit, 2 * p + 1).reshape(n, 2 * p + 1)
+    if blocks is None and wanted.all():
+        # every row: the residuals' own memory layout kept (what the problem's linear
+        # algebra then sees, to the last bit)
+        ev = fn(rows.reshape(n * (2 * p + 1), p), owner.reshape(-1))
+        r = np.asarray(ev.residuals, float).reshape(n, 2 * p + 1, -1)
+        div = np.asarray(ev.diverged, bool).reshape(n, 2 * p + 1)
+        crit = np.asarray(ev.criterion, float).reshape(n, 2 * p + 1)
+        jac = (r[:, 1:p + 1] - r[:, p + 1:]).transpose(0, 2, 1) / (2 * step)
+        return Evaluation(r[:, 0], crit[:, 0], div[:, 0]), jac, div.any(axis=1)
+    if blocks is None:
+        send = wanted
+        ev = fn(rows[send], owner[send])
+    else:
+        moves = np.asarray(blocks.moves, bool).T                      # (P, B)
+        need = np.concatenate([np.ones((1, moves.shape[1]), bool), moves, moves])[None] \
+            & wanted[..., None]                                       # (N, 2P + 1, B)
+        send = need.any(axis=2)
+        ev = fn(rows[send], owner[send], need[send])
+    r = np.empty((n, 2 * p + 1, np.shape(ev.residuals)[1]))
+    r[send] = np.asarray(ev.residuals, float)
+    given = (send[..., None] if blocks is None else
+             np.einsum("nkb,br->nkr", need.astype(np.int8),
+                       np.asarray(blocks.rows, np.int8)) > 0)          # (N, 2P + 1, R)
+    # what a row did not evaluate is the centre's: its difference is exactly 0
+    r = np.where(given, r, r[:, :1])
+    div = np.zeros((n, 2 * p + 1), bool)
+    div[send] = np.asarray(ev.diverged, bool)
+    crit = np.full((n, 2 * p + 1), np.nan)
+    crit[send] = np.asarray(ev.criterion, float)
     jac = (r[:, 1:p + 1] - r[:, p + 1:]).transpose(0, 2, 1) / (2 * step)   # (N, R, P)
     centre = Evaluation(r[:, 0], crit[:, 0], div[:, 0])
     return centre, jac, div.any(axis=1)
@@ -309,10 +362,11 @@ def iterate(problem: Problem, u_start: np.ndarray, settings: LeastSquaresSetting
         todo = [i for i in idx if i not in jacobians
                 or not np.array_equal(jacobians[i][0], state.u[i])]
         if todo:
+            blocks = getattr(problem, "blocks", None)
             centre, jac, div = central_difference(problem.evaluate, state.u[todo], settings.step,
-                                                  np.asarray(todo))
+                                                  np.asarray(todo), free[todo], blocks)
             bad = div | ~np.isfinite(jac).all(axis=(1, 2))
-            n_rows += len(todo) * (2 * p + 1)
+            n_rows += len(todo) + 2 * int(free[todo].sum())
             for k, i in enumerate(todo):
                 jacobians[i] = (state.u[i].copy(), centre.residuals[k], jac[k], bool(bad[k]))
             if steps:

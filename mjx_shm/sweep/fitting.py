@@ -26,6 +26,7 @@ import numpy as np
 from mjx_shm.criterion import reference as reference_lib
 from mjx_shm.criterion import residuals as residuals_lib
 from mjx_shm.identify import excitation as excitation_lib
+from mjx_shm.model import names
 from mjx_shm.search import evaluate, least_squares
 from mjx_shm.search.grid import PairGrid
 from mjx_shm.response import linear_pool
@@ -51,6 +52,22 @@ def grid_space(pairs: Sequence[PairGrid]) -> LogSpace:
             axes[axis.name] = (min(lo, values.min()), max(hi, values.max()), (step,))
     free = tuple(dict.fromkeys(n for g in pairs for n in g.names))
     return LogSpace.of(free, {n: axes[n] for n in free})
+
+
+def motion_blocks(lay: residuals_lib.ResidualLayout, motions: Sequence[str],
+                  space: LogSpace) -> least_squares.Blocks:
+    """The residuals of each motion and the parameters that can move them: all, except the
+    midline joints' roll and yaw in the motions of the body's plane of symmetry
+    (`names.ANTISYMMETRIC_PARAMS`, `names.SYMMETRIC_MOTIONS`), whose columns of the Jacobian
+    are then exactly 0 instead of round-off, and whose rows are not simulated in those
+    motions (12 of the 32 parameters of sweeps/thesis.yaml: a quarter of a Jacobian's
+    records)."""
+    motion_of = lay.channels["motion"].to_numpy()
+    inert = np.isin(np.array(space.names), names.ANTISYMMETRIC_PARAMS)
+    rows = np.stack([motion_of == m for m in motions])
+    moves = np.stack([~inert if m in names.SYMMETRIC_MOTIONS else np.ones_like(inert)
+                      for m in motions])
+    return least_squares.Blocks(rows, moves)
 
 
 class GainsProblem:
@@ -86,6 +103,7 @@ class GainsProblem:
         self.noise_draws = int(noise_draws)
         self.cache, self.fingerprint = cache, fingerprint
         self.n_simulated = 0
+        self.blocks = motion_blocks(self.layouts[0], self.motions, space)
 
     def thetas(self, u) -> np.ndarray:
         return self.space.embed(np.atleast_2d(u), self.base)
@@ -106,16 +124,33 @@ class GainsProblem:
                 per[m][rows] = np.where(diverged[rows] | ~np.isfinite(c), np.inf, c)
         return r, per
 
-    def evaluate(self, u, fit) -> least_squares.Evaluation:
+    def evaluate(self, u, fit, need=None) -> least_squares.Evaluation:
+        """The rows u (M, P) of fits `fit`; `need` (M, B) bool: the motions (`blocks`) each row
+        must give (default all), the others not simulated (their residuals nan, the row's
+        criterion +inf)."""
         thetas = self.thetas(u)
-        many = self.evaluator.gains_many([(m, thetas) for m in self.motions])
-        self.n_simulated += len(thetas) * len(self.motions)
-        gains = {m: np.asarray(g.gain) for m, (g, _) in zip(self.motions, many)}
-        diverged = np.any([np.asarray(d) for _, d in many], axis=0)
+        m_rows = len(thetas)
+        need = (np.ones((m_rows, len(self.motions)), bool) if need is None
+                else np.asarray(need, bool))
+        asked = [b for b in range(len(self.motions)) if need[:, b].any()]
+        many = dict(zip(asked, self.evaluator.gains_many(
+            [(self.motions[b], thetas[need[:, b]]) for b in asked])))
+        self.n_simulated += int(need.sum())
+        shape = next(iter(many.values()))[0].gain.shape[1:] if many else ()
+        gains, by_motion = {}, {}
+        for b, m in enumerate(self.motions):
+            gains[m] = np.full((m_rows,) + shape, np.nan)
+            by_motion[m] = np.zeros(m_rows, bool)
+            if b in many:
+                g, d = many[b]
+                gains[m][need[:, b]] = np.asarray(g.gain)
+                by_motion[m][need[:, b]] = np.asarray(d, bool)
+        diverged = np.any(list(by_motion.values()), axis=0)
         r, per = self._score(gains, diverged, self.fit_reference[np.asarray(fit, int)])
         if self.cache is not None and len(self.references) == 1:
-            for m, (_, d) in zip(self.motions, many):
-                for theta, c, dv in zip(thetas, per[m], np.asarray(d)):
+            for b, m in enumerate(self.motions):
+                rows = need[:, b]
+                for theta, c, dv in zip(thetas[rows], per[m][rows], by_motion[m][rows]):
                     self.cache.put(node_key(self.fingerprint, m, theta), c, bool(dv))
         total = np.sum([per[m] for m in self.motions], axis=0)
         r = np.where(diverged[:, None], np.nan, r)
