@@ -6,8 +6,8 @@ and analytic Jacobians of a toy problem.
 Tolerances:
   INERT_RTOL = 1e-8: the largest change of a fore-aft or vertical gain, relative to that
     motion's largest gain, when a midline roll or yaw parameter is doubled (measured <= 3e-10
-    with MuJoCo C over 4 s, 2e-14 with the native step: round-off of sums that are not exact
-    mirror images, which seeds the antisymmetric modes).
+    with MuJoCo C over 4 s, <= 2e-14 with the native step: round-off of sums that are not
+    exact mirror images, which seeds the antisymmetric modes).
   COUPLED_RTOL = 1e-6: the smallest such change for the hips' roll and yaw (measured ~2e-4),
     and for every parameter in lateral motion (measured >= 4e-4): far above round-off.
   JAC_ATOL = 1e-9: the fit's Jacobian with its blocks against the full central difference,
@@ -36,10 +36,12 @@ INERT_RTOL = 1e-8
 COUPLED_RTOL = 1e-6
 JAC_ATOL = 1e-9
 
-SHORT = SimSettings(timestep=0.001, duration=4.0, sample_rate=50.0, settle_time=1.0,
+SHORT = SimSettings(timestep=0.001, duration=2.0, sample_rate=50.0, settle_time=0.5,
                     signal_seed=0, backend="mujoco")
 THETA = params_lib.get_set("thesis_initial").to_array()
 HIPS = ("Shx", "Dhx", "Shz", "Dhz")
+needs_native = pytest.mark.skipif(native.compiler() is None,
+                                  reason="no C compiler for the native backend")
 
 
 def test_the_antisymmetric_parameters_are_the_midline_roll_and_yaw():
@@ -49,49 +51,66 @@ def test_the_antisymmetric_parameters_are_the_midline_roll_and_yaw():
     assert set(names.SYMMETRIC_MOTIONS) == {"fore_aft", "vertical"}
 
 
-@pytest.fixture(scope="module")
-def changes():
-    """Per motion and parameter: the largest gain change when the parameter is doubled (+10,
-    so a damping at 0 moves too), relative to the motion's largest gain; MuJoCo C."""
-    moved = names.ANTISYMMETRIC_PARAMS + HIPS
-    rows = [THETA]
-    for p in moved:
-        t = THETA.copy()
+def doubled(*params):
+    """THETA with `params` doubled (+10, so a damping at 0 moves too)."""
+    t = THETA.copy()
+    for p in params:
         t[names.PARAM_INDEX[p]] = 2 * t[names.PARAM_INDEX[p]] + 10
-        rows.append(t)
-    sim = Simulation(SHORT)
+    return t
+
+
+def changes(settings, motions, rows):
+    """Per motion: each row's largest gain change against THETA's (the motion's required
+    dofs), relative to the motion's largest gain."""
+    sim = Simulation(settings)
     try:
-        welch = evaluate.welch_for(SHORT)
+        welch = evaluate.welch_for(settings)
         out = {}
-        for motion, resp in zip(names.MOTIONS, sim.run_many([(m, np.array(rows))
-                                                             for m in names.MOTIONS])):
+        for motion, resp in zip(motions, sim.run_many([(m, np.array([THETA, *rows]))
+                                                       for m in motions])):
             assert not np.any(resp.diverged)
             g = np.asarray(evaluate.responses_to_gains(resp, welch).gain)
-            dof = np.isin(names.DOFS, names.REQUIRED_DOFS[motion])
-            g = g[:, :, dof]
-            scale = np.nanmax(np.abs(g[0]))
-            out[motion] = {p: float(np.nanmax(np.abs(g[k + 1] - g[0])) / scale)
-                           for k, p in enumerate(moved)}
+            g = g[:, :, np.isin(names.DOFS, names.REQUIRED_DOFS[motion])]
+            out[motion] = np.nanmax(np.abs(g[1:] - g[0]).reshape(len(rows), -1), axis=1) \
+                / np.nanmax(np.abs(g[0]))
         return out
     finally:
         sim.close()
 
 
-@pytest.mark.parametrize("motion", names.SYMMETRIC_MOTIONS)
-def test_midline_roll_and_yaw_do_not_move_the_symmetric_motions(changes, motion):
-    for p in names.ANTISYMMETRIC_PARAMS:
-        assert changes[motion][p] <= INERT_RTOL, (motion, p, changes[motion][p])
+@pytest.fixture(scope="module")
+def mujoco_changes():
+    """MuJoCo C (244 us a step, so few rows): the 12 midline parameters doubled together,
+    then each hip parameter alone; the symmetric motions."""
+    return changes(SHORT, names.SYMMETRIC_MOTIONS,
+                   [doubled(*names.ANTISYMMETRIC_PARAMS)] + [doubled(p) for p in HIPS])
 
 
 @pytest.mark.parametrize("motion", names.SYMMETRIC_MOTIONS)
-def test_the_hips_roll_and_yaw_do_move_them(changes, motion):
-    for p in HIPS:
-        assert changes[motion][p] > COUPLED_RTOL, (motion, p, changes[motion][p])
+def test_midline_roll_and_yaw_do_not_move_the_symmetric_motions(mujoco_changes, motion):
+    assert mujoco_changes[motion][0] <= INERT_RTOL, mujoco_changes[motion][0]
 
 
-def test_every_parameter_moves_lateral_motion(changes):
-    for p, c in changes["lateral"].items():
-        assert c > COUPLED_RTOL, (p, c)
+@pytest.mark.parametrize("motion", names.SYMMETRIC_MOTIONS)
+def test_the_hips_roll_and_yaw_do_move_them(mujoco_changes, motion):
+    for p, c in zip(HIPS, mujoco_changes[motion][1:]):
+        assert c > COUPLED_RTOL, (motion, p, c)
+
+
+@needs_native
+def test_each_alone_leaves_them_and_moves_lateral_motion():
+    """The native step (MuJoCo C to 3e-15 over 1 s, tests/test_native.py), each parameter
+    alone in every motion."""
+    moved = names.ANTISYMMETRIC_PARAMS + HIPS
+    got = changes(dataclasses.replace(SHORT, backend="native"), names.MOTIONS,
+                  [doubled(p) for p in moved])
+    for k, p in enumerate(moved):
+        assert got["lateral"][k] > COUPLED_RTOL, (p, got["lateral"][k])
+        for motion in names.SYMMETRIC_MOTIONS:
+            if p in names.ANTISYMMETRIC_PARAMS:
+                assert got[motion][k] <= INERT_RTOL, (motion, p, got[motion][k])
+            else:
+                assert got[motion][k] > COUPLED_RTOL, (motion, p, got[motion][k])
 
 
 # --- The blocks in the central difference: a toy problem with an analytic Jacobian. -------
@@ -186,10 +205,6 @@ def test_a_fit_with_blocks_follows_the_same_path():
 
 
 # --- The sweep's problem: blocks by motion, the same Jacobian as without them. ------------
-
-needs_native = pytest.mark.skipif(native.compiler() is None,
-                                  reason="no C compiler for the native backend")
-
 
 @needs_native
 def test_the_sweep_problem_jacobian_equals_the_full_one():
