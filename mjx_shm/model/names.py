@@ -92,7 +92,8 @@ JOINT_PARAMS: dict[str, tuple[str, ...]] = {
 # seat motion lie in that plane, so they leave every antisymmetric coordinate at rest: the
 # roll and yaw of the midline joints (waist, spine, neck), whose springs and dampers then do
 # no work. Measured: doubling any of those 12 parameters changes the fore-aft and vertical
-# gains by <= 2e-14 of their size (round-off; tests/test_symmetry.py). The hips' roll and
+# gains by <= 2e-14 of their size with the native step, <= 3e-10 with MuJoCo C, whose sums
+# are not exact mirror images (round-off; tests/test_symmetry.py). The hips' roll and
 # yaw are not among them: the two thighs move as mirror images, not at rest, and Shx, Dhx,
 # Shz, Dhz move those gains by ~2e-4. The fit's Jacobian uses this (`search.levenberg.Blocks`).
 SYMMETRIC_MOTIONS: tuple[str, ...] = ("fore_aft", "vertical")
