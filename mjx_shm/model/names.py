@@ -85,7 +85,6 @@ JOINT_PARAMS: dict[str, tuple[str, ...]] = {
     "Swt": ("waist_tz",), "Dwt": ("waist_tz",),
 }
 
-
 # --- Left-right symmetry. -------------------------------------------------------------------
 # The body and the seat are mirror images about the x-z plane (one value per hip pair, the
 # same anthropometry left and right), and the body settles symmetric. Fore-aft and vertical
@@ -101,6 +100,7 @@ ANTISYMMETRIC_PARAMS: tuple[str, ...] = tuple(
     p for p, joints in JOINT_PARAMS.items()
     if all(not j.endswith(("_r_rx", "_l_rx", "_r_rz", "_l_rz")) and j.endswith(("_rx", "_rz"))
            for j in joints))
+
 # --- Contacts (Sec 2.6) between body segments and platform surfaces. --------
 # (pair name, body segment, platform surface, stiffness param, damping param).
 # None for a parameter means the fixed Table 2-5 value (feet-floor).

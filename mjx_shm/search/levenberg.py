@@ -238,17 +238,8 @@ def central_difference(fn: Callable, u0, step: float, fit=None, free=None,
                           axis=1)                                     # (N, 2P + 1, P)
     wanted = np.concatenate([np.ones((n, 1), bool), free, free], axis=1)     # (N, 2P + 1)
     owner = np.repeat(fit, 2 * p + 1).reshape(n, 2 * p + 1)
-    if blocks is None and wanted.all():
-        # every row: the residuals' own memory layout kept (what the problem's linear
-        # algebra then sees, to the last bit)
-        ev = fn(rows.reshape(n * (2 * p + 1), p), owner.reshape(-1))
-        r = np.asarray(ev.residuals, float).reshape(n, 2 * p + 1, -1)
-        div = np.asarray(ev.diverged, bool).reshape(n, 2 * p + 1)
-        crit = np.asarray(ev.criterion, float).reshape(n, 2 * p + 1)
-        jac = (r[:, 1:p + 1] - r[:, p + 1:]).transpose(0, 2, 1) / (2 * step)
-        return Evaluation(r[:, 0], crit[:, 0], div[:, 0]), jac, div.any(axis=1)
     if blocks is None:
-        send = wanted
+        send, need = wanted, None
         ev = fn(rows[send], owner[send])
     else:
         moves = np.asarray(blocks.moves, bool).T                      # (P, B)
@@ -256,13 +247,19 @@ def central_difference(fn: Callable, u0, step: float, fit=None, free=None,
             & wanted[..., None]                                       # (N, 2P + 1, B)
         send = need.any(axis=2)
         ev = fn(rows[send], owner[send], need[send])
-    r = np.empty((n, 2 * p + 1, np.shape(ev.residuals)[1]))
-    r[send] = np.asarray(ev.residuals, float)
-    given = (send[..., None] if blocks is None else
-             np.einsum("nkb,br->nkr", need.astype(np.int8),
-                       np.asarray(blocks.rows, np.int8)) > 0)          # (N, 2P + 1, R)
-    # what a row did not evaluate is the centre's: its difference is exactly 0
-    r = np.where(given, r, r[:, :1])
+    residuals = np.asarray(ev.residuals, float)
+    if send.all():
+        # every row: the residuals' own memory layout kept (what the problem's linear
+        # algebra then sees, to the last bit)
+        r = residuals.reshape(n, 2 * p + 1, -1)                       # (N, 2P + 1, R)
+    else:
+        r = np.empty((n, 2 * p + 1, residuals.shape[1]))
+        r[send] = residuals
+    given = send[..., None] if need is None else np.einsum(
+        "nkb,br->nkr", need.astype(np.int8), np.asarray(blocks.rows, np.int8)) > 0
+    if not given.all():
+        # what a row did not evaluate is the centre's: its difference is exactly 0
+        r = np.where(given, r, r[:, :1])
     div = np.zeros((n, 2 * p + 1), bool)
     div[send] = np.asarray(ev.diverged, bool)
     crit = np.full((n, 2 * p + 1), np.nan)
@@ -351,6 +348,7 @@ def iterate(problem: Problem, u_start: np.ndarray, settings: LeastSquaresSetting
     last = iterations                      # iterations done in all, a resumed state's included
     lo, hi = space.u_bounds()
     jacobians: dict[int, tuple] = {}       # fit -> (u, residuals, J, bad) while u is unchanged
+    blocks = getattr(problem, "blocks", None)   # optional (`Problem`)
     trials = np.asarray(LAMBDA_TRIALS, float)
     steps = along.steps if along is not None else 0
     # the damping factor a taken candidate leaves: its trial's, or the fit's own for a point
@@ -362,7 +360,6 @@ def iterate(problem: Problem, u_start: np.ndarray, settings: LeastSquaresSetting
         todo = [i for i in idx if i not in jacobians
                 or not np.array_equal(jacobians[i][0], state.u[i])]
         if todo:
-            blocks = getattr(problem, "blocks", None)
             centre, jac, div = central_difference(problem.evaluate, state.u[todo], settings.step,
                                                   np.asarray(todo), free[todo], blocks)
             bad = div | ~np.isfinite(jac).all(axis=(1, 2))

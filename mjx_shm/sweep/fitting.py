@@ -139,6 +139,9 @@ class GainsProblem:
         shape = next(iter(many.values()))[0].gain.shape[1:] if many else ()
         gains, by_motion = {}, {}
         for b, m in enumerate(self.motions):
+            if b in many and need[:, b].all():     # the usual case: the gains as simulated
+                gains[m], by_motion[m] = np.asarray(many[b][0].gain), np.asarray(many[b][1], bool)
+                continue
             gains[m] = np.full((m_rows,) + shape, np.nan)
             by_motion[m] = np.zeros(m_rows, bool)
             if b in many:
