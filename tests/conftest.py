@@ -4,6 +4,18 @@ frequency x channel x batch shapes can never broadcast silently."""
 import os
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+# XLA:CPU's LLVM back end at optimisation level 0 for the tests (unless XLA_FLAGS names a
+# level): most of the suite's time is compiling MJX programs that then simulate a second or
+# two, and level 0 compiles them about a third faster (the refinement's reverse pass, the
+# sharded and the two-process MJX rows). It changes how the code is generated, not what it
+# computes: XLA's fast-math is off at every level, so the operations are the same and only
+# their rounding may differ where the optimiser fuses a multiply-add or orders a vector
+# reduction otherwise (the recorded identify numbers of tests/test_signal_seeds.py move by
+# 1.2e-9 relative; every comparison against MuJoCo C holds at its tolerance). Subprocesses
+# inherit it; users' processes keep XLA's default.
+if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
+                               + " --xla_backend_optimization_level=0").strip()
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402

@@ -12,7 +12,9 @@
 
 Tolerances: seeds EXACT (each row is the same float64 C code whatever its batch); the
 identify numbers GOLDEN_RTOL relative (the same arithmetic, so only another compiler's
-round-off may differ).
+round-off may differ; the recovery study's one-iteration fits amplify it: the suite's XLA
+back end at optimisation level 0 (tests/conftest.py) moves one recovered value by 1.2e-9
+relative, a behaviour change moves them by per cent).
 """
 
 import dataclasses
@@ -32,7 +34,7 @@ from mjx_shm.simulate.settings import SimSettings
 from mjx_shm.simulate.simulation import Request, Simulation
 from mjx_shm.sweep.fitting import GainsProblem
 
-GOLDEN_RTOL = 1e-9
+GOLDEN_RTOL = 1e-8
 GOLDEN = Path(__file__).parent / "data" / "identify_before_seeds.json"
 TINY = SimSettings(timestep=0.001, duration=2.0, sample_rate=50.0, settle_time=0.3,
                    signal_seed=0, backend="native")
