@@ -149,11 +149,14 @@ def test_documented_defaults_are_the_code_s():
 
     text = (Path(__file__).parents[1] / "docs" / "sweeps.md").read_text()
     block = text.split("`least_squares:` keys", 1)[1].split("**Concurrent schedule.**", 1)[0]
-    documented = dict(re.findall(r"`(\w+)`\s+\(([-0-9.e]+)", block))
+    documented = dict(re.findall(r"`(\w+)`\s+\(([-0-9.e]+|[a-z]+)", block))
     defaults = {f.name: f.default for f in dataclasses.fields(ls.LeastSquaresSettings)}
     assert set(documented) == set(defaults)
     for name, value in documented.items():
-        assert float(value) == pytest.approx(defaults[name]), name
+        if isinstance(defaults[name], str):
+            assert value == defaults[name], name
+        else:
+            assert float(value) == pytest.approx(defaults[name]), name
 
 
 # --- The pre-fit on a surrogate. ---------------------------------------------------------------
@@ -285,7 +288,7 @@ def test_prefit_moves_only_what_the_surrogate_can_tell_then_the_rest():
     u, _, _ = ls.prefit(p, u0, PREFIT, free=free)
     assert np.all(u[0, :, 1] == u0[0, 1])
     assert np.abs(p.space.to_theta(u[0, 0])[0] - OSC_TRUTH[0]) < 0.5
-    u_rest, _, _ = ls.prefit(p, u0, PREFIT, free=free, rest=p)
+    u_rest, _, _ = ls.prefit(p, u0, PREFIT, free=free, rest=p, rank=p)
     k0 = u.shape[1]                      # the starts' answers, then the rest starts' (4 + 4)
     assert u_rest.shape == (1, k0 + surrogate_lib.rest_answers(PREFIT, free, p), 2)
     np.testing.assert_array_equal(u_rest[:, :k0, 0], u[:, :, 0])
@@ -306,10 +309,100 @@ def test_the_other_parameters_starts_find_the_basin_the_local_fit_misses():
     assert len(control.u) == 1
     assert abs(p.space.to_theta(control.best_u)[0] - OSC_TRUTH[0]) > 1.0
     result = ls.fit(p, u0, PREFIT, surrogate=p, surrogate_free=free, surrogate_rest=p)
-    assert len(result.u) == 2                       # the local answer's fit and the starts'
+    assert len(result.u) == 3       # the local answer's fit and the starts' by each ranking
     assert "pre-fit, other parameters' starts" in result.started_from
+    assert "pre-fit, other parameters' starts ranked on the records" in result.started_from
     np.testing.assert_allclose(p.space.to_theta(result.best_u), OSC_TRUTH, rtol=1e-4)
     assert result.criterion[result.best] < control.criterion[control.best]
+
+
+class TwoBasins:
+    """Sp is what the pre-fit's surrogate tells (its minimum at z = 0.2); Ds, the other
+    parameter, has two basins, at z = -0.5 and +0.5 (z: the position in the box, -1 to 1),
+    the deeper at `deep` (0 there, EPS^2 at the other): the problem's at -0.5 and a surrogate's
+    (deep=+0.5) at the other, as the linearised lateral gains can rank lateral basins."""
+
+    EPS = 0.1
+
+    def __init__(self, deep: float):
+        self.space = LogSpace.of(tuple(OSC_TABLE), OSC_TABLE)
+        self.deep, self.rows = deep, 0
+        lo, hi = self.space.u_bounds()
+        self.mid, self.half = (hi + lo) / 2, (hi - lo) / 2
+
+    def evaluate(self, u, fit):
+        z = (np.atleast_2d(u) - self.mid) / self.half
+        r = np.stack([z[:, 0] - 0.2, z[:, 1] ** 2 - 0.25, self.EPS * (z[:, 1] - self.deep)], 1)
+        self.rows += len(r)
+        return ls.Evaluation(r, np.sum(r**2, axis=1), np.zeros(len(r), bool))
+
+    def noise(self, u):
+        return np.zeros(len(np.atleast_2d(u)))
+
+
+def test_the_other_parameters_starts_are_ranked_on_the_records_and_the_surrogate():
+    """`prefit_rest_rank`: after their first iterations on the surrogate, the other
+    parameters' starts kept are the best on the surrogate ("surrogate": the control, every
+    answer then in the surrogate's deeper basin), on the problem itself ("records", one batch
+    of the starts: the problem's basin first), or both, each ranking's answers a group of
+    its own (the default); a ranking on the records without the problem is refused."""
+    problem, surrogate = TwoBasins(deep=-0.5), TwoBasins(deep=0.5)
+    u0 = problem.space.to_u(np.array([3.0, 1.0]))[None]      # Ds at the box's middle
+    free = np.array([True, False])
+    k0, per = -(-PREFIT.prefit_starts // 4), -(-PREFIT.prefit_rest_starts // 4)
+
+    def rest_z(how, rank=problem):
+        settings = dataclasses.replace(PREFIT, prefit_rest_rank=how)
+        u, _, _ = ls.prefit(surrogate, u0, settings, free=free, rest=surrogate, rank=rank)
+        assert u.shape[1] == k0 + surrogate_lib.rest_answers(settings, free, surrogate)
+        return (u[0, k0:, 1] - problem.mid[1]) / problem.half[1]
+
+    before = problem.rows
+    by_surrogate = rest_z("surrogate")
+    assert problem.rows == before                 # the surrogate's ranking never asks it
+    np.testing.assert_allclose(by_surrogate, 0.5, atol=0.02)   # (the EPS term moves it)
+    assert len(by_surrogate) == per
+    by_records = rest_z("records")
+    assert problem.rows == before + PREFIT.prefit_rest_starts       # one batch of the starts
+    np.testing.assert_allclose(by_records[0], -0.5, atol=0.02)
+    both = rest_z("both")
+    assert PREFIT.prefit_rest_rank == "both" and len(both) == 2 * per
+    np.testing.assert_array_equal(both[:per], by_surrogate)
+    np.testing.assert_array_equal(both[per:], by_records)
+    with pytest.raises(ValueError, match="needs the problem"):
+        rest_z("both", rank=None)
+    with pytest.raises(ValueError, match="prefit_rest_rank"):
+        dataclasses.replace(PREFIT, prefit_rest_rank="linear")
+
+
+def test_both_rankings_give_each_fit_its_own_path():
+    """`prefit_rest_rank: both` runs the fits of the two rankings beside the local one; each
+    ends exactly where it ends in a fit with that ranking alone, so the answer's criterion
+    is never above either's (the reason both are kept, docs/search.md)."""
+    problem, surrogate = TwoBasins(deep=-0.5), TwoBasins(deep=0.5)
+    u0 = problem.space.to_u(np.array([3.0, 1.0]))
+    free = np.array([True, False])
+
+    def run(how):
+        return ls.fit(problem, u0, dataclasses.replace(PREFIT, prefit_rest_rank=how),
+                      surrogate=surrogate, surrogate_free=free, surrogate_rest=surrogate)
+
+    def by_label(result):            # the fits in the order of the problem's criterion
+        return {label: (result.u[i], result.criterion[i])
+                for i, label in enumerate(result.started_from)}
+
+    alone = {how: run(how) for how in ("surrogate", "records")}
+    both = run("both")
+    fits = by_label(both)
+    assert len(fits) == 3 and sorted(fits) == sorted(
+        set(alone["surrogate"].started_from) | set(alone["records"].started_from))
+    for how in alone:
+        for label, (u, c) in by_label(alone[how]).items():
+            np.testing.assert_array_equal(fits[label][0], u)
+            assert fits[label][1] == c
+    assert both.criterion[both.best] == min(alone[h].criterion.min() for h in alone)
+    # the records' ranking finds the problem's basin here, the surrogate's does not
+    assert alone["records"].criterion.min() < 1e-12 < alone["surrogate"].criterion.min()
 
 
 # --- Steps along the corrected surrogate. ------------------------------------------------------

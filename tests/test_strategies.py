@@ -202,11 +202,12 @@ def test_an_interrupted_fit_resumes_on_the_same_path(tmp_path, monkeypatch):
     assert json.loads((tmp_path / "cut" / "sweep.json").read_text())["run_evaluated"] == 0
 
 
-def test_a_lateral_pair_gives_each_fit_a_second_one_from_its_starts(tmp_path):
+def test_a_lateral_pair_gives_each_fit_more_from_its_starts(tmp_path):
     """With a pair of a motion the linearised model does not serve (lateral), the pre-fit
-    starts its parameters from random points too and a second fit runs beside the first
-    (`prefit_rest_starts`); the answer is the better's. 0 gives the one fit of before and
-    the definition hash of a sweep stored before the key existed."""
+    starts its parameters from random points too, and a fit from the best of them by each
+    ranking runs beside the first (`prefit_rest_starts`, `prefit_rest_rank`: both by
+    default, three fits; `surrogate`, two); the answer is the best's. 0 gives the one fit
+    of before and the definition hash of a sweep stored before the keys existed."""
     small = {"prefit_starts": 4, "prefit_iterations": 3, "iterations": 2}
     d = VERTICAL | {
         "pairs": [VERTICAL["pairs"][1],
@@ -216,10 +217,17 @@ def test_a_lateral_pair_gives_each_fit_a_second_one_from_its_starts(tmp_path):
     off = d | {"loop": {"max_passes": 2, "least_squares": small | {"prefit_rest_starts": 0}}}
     assert "prefit_rest_starts" not in json.dumps(parse_config(off).definition())
     assert parse_config(off).definition_hash() != parse_config(d).definition_hash()
-    run_sweep(parse_config(d), out=tmp_path / "two", progress=False)
+    run_sweep(parse_config(d), out=tmp_path / "three", progress=False)
+    fit = json.loads((tmp_path / "three" / "sweep.json").read_text())["fit"]
+    assert len(fit["criterion_per_start"]) == 3
+    assert fit["started_from"] in ("pre-fit", "pre-fit, other parameters' starts", "start",
+                                   "pre-fit, other parameters' starts ranked on the records")
+    two = d | {"loop": {"max_passes": 2, "least_squares": small | {
+        "prefit_rest_starts": 4, "prefit_rest_rank": "surrogate"}}}
+    assert "prefit_rest_rank" not in json.dumps(parse_config(two).definition())
+    run_sweep(parse_config(two), out=tmp_path / "two", progress=False)
     fit = json.loads((tmp_path / "two" / "sweep.json").read_text())["fit"]
     assert len(fit["criterion_per_start"]) == 2
-    assert fit["started_from"] in ("pre-fit", "pre-fit, other parameters' starts", "start")
     run_sweep(parse_config(off), out=tmp_path / "one", progress=False)
     fit = json.loads((tmp_path / "one" / "sweep.json").read_text())["fit"]
     assert len(fit["criterion_per_start"]) == 1

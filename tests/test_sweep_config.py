@@ -242,6 +242,9 @@ def test_strategy_default_settings_and_hash():
     ({"least_squares": {"starts": 0}}, r"loop.least_squares: least_squares: starts out of range"),
     ({"least_squares": {"start": 2}}, r"loop.least_squares.start: unknown key; did you mean 'starts'"),
     ({"least_squares": {"starts": 1.5}}, r"loop.least_squares.starts: expected an integer"),
+    ({"least_squares": {"prefit_rest_rank": "linear"}},
+     r"loop.least_squares.prefit_rest_rank: unknown value 'linear'"),
+    ({"least_squares": {"prefit_rest_rank": 1}}, r"loop.least_squares.prefit_rest_rank"),
 ])
 def test_strategy_errors_name_the_key(loop, match):
     with pytest.raises(ConfigError, match=match):

@@ -27,7 +27,8 @@ from mjx_shm.search.levenberg import (DIAG_FLOOR, LAMBDA_TRIALS, ROUND_OFF, STOP
                                       Blocks, Evaluation, FitState, LeastSquaresSettings, Problem,
                                       central_difference, gate, iterate, lm_step, start_state,
                                       starts_for, sum_of_squares)
-from mjx_shm.search.surrogate import CorrectedSteps, prefit, prefit_starts, rest_answers
+from mjx_shm.search.surrogate import (CorrectedSteps, prefit, prefit_starts, rest_answers,
+                                      rest_ranks)
 
 log = logging.getLogger(__name__)
 
@@ -72,9 +73,10 @@ class FitResult:
 
 
 def rest_fits(settings: LeastSquaresSettings, free, rest) -> int:
-    """Fits per start that the other parameters' starts of the pre-fit add (0 or 1): one where
-    there are such parameters, a surrogate of them (`rest`) and `prefit_rest_starts` > 1."""
-    return int(rest_answers(settings, free, rest) > 0)
+    """Fits per start that the other parameters' starts of the pre-fit add (0, 1 or 2): one
+    per ranking of them (`prefit_rest_rank`) where there are such parameters, a surrogate of
+    them (`rest`) and `prefit_rest_starts` > 1."""
+    return len(rest_ranks(settings)) if rest_answers(settings, free, rest) else 0
 
 
 def fit(problem: Problem, u0: np.ndarray, settings: LeastSquaresSettings = LeastSquaresSettings(),

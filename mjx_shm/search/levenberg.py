@@ -80,6 +80,12 @@ class LeastSquaresSettings:
         answer; with > 1, each start also gives a fit from their best answer, side by side
         with the fit from the local one, the better wins (`search.surrogate`). 0 or 1: the
         local fit of them alone.
+      prefit_rest_rank: which of those starts are kept after their first iterations (a third
+        of `prefit_iterations`), the best quarter by the linearised model's criterion
+        ("surrogate"), by the records' ("records", one batch of the starts), or both, each
+        then its own fit beside the others ("both"): the linearised lateral gains are not the
+        model's at 0.3 m/s^2 and rank the lateral basins wrongly in some hidden sets, the
+        records' criterion after a few iterations in others (docs/search.md).
       surrogate_steps: per iteration, Levenberg-Marquardt iterations on the surrogate
         corrected to the problem's residuals and Jacobian at the fit's point
         (`search.surrogate`); each of their points is one more candidate of the iteration.
@@ -100,6 +106,7 @@ class LeastSquaresSettings:
     prefit_starts: int = 16
     prefit_iterations: int = 30
     prefit_rest_starts: int = 16
+    prefit_rest_rank: str = "both"
     surrogate_steps: int = 4
 
     def __post_init__(self):
@@ -111,13 +118,15 @@ class LeastSquaresSettings:
                   "polish": self.polish >= 0, "prefit_starts": self.prefit_starts >= 0,
                   "prefit_iterations": self.prefit_iterations >= 1,
                   "prefit_rest_starts": self.prefit_rest_starts >= 0,
+                  "prefit_rest_rank": self.prefit_rest_rank in ("surrogate", "records", "both"),
                   "surrogate_steps": self.surrogate_steps >= 0}
         bad = [k for k, ok in checks.items() if not ok]
         if bad:
             raise ValueError(f"least_squares: {', '.join(bad)} out of range "
                              f"(iterations, patience, starts, prefit_iterations >= 1; step, lambda0, "
                              f"max_step > 0; ftol, noise_draws, noise_factor, polish, "
-                             f"prefit_starts, prefit_rest_starts, surrogate_steps >= 0)")
+                             f"prefit_starts, prefit_rest_starts, surrogate_steps >= 0; "
+                             f"prefit_rest_rank surrogate, records or both)")
 
 
 class Evaluation(NamedTuple):

@@ -163,35 +163,61 @@ class StartsOf:
 
 
 def _halving(surrogate: Problem, u: np.ndarray, settings: LeastSquaresSettings,
-             free: np.ndarray, keep: int) -> tuple[np.ndarray, np.ndarray, int]:
+             free: np.ndarray, keep: int, records: Problem | None = None,
+             ranks: tuple[str, ...] = ("surrogate",)) -> tuple[np.ndarray, np.ndarray, int]:
     """Starts u (N, S, P) of N fits on `surrogate`, the parameters `free` (P,) moved: a third
-    of `prefit_iterations` for all, the rest for each fit's best `keep`. Returns (u (N, keep,
-    P) best first, criterion (N, keep), rows sent)."""
+    of `prefit_iterations` for all, the rest for each fit's best `keep` by each ranking of
+    `ranks` ("surrogate": its criterion; "records": `records`' criterion, one batch of the
+    N * S points). Returns (u (N, G * keep, P): the G = len(ranks) groups of `keep`, each
+    best first on the surrogate; criterion (N, G * keep) on the surrogate; rows sent to it)."""
     n, _, p = u.shape
     first = max(1, settings.prefit_iterations // 3)
-    rows, crit = 0, None
-    for iterations in (first, settings.prefit_iterations - first):
-        if iterations < 1:
-            continue
+
+    def run(u, iterations):
         rows_now = n * u.shape[1]
         last, _, sent = iterate(StartsOf(surrogate, u.shape[1]), u.reshape(-1, p), settings,
                                 np.zeros(rows_now), iterations,
                                 free=np.broadcast_to(free, (rows_now, p)), level=logging.DEBUG)
-        rows += sent
         crit = np.where(np.isfinite(last.best_criterion), last.best_criterion,
                         np.inf).reshape(n, -1)
-        order = np.argsort(crit, axis=1, kind="stable")[:, :keep]
-        u = last.best_u.reshape(n, -1, p)[np.arange(n)[:, None], order]
-        crit = np.take_along_axis(crit, order, axis=1)
+        return last.best_u.reshape(n, -1, p), crit, sent
+
+    def take(a, order):
+        return np.take_along_axis(a, order[..., None] if a.ndim == 3 else order, axis=1)
+
+    starts = u.shape[1]
+    u, crit, rows = run(u, first)
+    picks = []
+    for how in ranks:
+        if how == "records":
+            ev = records.evaluate(u.reshape(-1, p), np.repeat(np.arange(n), starts))
+            by = np.where(np.asarray(ev.diverged) | ~np.isfinite(ev.criterion), np.inf,
+                          ev.criterion).reshape(n, -1)
+        else:
+            by = crit
+        picks.append(np.argsort(by, axis=1, kind="stable")[:, :keep])
         log.info("least squares: pre-fit, %d iteration(s) of %d start(s) per fit, the best %d "
-                 "kept; best surrogate criterion %s", iterations, last.u.shape[0] // n, keep,
-                 " ".join(f"{c:.4g}" for c in crit[:, 0]))
-    return u, crit, rows
+                 "on the %s kept; their best criterion there %s", first, starts, keep,
+                 "records" if how == "records" else "surrogate",
+                 " ".join(f"{c:.4g}" for c in take(by, picks[-1])[:, 0]))
+    pick = np.concatenate(picks, axis=1)
+    u, crit = take(u, pick), take(crit, pick)
+    if settings.prefit_iterations - first >= 1:
+        u, crit, sent = run(u, settings.prefit_iterations - first)
+        rows += sent
+        log.info("least squares: pre-fit, %d iteration(s) of %d start(s) per fit; best "
+                 "surrogate criterion %s", settings.prefit_iterations - first, u.shape[1],
+                 " ".join(f"{c:.4g}" for c in crit.min(axis=1)))
+    # each group best first on the surrogate
+    order = np.concatenate([g * keep + np.argsort(crit[:, g * keep:(g + 1) * keep], axis=1,
+                                                  kind="stable") for g in range(len(ranks))],
+                           axis=1)
+    return take(u, order), take(crit, order), rows
 
 
 def prefit(surrogate: Problem, u_start: np.ndarray, settings: LeastSquaresSettings,
-           free: np.ndarray | None = None, rest: Problem | None = None
-           ) -> tuple[np.ndarray, np.ndarray, int]:
+           free: np.ndarray | None = None, rest: Problem | None = None,
+           rank: Problem | None = None) -> tuple[np.ndarray, np.ndarray, int]:
     """The pre-fit of N fits on `surrogate` (module docstring).
 
     Args:
@@ -206,14 +232,17 @@ def prefit(surrogate: Problem, u_start: np.ndarray, settings: LeastSquaresSettin
         answers' other parameters are fitted on it, a third of `prefit_iterations`, the free
         ones held, from the start's values (local). With `prefit_rest_starts` R > 1, the best
         answer's other parameters are also fitted from R - 1 random points and that local
-        answer, the best quarter kept (`_halving`): the basin of the other parameters is
-        then chosen on `rest` too, where the local fit may stay in the start's.
+        answer, the best quarter kept (`_halving`) by each ranking of `prefit_rest_rank`
+        (`rest_ranks`): the basin of the other parameters is then chosen on `rest` too,
+        where the local fit may stay in the start's.
+      rank: the problem itself, for the ranking on the records (`prefit_rest_rank` records
+        or both; needed there).
 
     Returns:
       (u (N, K, P), criterion (N, K), rows sent): each fit's answers, best first: the
-      K0 = ceil(S / 4) answers of the starts, then, with R > 1, the ceil(R / 4) answers of the
-      other parameters' starts (`rest_answers` tells how many); and the surrogate criteria
-      of the K0 (the others repeat the best's).
+      K0 = ceil(S / 4) answers of the starts, then, with R > 1, per ranking the ceil(R / 4)
+      answers of the other parameters' starts (`rest_answers` tells how many); and the
+      surrogate criteria of the K0 (the others repeat the best's).
     """
     space = surrogate.space
     u_start = space.clip_u(np.atleast_2d(np.asarray(u_start, float)))
@@ -236,29 +265,45 @@ def prefit(surrogate: Problem, u_start: np.ndarray, settings: LeastSquaresSettin
     u = last.best_u.reshape(n, keep, p)
     log.info("least squares: pre-fit, %d iteration(s) of the other %d parameter(s) on all "
              "the motions", first, int((~free).sum()))
-    answers = rest_answers(settings, free, rest)
-    if answers:
+    ranks = rest_ranks(settings)
+    if rest_answers(settings, free, rest):
+        if "records" in ranks and rank is None:
+            raise ValueError(f"prefit_rest_rank {settings.prefit_rest_rank}: ranking the "
+                             f"other parameters' starts on the records needs the problem")
         # the other parameters' starts around the best answer (seed + 2: not the draws above)
         draws = space.draw(np.random.default_rng(settings.seed + 2),
                            settings.prefit_rest_starts - 1, margin=0.0)
         around = np.where(~free, draws[None], u[:, :1])                    # (N, R - 1, P)
         u_rest, _, sent = _halving(rest, np.concatenate([u[:, :1], around], axis=1),
-                                   settings, ~free, answers)
+                                   settings, ~free, -(-settings.prefit_rest_starts // 4),
+                                   rank, ranks)
         rows += sent
         u = np.concatenate([u, u_rest], axis=1)
         crit = np.concatenate([crit, np.repeat(crit[:, :1], u_rest.shape[1], axis=1)], axis=1)
     return u, crit, rows
 
 
+# how `prefit_starts` labels a fit started from the other parameters' starts, by ranking
+RANK_LABELS = {"surrogate": "pre-fit, other parameters' starts",
+               "records": "pre-fit, other parameters' starts ranked on the records"}
+
+
+def rest_ranks(settings: LeastSquaresSettings) -> tuple[str, ...]:
+    """The rankings by which the other parameters' starts are kept (`prefit_rest_rank`):
+    each gives `prefit` its own answers and the iterations their own fit."""
+    how = settings.prefit_rest_rank
+    return ("surrogate", "records") if how == "both" else (how,)
+
+
 def rest_answers(settings: LeastSquaresSettings, free: np.ndarray | None,
                  rest: Problem | None) -> int:
-    """How many answers of the other parameters' starts `prefit` adds: ceil(R / 4) for
-    `prefit_rest_starts` R > 1 where there are other parameters (`free` (P,) not all True)
-    and a surrogate of them (`rest`), else 0."""
+    """How many answers of the other parameters' starts `prefit` adds: ceil(R / 4) per
+    ranking (`rest_ranks`) for `prefit_rest_starts` R > 1 where there are other parameters
+    (`free` (P,) not all True) and a surrogate of them (`rest`), else 0."""
     r = settings.prefit_rest_starts
     if rest is None or free is None or np.all(free) or r <= 1:
         return 0
-    return -(-r // 4)
+    return -(-r // 4) * len(rest_ranks(settings))
 
 
 def prefit_starts(problem: Problem, surrogate: Problem, origin: np.ndarray, count: int,
@@ -266,35 +311,36 @@ def prefit_starts(problem: Problem, surrogate: Problem, origin: np.ndarray, coun
                   rest: Problem | None):
     """Each fit's `count` starts for the iterations on `problem`: of its start and its
     pre-fit's answers, the lowest criteria on `problem` itself (one batch). Where the pre-fit
-    also started the other parameters from random points (`prefit_rest_starts`) and `count`
-    >= 2, the best of those answers and the best of the others are both among them: a
-    criterion at a start does not tell which basin leads lower (on the linearised lateral
-    gains either choice alone misled in some hidden sets, docs/search.md), the iterations on
-    the problem do, and the better fit wins.
+    also started the other parameters from random points (`prefit_rest_starts`), the best of
+    the other answers and the best of each ranking's answers of those starts (`rest_ranks`)
+    are all among them, as far as `count` allows: a criterion at a start does not tell which
+    basin leads lower (on the linearised lateral gains each choice alone misled in some
+    hidden sets, docs/search.md), the iterations on the problem do, and the best fit wins.
 
     Returns: (FitState of the N * count starts, their labels, pre-fit criteria (N,), rows
     sent to the problem, rows sent to the surrogate)."""
     n, p = origin.shape
-    u_pre, c_pre, pre_rows = prefit(surrogate, origin, settings, free, rest)
+    u_pre, c_pre, pre_rows = prefit(surrogate, origin, settings, free, rest, problem)
     others = rest_answers(settings, free, rest)
     cand = np.concatenate([u_pre, origin[:, None]], axis=1)                 # (N, K + 1, P)
     width = cand.shape[1]
+    ranks = rest_ranks(settings) if others else ()
     group = np.zeros(width, int)               # 0: the starts' answers and the start itself
-    group[width - 1 - others:width - 1] = 1    # 1: the other parameters' starts
+    if others:                                 # 1, 2: the other parameters' starts by ranking
+        group[width - 1 - others:width - 1] = 1 + np.arange(others) // (others // len(ranks))
     ev = problem.evaluate(cand.reshape(-1, p), np.repeat(np.arange(n), width))
     crit = np.where(ev.diverged, np.inf, ev.criterion).reshape(n, width)
     pick = np.empty((n, count), int)
     for i in range(n):
         order = list(np.argsort(crit[i], kind="stable"))
-        first = ([next(j for j in order if group[j] == g) for g in (0, 1)]
-                 if others and count >= 2 else [])
+        first = ([next(j for j in order if group[j] == g) for g in range(1 + len(ranks))]
+                 if others and count >= 2 else [])[:count]
         first = sorted(first, key=order.index)
         pick[i] = (first + [j for j in order if j not in first])[:count]
     flat = (np.arange(n)[:, None] * width + pick).reshape(-1)
     chosen = Evaluation(np.asarray(ev.residuals)[flat], np.asarray(ev.criterion)[flat],
                         np.asarray(ev.diverged)[flat])
-    labels = tuple("start" if j == width - 1 else
-                   "pre-fit, other parameters' starts" if group[j] else "pre-fit"
-                   for j in pick.reshape(-1))
+    names = {0: "pre-fit"} | {1 + k: RANK_LABELS[how] for k, how in enumerate(ranks)}
+    labels = tuple("start" if j == width - 1 else names[group[j]] for j in pick.reshape(-1))
     state = start_state(cand.reshape(-1, p)[flat], chosen, settings)
     return state, labels, c_pre[:, 0], n * width, pre_rows

@@ -361,6 +361,7 @@ LOOP_KEYS = ("max_passes", "abs_tol", "rel_tol", "refine", "refine_factor", "sch
              "strategy", "least_squares")
 STRATEGIES = ("least_squares", "pairwise")   # the first is a new sweep's default (docs/sweeps.md)
 LEAST_SQUARES_KEYS = tuple(f.name for f in dataclasses.fields(LeastSquaresSettings))
+LEAST_SQUARES_CHOICES = {"prefit_rest_rank": ("surrogate", "records", "both")}  # others: numbers
 
 
 def parse_strategy(ctx: Ctx, value) -> tuple[str, LeastSquaresSettings | None]:
@@ -378,9 +379,11 @@ def parse_strategy(ctx: Ctx, value) -> tuple[str, LeastSquaresSettings | None]:
     kinds = {f.name: f.type for f in dataclasses.fields(LeastSquaresSettings)}
     values = {}
     for key in LEAST_SQUARES_KEYS:
-        integer = kinds[key] in ("int", int)
-        values[key] = ctx.number(b.get(key, getattr(base, key)), f"loop.least_squares.{key}",
-                                 integer=integer)
+        path, given = f"loop.least_squares.{key}", b.get(key, getattr(base, key))
+        if key in LEAST_SQUARES_CHOICES:
+            values[key] = ctx.string(given, path, LEAST_SQUARES_CHOICES[key])
+            continue
+        values[key] = ctx.number(given, path, integer=kinds[key] in ("int", int))
     try:
         return strategy, LeastSquaresSettings(**values)
     except ValueError as err:

@@ -98,7 +98,7 @@ class SweepConfig:
         # settings added later are left out at their off value, so the hashes of sweeps
         # written before them are unchanged
         ls = {k: v for k, v in asdict(self.least_squares).items()
-              if k != "iterations" and not (k in LATER_OFF and v == 0)}
+              if k != "iterations" and not (k in LATER_OFF and v == LATER_OFF[k])}
         return {"strategy": {"name": self.strategy, **ls}}
 
     def definition_hash(self) -> str:
@@ -110,8 +110,8 @@ def _file_hash(path: Path | None) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest() if path else ""
 
 
-LATER_OFF = ("surrogate_steps", "prefit_rest_starts")   # least-squares settings hashed
-# only where not 0
+# least-squares settings added later, hashed only where not at their off value
+LATER_OFF = {"surrogate_steps": 0, "prefit_rest_starts": 0, "prefit_rest_rank": "surrogate"}
 
 
 TOP_KEYS = ("name", "reference", "start", "simulation", "criterion", "pairs", "loop", "batch",
