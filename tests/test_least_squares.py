@@ -405,6 +405,19 @@ def test_both_rankings_give_each_fit_its_own_path():
     assert alone["records"].criterion.min() < 1e-12 < alone["surrogate"].criterion.min()
 
 
+def test_rankings_that_agree_still_start_their_fits_from_other_points():
+    """Where the two rankings keep the same starts (surrogate and problem alike), the records'
+    ranking's best is the point the surrogate's fit already starts from; its fit then starts
+    from that ranking's next best, so no two fits run the same path."""
+    problem = TwoBasins(deep=-0.5)
+    u0 = problem.space.to_u(np.array([3.0, 1.0]))
+    result = ls.fit(problem, u0, PREFIT, surrogate=problem,
+                    surrogate_free=np.array([True, False]), surrogate_rest=problem)
+    starts = result.history[0].u
+    assert len(starts) == 3
+    assert len({tuple(row) for row in starts}) == 3, starts
+
+
 # --- Steps along the corrected surrogate. ------------------------------------------------------
 # Four decay rates fitted from a sum of exponentials: the classic sloppy model, whose sum of
 # squares is a long curved valley that Levenberg-Marquardt descends a short step at a time.

@@ -313,7 +313,8 @@ def prefit_starts(problem: Problem, surrogate: Problem, origin: np.ndarray, coun
     pre-fit's answers, the lowest criteria on `problem` itself (one batch). Where the pre-fit
     also started the other parameters from random points (`prefit_rest_starts`), the best of
     the other answers and the best of each ranking's answers of those starts (`rest_ranks`)
-    are all among them, as far as `count` allows: a criterion at a start does not tell which
+    are all among them, as far as `count` allows, each a point the others are not (where a
+    ranking's best is one already chosen, its next best): a criterion at a start does not tell which
     basin leads lower (on the linearised lateral gains each choice alone misled in some
     hidden sets, docs/search.md), the iterations on the problem do, and the best fit wins.
 
@@ -333,8 +334,16 @@ def prefit_starts(problem: Problem, surrogate: Problem, origin: np.ndarray, coun
     pick = np.empty((n, count), int)
     for i in range(n):
         order = list(np.argsort(crit[i], kind="stable"))
-        first = ([next(j for j in order if group[j] == g) for g in range(1 + len(ranks))]
-                 if others and count >= 2 else [])[:count]
+        first = []
+        if others and count >= 2:
+            # each group's best that is not a point already chosen: the two rankings often
+            # keep the same start, and a fit from the same point follows the same path
+            for g in range(1 + len(ranks)):
+                j = next((j for j in order if group[j] == g and not any(
+                    np.array_equal(cand[i, j], cand[i, k]) for k in first)), None)
+                if j is not None:
+                    first.append(j)
+            first = first[:count]
         first = sorted(first, key=order.index)
         pick[i] = (first + [j for j in order if j not in first])[:count]
     flat = (np.arange(n)[:, None] * width + pick).reshape(-1)
