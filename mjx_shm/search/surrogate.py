@@ -314,9 +314,10 @@ def prefit_starts(problem: Problem, surrogate: Problem, origin: np.ndarray, coun
     also started the other parameters from random points (`prefit_rest_starts`), the best of
     the other answers and the best of each ranking's answers of those starts (`rest_ranks`)
     are all among them, as far as `count` allows, each a point the others are not (where a
-    ranking's best is one already chosen, its next best): a criterion at a start does not tell which
-    basin leads lower (on the linearised lateral gains each choice alone misled in some
-    hidden sets, docs/search.md), the iterations on the problem do, and the best fit wins.
+    ranking's best is one already chosen, its next best): a criterion at a start does not
+    tell which basin leads lower (on the linearised lateral gains each choice alone misled
+    in some hidden sets, docs/search.md), the iterations on the problem do, and the best fit
+    wins.
 
     Returns: (FitState of the N * count starts, their labels, pre-fit criteria (N,), rows
     sent to the problem, rows sent to the surrogate)."""
@@ -352,4 +353,6 @@ def prefit_starts(problem: Problem, surrogate: Problem, origin: np.ndarray, coun
     names = {0: "pre-fit"} | {1 + k: RANK_LABELS[how] for k, how in enumerate(ranks)}
     labels = tuple("start" if j == width - 1 else names[group[j]] for j in pick.reshape(-1))
     state = start_state(cand.reshape(-1, p)[flat], chosen, settings)
-    return state, labels, c_pre[:, 0], n * width, pre_rows
+    # the problem's rows: this batch, and the pre-fit's of the starts ranked on the records
+    ranked = n * settings.prefit_rest_starts if "records" in ranks else 0
+    return state, labels, c_pre[:, 0], n * width + ranked, pre_rows
