@@ -23,8 +23,9 @@ from typing import Callable
 
 import numpy as np
 
-from mjx_shm.search.levenberg import (DIAG_FLOOR, LAMBDA_TRIALS, ROUND_OFF, STOP_REASONS,
-                                      Blocks, Evaluation, FitState, LeastSquaresSettings, Problem,
+from mjx_shm.search.levenberg import (DIAG_FLOOR, LAMBDA_TRIALS, PREFIT_REST_RANKS, ROUND_OFF,
+                                      STOP_REASONS, Blocks, Evaluation, FitState,
+                                      LeastSquaresSettings, Problem,
                                       central_difference, gate, iterate, lm_step, start_state,
                                       starts_for, sum_of_squares)
 from mjx_shm.search.surrogate import (CorrectedSteps, prefit, prefit_starts, rest_answers,
@@ -34,11 +35,10 @@ log = logging.getLogger(__name__)
 
 # the strategy's whole interface in one place: its settings, problem and state types and its
 # iterations come from `levenberg`, the pre-fit from `surrogate`
-__all__ = ["DIAG_FLOOR", "LAMBDA_TRIALS", "ROUND_OFF", "STOP_REASONS", "Blocks", "Evaluation",
-           "FitResult", "FitState", "LeastSquaresSettings", "Problem", "central_difference",
-           "fit", "gate", "iterate", "lm_step", "prefit", "rest_fits", "start_state",
-           "starts_for",
-           "sum_of_squares"]
+__all__ = ["DIAG_FLOOR", "LAMBDA_TRIALS", "PREFIT_REST_RANKS", "ROUND_OFF", "STOP_REASONS",
+           "Blocks", "Evaluation", "FitResult", "FitState", "LeastSquaresSettings", "Problem",
+           "central_difference", "fit", "gate", "iterate", "lm_step", "prefit", "rest_fits",
+           "rest_ranks", "start_state", "starts_for", "sum_of_squares"]
 
 
 @dataclasses.dataclass(frozen=True)

@@ -54,6 +54,10 @@ LAMBDA_TRIALS = (1.0, 4.0, 16.0)
 ROUND_OFF = 1e-12
 
 
+# the values of `LeastSquaresSettings.prefit_rest_rank`
+PREFIT_REST_RANKS = ("surrogate", "records", "both")
+
+
 @dataclasses.dataclass(frozen=True)
 class LeastSquaresSettings:
     """Settings of the strategy (YAML `loop:` with `strategy: least_squares`).
@@ -118,7 +122,7 @@ class LeastSquaresSettings:
                   "polish": self.polish >= 0, "prefit_starts": self.prefit_starts >= 0,
                   "prefit_iterations": self.prefit_iterations >= 1,
                   "prefit_rest_starts": self.prefit_rest_starts >= 0,
-                  "prefit_rest_rank": self.prefit_rest_rank in ("surrogate", "records", "both"),
+                  "prefit_rest_rank": self.prefit_rest_rank in PREFIT_REST_RANKS,
                   "surrogate_steps": self.surrogate_steps >= 0}
         bad = [k for k, ok in checks.items() if not ok]
         if bad:
@@ -126,7 +130,7 @@ class LeastSquaresSettings:
                              f"(iterations, patience, starts, prefit_iterations >= 1; step, lambda0, "
                              f"max_step > 0; ftol, noise_draws, noise_factor, polish, "
                              f"prefit_starts, prefit_rest_starts, surrogate_steps >= 0; "
-                             f"prefit_rest_rank surrogate, records or both)")
+                             f"prefit_rest_rank one of {', '.join(PREFIT_REST_RANKS)})")
 
 
 class Evaluation(NamedTuple):

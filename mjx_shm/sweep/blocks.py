@@ -19,7 +19,7 @@ import numpy as np
 from mjx_shm.console import short
 from mjx_shm.model import names, params as params_lib
 from mjx_shm.search.grid import Axis, GridError, PairGrid
-from mjx_shm.search.least_squares import LeastSquaresSettings
+from mjx_shm.search.least_squares import PREFIT_REST_RANKS, LeastSquaresSettings
 from mjx_shm.search.loop import SCHEDULES, SearchSettings
 from mjx_shm.search.settings import BAND, MODES as REFINE_MODES, RefineSettings
 from mjx_shm.simulate.settings import (FADE_IN_S, METHODS, SettingsError, SimSettings,
@@ -361,7 +361,7 @@ LOOP_KEYS = ("max_passes", "abs_tol", "rel_tol", "refine", "refine_factor", "sch
              "strategy", "least_squares")
 STRATEGIES = ("least_squares", "pairwise")   # the first is a new sweep's default (docs/sweeps.md)
 LEAST_SQUARES_KEYS = tuple(f.name for f in dataclasses.fields(LeastSquaresSettings))
-LEAST_SQUARES_CHOICES = {"prefit_rest_rank": ("surrogate", "records", "both")}  # others: numbers
+LEAST_SQUARES_CHOICES = {"prefit_rest_rank": PREFIT_REST_RANKS}   # the others: numbers
 
 
 def parse_strategy(ctx: Ctx, value) -> tuple[str, LeastSquaresSettings | None]:

@@ -322,10 +322,10 @@ def fit_sweep(config, evaluator, store, start: np.ndarray, cache: NodeCache,
     # the identifiability analysis then say which values that noise leaves undetermined).
     relation = excitation_lib.reference_relation(evaluator.reference, evaluator.settings)
     draws = settings.noise_draws if relation != "same" else 0
-    # every fit fits the one reference (the pre-fit's other parameters' starts may add up to
-    # two fits, one per ranking of them, `least_squares.rest_fits`)
+    # every fit fits the one reference (the pre-fit's other parameters' starts may add a fit
+    # per ranking of them, `least_squares.rest_fits`)
     problem = GainsProblem(evaluator, space, start, [evaluator.reference],
-                           np.zeros(n_fits + 2, int),
+                           np.zeros(n_fits + len(least_squares.rest_ranks(settings)), int),
                            motions, config.criterion.name, config.criterion.g_ref,
                            noise_draws=draws, cache=cache, fingerprint=fp)
     key = f"{config.definition_hash()}|{fp}"
